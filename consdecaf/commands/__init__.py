@@ -1,0 +1,1 @@
+"""Subcommand modules of the consdecaf CLI; each exposes register(subparsers)."""

@@ -1,0 +1,51 @@
+"""``consdecaf bench {env,sim,train,fly}``: benchmarks that measure a baseline in the same run."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
+    if not values or any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def register(sub) -> None:
+    parser = sub.add_parser("bench", help="benchmarks (printed as ratios against a baseline run alongside)")
+    bench = parser.add_subparsers(dest="bench", metavar="WHAT", required=True)
+
+    env = bench.add_parser("env", help="FormationEnv env-steps/s vs VMAS simple_spread")
+    env.add_argument("--agents", type=int, default=8, help="active agents per episode (default 8)")
+    env.add_argument("--num-envs", type=_int_list, default=[1, 64, 1024, 4096],
+                     help="comma-separated batch sizes (default 1,64,1024,4096)")
+    env.add_argument("--steps", type=int, default=0,
+                     help="steps per size (default: adaptive, about --seconds each)")
+    env.add_argument("--seconds", type=float, default=2.0, help="target seconds per measurement")
+    env.add_argument("--repeats", type=int, default=3, help="repeats per size; the median is reported")
+    env.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    env.add_argument("--no-vmas", action="store_true", help="skip the VMAS baseline")
+    env.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    env.set_defaults(func=_run_env)
+
+    sim = bench.add_parser("sim", help="sitl_sim real-time factor vs raw PyBullet stepping")
+    sim.add_argument("--drones", type=_int_list, default=[8, 32], help="comma-separated fleet sizes")
+    sim.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per measurement")
+    sim.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    sim.set_defaults(func=_run_sim)
+
+
+def _run_env(args) -> int:
+    from training.bench import bench_env
+
+    return bench_env(args)
+
+
+def _run_sim(args) -> int:
+    from sitl_sim.bench import bench_sim
+
+    return bench_sim(args)

@@ -1,0 +1,1 @@
+"""PyBullet multi-quadcopter simulator with a PX4-style MAVLink autopilot per drone."""

@@ -1,0 +1,1 @@
+"""Training: the batched formation environment, MAPPO trainer, baselines, distillation, experiments."""
