@@ -1,0 +1,187 @@
+"""The one builder of every drone's local state ``z_i`` (paper Sec. II), for training and flight alike.
+
+``build_observation`` takes the world as tensors ``(batch, agents, ...)`` and returns, per agent:
+
+* ``own`` ``(B, A, 4)``: own position relative to the destination, own velocity (ENU, m, m/s).
+* ``neighbours`` ``(B, A, K, 6)`` with ``K = n_max - 1``: for each neighbour within ``delta_obs``
+  (strictly closer, as in the paper), nearest first: relative position ``p_j - p_i`` (2),
+  relative velocity ``v_j - v_i`` (2), distance (1) and a 1.0 "visible" flag; all zeros in the
+  padding rows. ``visible (B, A, K)`` is the same flag as a boolean mask, ``distance (B, A, K)``
+  and ``neighbour_index (B, A, K)`` (the neighbour's agent slot, -1 where not visible) are kept
+  for the attention layers and the message gather.
+* ``messages`` ``(B, A, K, M)``: the messages those neighbours sent at the previous step, and
+  ``own_message (B, A, M)`` the agent's own previous message (zeros when no messages are used).
+* ``global_obs`` ``(B, n_max, 4)``: the consensus label of eq. (12): every active agent's position
+  relative to the destination and velocity, **sorted by x (east) ascending**, inactive agents as
+  zero rows after them. Sorting by a world coordinate is an order every agent can infer from what
+  it sees, unlike agent indices (see TRAINING-NOTES). It is the same for all agents of a swarm.
+
+Inactive (dropped-out) agents are all-zero in every output and never visible to anyone.
+A single drone in flight calls ``local_observation`` — itself plus what the link delivered —
+which goes through this same function with a batch of one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+OWN_FEATURES = 4
+NEIGHBOUR_FEATURES = 6
+
+
+@dataclass
+class Observation:
+    """Local states of ``(B, A)`` agents; see the module docstring for each field's meaning."""
+
+    own: torch.Tensor
+    neighbours: torch.Tensor
+    visible: torch.Tensor
+    distance: torch.Tensor
+    neighbour_index: torch.Tensor
+    active: torch.Tensor
+    messages: torch.Tensor | None = None
+    own_message: torch.Tensor | None = None
+    global_obs: torch.Tensor | None = None
+
+    def flat(self) -> torch.Tensor:
+        """The observation vector ``o_i`` ``(B, A, 4 + 6K)`` fed to the networks' MLPs."""
+        return torch.cat([self.own, self.neighbours.flatten(-2)], dim=-1)
+
+    def select(self, index) -> "Observation":
+        """Index every per-agent field the same way (e.g. ``obs.select((0, 0))``)."""
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = None if value is None or f.name == "global_obs" else value[index]
+        return Observation(**out)
+
+
+def observation_size(n_max: int) -> int:
+    """Length of ``Observation.flat()`` for ``n_max`` agent slots."""
+    return OWN_FEATURES + NEIGHBOUR_FEATURES * (n_max - 1)
+
+
+def _check(delta_obs: float, n_max: int, agents: int) -> None:
+    if not (isinstance(delta_obs, (int, float)) and delta_obs > 0):
+        raise ValueError(f"delta_obs must be a positive distance in metres, got {delta_obs!r}")
+    if agents > n_max:
+        raise ValueError(f"n_max={n_max} is smaller than the number of agents ({agents})")
+
+
+def build_observation(positions: torch.Tensor, velocities: torch.Tensor, active: torch.Tensor,
+                      destination: torch.Tensor, delta_obs: float, n_max: int | None = None,
+                      messages: torch.Tensor | None = None, with_global: bool = True) -> Observation:
+    """Local state of every agent. See the module docstring.
+
+    Args:
+        positions, velocities: ``(B, A, 2)`` ENU.
+        active: ``(B, A)`` bool.
+        destination: ``(B, 2)`` or ``(2,)``.
+        delta_obs: observation/communication range (m); neighbours strictly closer are visible.
+        n_max: agent slots the networks are built for (default ``A``); pads to ``K = n_max - 1``.
+        messages: ``(B, A, M)`` each agent's message from the previous step, or None.
+        with_global: also build the consensus label ``global_obs``.
+    """
+    B, A, _ = positions.shape
+    n_max = A if n_max is None else n_max
+    _check(delta_obs, n_max, A)
+    K = n_max - 1
+    dtype, device = positions.dtype, positions.device
+    act = active.to(torch.bool)
+    actf = act.to(dtype).unsqueeze(-1)
+    rel_dest = (positions - destination.reshape(-1, 1, 2)) * actf
+    vel = velocities * actf
+    own = torch.cat([rel_dest, vel], dim=-1)
+
+    # Pairwise world, (B, i, j): j seen from i.
+    state = torch.cat([positions, velocities], dim=-1)  # (B, A, 4)
+    rel = state.unsqueeze(1) - state.unsqueeze(2)  # (B, A, A, 4)
+    dist = rel[..., :2].square().sum(-1).sqrt()
+    pair_ok = act.unsqueeze(1) & act.unsqueeze(2) & (dist < delta_obs)
+    pair_ok &= ~torch.eye(A, dtype=torch.bool, device=device)
+    key = torch.where(pair_ok, dist, torch.full_like(dist, float("inf")))
+    k_take = min(K, A)
+    key_sorted, order = torch.sort(key, dim=-1)  # nearest first; invisible (inf) last
+    key_sorted, order = key_sorted[..., :k_take], order[..., :k_take]
+    visible = torch.isfinite(key_sorted)
+    visf = visible.to(dtype).unsqueeze(-1)
+    rel_sorted = torch.gather(rel, 2, order.unsqueeze(-1).expand(B, A, k_take, 4))
+    d_sorted = torch.where(visible, key_sorted, torch.zeros_like(key_sorted))
+    nbr = torch.cat([rel_sorted * visf, d_sorted.unsqueeze(-1), visf], dim=-1)
+    index = torch.where(visible, order, torch.full_like(order, -1))
+
+    nbr_msgs = own_msg = None
+    if messages is not None:
+        own_msg = messages * actf
+        batch = torch.arange(B, device=device).view(B, 1, 1)
+        nbr_msgs = messages[batch, order] * visf  # (B, A, k_take, M)
+
+    if k_take < K:  # fewer agent slots than the networks expect: zero-pad
+        pad = K - k_take
+        nbr = torch.nn.functional.pad(nbr, (0, 0, 0, pad))
+        visible = torch.nn.functional.pad(visible, (0, pad))
+        d_sorted = torch.nn.functional.pad(d_sorted, (0, pad))
+        index = torch.nn.functional.pad(index, (0, pad), value=-1)
+        if nbr_msgs is not None:
+            nbr_msgs = torch.nn.functional.pad(nbr_msgs, (0, 0, 0, pad))
+
+    global_obs = global_observation(positions, velocities, act, destination, n_max) if with_global else None
+    return Observation(own=own, neighbours=nbr, visible=visible, distance=d_sorted,
+                       neighbour_index=index, active=act, messages=nbr_msgs, own_message=own_msg,
+                       global_obs=global_obs)
+
+
+def global_observation(positions: torch.Tensor, velocities: torch.Tensor, active: torch.Tensor,
+                       destination: torch.Tensor, n_max: int | None = None) -> torch.Tensor:
+    """Consensus label ``(B, n_max, 4)``: active agents sorted by x ascending, then zero rows."""
+    B, A, _ = positions.shape
+    n_max = A if n_max is None else n_max
+    act = active.to(torch.bool)
+    state = torch.cat([positions - destination.reshape(-1, 1, 2), velocities], dim=-1)
+    key = torch.where(act, positions[..., 0], torch.full_like(positions[..., 0], float("inf")))
+    order = torch.argsort(key, dim=-1)
+    sorted_state = torch.gather(state, 1, order.unsqueeze(-1).expand(B, A, 4))
+    sorted_active = torch.gather(act, 1, order)
+    out = sorted_state * sorted_active.unsqueeze(-1).to(state.dtype)
+    if A < n_max:
+        out = torch.nn.functional.pad(out, (0, 0, 0, n_max - A))
+    return out
+
+
+def local_observation(own_position, own_velocity, neighbour_positions, neighbour_velocities,
+                      destination, delta_obs: float, n_max: int, own_message=None,
+                      neighbour_messages=None) -> Observation:
+    """One drone's local state from what it knows: itself and what the link delivered.
+
+    ``own_*`` are ``(2,)``, ``neighbour_*`` ``(k, 2)`` (any order, any range: those at or beyond
+    ``delta_obs`` are dropped by the same rule as in training), messages ``(M,)`` / ``(k, M)``.
+    Returns an ``Observation`` with batch and agent dimensions of size one, so the policy's
+    batched forward serves flight unchanged.
+    """
+    def as_tensor(x, shape_tail):
+        t = torch.as_tensor(x, dtype=torch.float32)
+        return t.reshape(-1, *shape_tail) if t.numel() else t.reshape(0, *shape_tail)
+
+    own_p = as_tensor(own_position, (2,))
+    own_v = as_tensor(own_velocity, (2,))
+    nbr_p = as_tensor(neighbour_positions, (2,))
+    nbr_v = as_tensor(neighbour_velocities, (2,))
+    if len(nbr_p) > n_max - 1:  # more senders than slots: keep the nearest, as the builder would
+        keep = torch.argsort((nbr_p - own_p).norm(dim=-1))[: n_max - 1]
+        nbr_p, nbr_v = nbr_p[keep], nbr_v[keep]
+        if neighbour_messages is not None:
+            neighbour_messages = torch.as_tensor(neighbour_messages, dtype=torch.float32)[keep]
+    positions = torch.cat([own_p, nbr_p]).unsqueeze(0)
+    velocities = torch.cat([own_v, nbr_v]).unsqueeze(0)
+    active = torch.ones(positions.shape[:2], dtype=torch.bool)
+    messages = None
+    if own_message is not None:
+        own_m = torch.as_tensor(own_message, dtype=torch.float32).reshape(1, -1)
+        nbr_m = (torch.as_tensor(neighbour_messages, dtype=torch.float32).reshape(-1, own_m.shape[-1])
+                 if neighbour_messages is not None and len(nbr_p) else own_m.new_zeros(0, own_m.shape[-1]))
+        messages = torch.cat([own_m, nbr_m]).unsqueeze(0)
+    obs = build_observation(positions, velocities, active, torch.as_tensor(destination, dtype=torch.float32),
+                            delta_obs, n_max=n_max, messages=messages, with_global=False)
+    return obs.select((slice(0, 1), slice(0, 1)))

@@ -1,0 +1,252 @@
+"""``FormationEnv``: the batched formation scenario of the paper, as one tensor program.
+
+``num_envs`` episodes step together; each has ``n_max`` agent slots of which ``n`` are active.
+Dynamics are a double integrator per agent with control period ``dt``:
+
+    a = clip(u, -accel_limit, accel_limit)            (per axis, paper Table I)
+    v(t+1) = (1 - drag * dt) v(t) + a dt,  |v| <= speed_limit
+    p(t+1) = p(t) + v(t+1) dt
+
+Reward (shared by the swarm), with P the centroid-relative positions and Δ_f^n the target shape:
+
+    r_f(t) = -d(P(t), Δ_f^n) - ω1 r_f(t-1)           eq. (1), d = Hausdorff ("hd") or PTP ("ptp")
+    r_v(t) = -|p̄(t) - Δ_p| - ω2 r_v(t-1)             eq. (2)
+    r_c(t) = Σ_{i≠j} [d(p_i, p_j) < δ_safe]           eq. (3), ordered pairs of active agents
+    r(t)   = ω_f r_f + ω_v r_v - ω_c r_c               eq. (4)
+
+Choices the paper leaves open, each a field of ``EnvConfig``: ``dt`` 0.1 s, ``delta_safe`` 0.3 m
+(a Crazyflie-class quad is ~0.1 m across; formation slots are 1 m apart), episode length 100 steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from consdecaf.formations import formation_table
+from consdecaf.metrics import hausdorff, ptp_distance
+from consdecaf.observation import Observation, build_observation
+
+
+@dataclass
+class EnvConfig:
+    """The formation scenario; defaults follow the paper's Table I where it gives a value."""
+
+    n_max: int = 8  #: agent slots per episode (N_max)
+    agents: tuple[int, int] = (5, 8)  #: active agents per episode, drawn uniformly from [lo, hi]
+    dt: float = 0.1  #: control period (s)
+    accel_limit: float = 0.5  #: per-axis acceleration clip (m/s²), Table I: [-0.5, 0.5]
+    speed_limit: float = 2.0  #: speed clip (m/s)
+    drag: float = 0.0  #: linear velocity damping (1/s)
+    episode_length: int = 100  #: steps per episode
+    spawn_half_width: float = 2.0  #: initial positions uniform in [-w, w]² (m), Table I
+    destination: tuple[float, float] = (0.0, 10.0)  #: Δ_p (m), Table I
+    spacing: float = 1.0  #: formation slot spacing (m)
+    delta_obs: float = 3.0  #: observation and communication range (m)
+    delta_safe: float = 0.3  #: collision distance (m), eq. (3)
+    omega_1: float = 0.9  #: formation lag ω1, eq. (1)
+    omega_2: float = 0.7  #: navigation lag ω2, eq. (2)
+    omega_f: float = 10.0  #: formation weight ω_f, eq. (4)
+    omega_v: float = 5.0  #: navigation weight ω_v, eq. (4)
+    omega_c: float = 6.0  #: collision weight ω_c, eq. (4)
+    metric: str = "hd"  #: formation metric: "hd" (Hausdorff) or "ptp" (point-to-point)
+    formed_tol: float = 0.15  #: formation counts as formed when its metric is under this (m)
+    arrive_tol: float = 0.5  #: centroid within this of the destination counts as arrived (m)
+    dropout_interval: int = 0  #: deactivate a random active agent every this many steps (0 = off)
+    dropout_floor: int = 5  #: never drop below this many active agents
+
+    def __post_init__(self):
+        if isinstance(self.agents, int):
+            self.agents = (self.agents, self.agents)
+        self.agents = tuple(int(a) for a in self.agents)
+        self.destination = tuple(float(d) for d in self.destination)
+        lo, hi = self.agents
+        if not 2 <= lo <= hi:
+            raise ValueError(f"agents must be n >= 2 or a range lo <= hi with lo >= 2, got {self.agents}")
+        if hi > self.n_max:
+            raise ValueError(f"agents={hi} is more than n_max={self.n_max}")
+        for name in ("dt", "accel_limit", "speed_limit", "spacing", "delta_obs", "delta_safe",
+                     "formed_tol", "arrive_tol", "spawn_half_width"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if self.metric not in ("hd", "ptp"):
+            raise ValueError(f"metric must be 'hd' or 'ptp', got {self.metric!r}")
+        if self.episode_length < 1 or self.dropout_interval < 0 or self.drag < 0:
+            raise ValueError("episode_length must be >= 1, dropout_interval and drag >= 0")
+        if not 2 <= self.dropout_floor:
+            raise ValueError(f"dropout_floor must be >= 2, got {self.dropout_floor}")
+
+
+@dataclass
+class EnvState:
+    """Everything that evolves, ``(B, N, ...)`` per agent or ``(B,)`` per episode."""
+
+    pos: torch.Tensor
+    vel: torch.Tensor
+    active: torch.Tensor
+    t: torch.Tensor
+    r_f: torch.Tensor  #: previous formation reward term (eq. 1 lag)
+    r_v: torch.Tensor  #: previous navigation reward term (eq. 2 lag)
+    travelled: torch.Tensor
+    formed_at: torch.Tensor  #: first step at which the shape was formed, -1 until then
+    extras: dict = field(default_factory=dict)
+
+
+class FormationEnv:
+    """Batched formation environment. ``step(actions)`` advances every episode by one ``dt``.
+
+    ``reset()`` and ``step()`` return an ``Observation`` (see ``consdecaf.observation``);
+    ``step`` also returns the shared reward ``(B,)``, ``done (B,)`` and an info dict of per-step
+    metrics (``metric``, ``hd``, ``formed``, ``collisions``, ``distance_to_destination``, ...).
+    Finished episodes reset automatically; ``info["final"]`` then holds their last metrics.
+    """
+
+    def __init__(self, config: EnvConfig | None = None, num_envs: int = 64, seed: int | None = None,
+                 device: str | torch.device = "cpu", **overrides):
+        self.config = config = EnvConfig(**{**(asdict(config) if config else {}), **overrides})
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs, self.device = num_envs, torch.device(device)
+        self.n_max = config.n_max
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed if seed is not None else torch.seed())
+        self.destination = torch.tensor(config.destination, device=self.device)
+        self.targets, self.target_valid = formation_table(config.n_max, config.spacing, device=self.device)
+        self._arange = torch.arange(config.n_max, device=self.device)
+        self._eye = torch.eye(config.n_max, dtype=torch.bool, device=self.device)
+        self.state: EnvState | None = None
+        self.obs: Observation | None = None
+
+    # ------------------------------------------------------------------ reset
+    def _initial(self, count: int, n_agents: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        c, g, dev = self.config, self.generator, self.device
+        lo, hi = c.agents
+        if n_agents is None:
+            n_agents = torch.randint(lo, hi + 1, (count,), generator=g, device=dev)
+        active = self._arange.unsqueeze(0) < n_agents.unsqueeze(1)
+        pos = (torch.rand(count, c.n_max, 2, generator=g, device=dev) * 2 - 1) * c.spawn_half_width
+        pos = pos * active.unsqueeze(-1)
+        zeros = torch.zeros(count, device=dev)
+        return dict(pos=pos, vel=torch.zeros_like(pos), active=active,
+                    t=torch.zeros(count, dtype=torch.long, device=dev), r_f=zeros, r_v=zeros.clone(),
+                    travelled=torch.zeros(count, c.n_max, device=dev),
+                    formed_at=torch.full((count,), -1, dtype=torch.long, device=dev))
+
+    def reset(self, n_agents: int | torch.Tensor | None = None, positions: torch.Tensor | None = None
+              ) -> Observation:
+        """Start every episode afresh; optionally fix the number of agents or the start positions."""
+        if isinstance(n_agents, int):
+            if not 2 <= n_agents <= self.n_max:
+                raise ValueError(f"n_agents must be in [2, n_max={self.n_max}], got {n_agents}")
+            n_agents = torch.full((self.num_envs,), n_agents, device=self.device)
+        init = self._initial(self.num_envs, n_agents)
+        if positions is not None:
+            init["pos"] = positions.to(self.device, torch.float32) * init["active"].unsqueeze(-1)
+        self.state = EnvState(**init)
+        self.obs = self._observe()
+        return self.obs
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions: torch.Tensor, messages: torch.Tensor | None = None):
+        """Advance one control period. ``actions (B, N, 2)`` accelerations; ``messages (B, N, M)``
+        the messages agents send for the next step (placed in the next observation)."""
+        c, s = self.config, self.state
+        if s is None:
+            raise RuntimeError("call reset() before step()")
+        if actions.shape != s.pos.shape:
+            raise ValueError(f"actions must have shape {tuple(s.pos.shape)}, got {tuple(actions.shape)}")
+        if not torch.isfinite(actions).all():
+            raise ValueError("actions contain NaN or inf")
+        act = s.active.unsqueeze(-1).to(s.pos.dtype)
+        accel = actions.clamp(-c.accel_limit, c.accel_limit) * act
+        vel = s.vel * (1.0 - c.drag * c.dt) + accel * c.dt
+        speed = vel.norm(dim=-1, keepdim=True)
+        vel = vel * (c.speed_limit / speed.clamp(min=c.speed_limit))
+        pos = s.pos + vel * c.dt
+        s.travelled = s.travelled + (pos - s.pos).norm(dim=-1)
+        s.pos, s.vel = pos, vel
+        s.t = s.t + 1
+        if c.dropout_interval:
+            self._dropout()
+
+        metric, hd, centroid_dist, collisions = self.formation_metrics()
+        r_f = -metric - c.omega_1 * s.r_f  # eq. (1)
+        r_v = -centroid_dist - c.omega_2 * s.r_v  # eq. (2)
+        reward = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * collisions  # eq. (4)
+        s.r_f, s.r_v = r_f, r_v
+        formed = metric < c.formed_tol
+        s.formed_at = torch.where(formed & (s.formed_at < 0), s.t, s.formed_at)
+        done = s.t >= c.episode_length
+        n_active = s.active.sum(-1)
+        info = {"metric": metric, "hd": hd, "formed": formed, "collisions": collisions,
+                "distance_to_destination": centroid_dist, "n_active": n_active,
+                "travelled": s.travelled.sum(-1) / n_active, "formed_at": s.formed_at,
+                "reward_terms": (r_f, r_v, collisions)}
+        if bool(done.any()):
+            info["final"] = {k: v.clone() for k, v in info.items() if isinstance(v, torch.Tensor)}
+            info["final"]["success"] = formed & (centroid_dist < c.arrive_tol)
+            self._reset_where(done)
+            if messages is not None:
+                messages = messages * (~done).view(-1, 1, 1).to(messages.dtype)
+        self.obs = self._observe(messages)
+        return self.obs, reward, done, info
+
+    def _dropout(self) -> None:
+        c, s = self.config, self.state
+        due = (s.t % c.dropout_interval == 0) & (s.active.sum(-1) > c.dropout_floor)
+        score = torch.rand(s.active.shape, generator=self.generator, device=self.device)
+        victim = torch.where(s.active, score, torch.full_like(score, -1.0)).argmax(-1)
+        drop = due.unsqueeze(-1) & (self._arange.unsqueeze(0) == victim.unsqueeze(-1))
+        s.active = s.active & ~drop
+        keep = (~drop).unsqueeze(-1).to(s.pos.dtype)
+        s.pos, s.vel = s.pos * keep, s.vel * keep
+
+    def _reset_where(self, done: torch.Tensor) -> None:
+        idx = done.nonzero().squeeze(-1)
+        fresh = self._initial(len(idx))
+        for name, value in fresh.items():
+            getattr(self.state, name)[idx] = value
+
+    # ------------------------------------------------------------------ metrics
+    def formation_metrics(self):
+        """``(metric, hd, centroid distance to destination, collisions)``, each ``(B,)``."""
+        c, s = self.config, self.state
+        act = s.active
+        actf = act.unsqueeze(-1).to(s.pos.dtype)
+        n_active = act.sum(-1)
+        centroid = (s.pos * actf).sum(1) / n_active.unsqueeze(-1)
+        rel = (s.pos - centroid.unsqueeze(1)) * actf
+        targets, valid = self.targets[n_active], self.target_valid[n_active]
+        hd = hausdorff(rel, targets, act, valid)
+        if c.metric == "hd":
+            metric = hd
+        else:  # PTP: active agents in slot order fly to the slots of the same rank
+            rank = (act.long().cumsum(-1) - 1).clamp(min=0)
+            metric = ptp_distance(rel, targets, rank, act)
+        centroid_dist = (centroid - self.destination).norm(dim=-1)
+        diff = s.pos.unsqueeze(1) - s.pos.unsqueeze(2)
+        close = diff.square().sum(-1) < c.delta_safe ** 2
+        close &= act.unsqueeze(1) & act.unsqueeze(2) & ~self._eye
+        collisions = close.sum((-1, -2)).to(s.pos.dtype)
+        return metric, hd, centroid_dist, collisions
+
+    def _observe(self, messages: torch.Tensor | None = None) -> Observation:
+        s = self.state
+        return build_observation(s.pos, s.vel, s.active, self.destination, self.config.delta_obs,
+                                 self.n_max, messages=messages)
+
+    def global_state(self) -> torch.Tensor:
+        """Critic input ``(B, 5N + 3)``: positions relative to the destination, velocities and
+        activity of every slot, elapsed fraction of the episode and the two lagged reward terms."""
+        c, s = self.config, self.state
+        act = s.active.to(s.pos.dtype)
+        rel = (s.pos - self.destination) * act.unsqueeze(-1)
+        return torch.cat([rel.flatten(1), s.vel.flatten(1), act, (s.t.float() / c.episode_length).unsqueeze(-1),
+                          s.r_f.unsqueeze(-1), s.r_v.unsqueeze(-1)], dim=-1)
+
+    @property
+    def state_size(self) -> int:
+        return 5 * self.n_max + 3
