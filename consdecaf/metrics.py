@@ -16,8 +16,10 @@ from scipy.optimize import linear_sum_assignment
 
 def _pairwise(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Euclidean distances ``(..., Na, Nb)`` between ``a (..., Na, 2)`` and ``b (..., Nb, 2)``."""
-    diff = a.unsqueeze(-2) - b.unsqueeze(-3)
-    return diff.square().sum(-1).sqrt()
+    # x and y planes separately: elementwise kernels beat a reduction over a size-2 axis.
+    dx = a[..., 0].unsqueeze(-1) - b[..., 0].unsqueeze(-2)
+    dy = a[..., 1].unsqueeze(-1) - b[..., 1].unsqueeze(-2)
+    return (dx.square() + dy.square()).sqrt()
 
 
 def directed_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,

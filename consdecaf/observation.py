@@ -95,28 +95,30 @@ def build_observation(positions: torch.Tensor, velocities: torch.Tensor, active:
     vel = velocities * actf
     own = torch.cat([rel_dest, vel], dim=-1)
 
-    # Pairwise world, (B, i, j): j seen from i.
-    state = torch.cat([positions, velocities], dim=-1)  # (B, A, 4)
-    rel = state.unsqueeze(1) - state.unsqueeze(2)  # (B, A, A, 4)
-    dist = rel[..., :2].square().sum(-1).sqrt()
-    pair_ok = act.unsqueeze(1) & act.unsqueeze(2) & (dist < delta_obs)
+    # Pairwise world with features first, (B, 4, i, j): agent j seen from agent i. Keeping x and y
+    # in separate planes makes every op a plain elementwise kernel (this is the env's hot path).
+    state_t = torch.cat([positions, velocities], dim=-1).transpose(1, 2)  # (B, 4, A)
+    rel = state_t.unsqueeze(2) - state_t.unsqueeze(3)  # (B, 4, A, A)
+    dist2 = rel[:, 0].square() + rel[:, 1].square()
+    pair_ok = (dist2 < delta_obs * delta_obs) & act.unsqueeze(1) & act.unsqueeze(2)
     pair_ok &= ~torch.eye(A, dtype=torch.bool, device=device)
-    key = torch.where(pair_ok, dist, torch.full_like(dist, float("inf")))
+    key = dist2.masked_fill(~pair_ok, float("inf"))
     k_take = min(K, A)
     key_sorted, order = torch.sort(key, dim=-1)  # nearest first; invisible (inf) last
     key_sorted, order = key_sorted[..., :k_take], order[..., :k_take]
-    visible = torch.isfinite(key_sorted)
-    visf = visible.to(dtype).unsqueeze(-1)
-    rel_sorted = torch.gather(rel, 2, order.unsqueeze(-1).expand(B, A, k_take, 4))
-    d_sorted = torch.where(visible, key_sorted, torch.zeros_like(key_sorted))
-    nbr = torch.cat([rel_sorted * visf, d_sorted.unsqueeze(-1), visf], dim=-1)
-    index = torch.where(visible, order, torch.full_like(order, -1))
+    visible = key_sorted < float("inf")
+    visf = visible.to(dtype)
+    rel_sorted = torch.gather(rel, 3, order.unsqueeze(1).expand(B, 4, A, k_take))  # (B, 4, A, k)
+    d_sorted = key_sorted.masked_fill(~visible, 0.0).sqrt()
+    nbr = torch.cat([rel_sorted * visf.unsqueeze(1), d_sorted.unsqueeze(1), visf.unsqueeze(1)], dim=1)
+    nbr = nbr.permute(0, 2, 3, 1)  # (B, A, k, 6)
+    index = order.masked_fill(~visible, -1)
 
     nbr_msgs = own_msg = None
     if messages is not None:
         own_msg = messages * actf
         batch = torch.arange(B, device=device).view(B, 1, 1)
-        nbr_msgs = messages[batch, order] * visf  # (B, A, k_take, M)
+        nbr_msgs = messages[batch, order] * visf.unsqueeze(-1)  # (B, A, k_take, M)
 
     if k_take < K:  # fewer agent slots than the networks expect: zero-pad
         pad = K - k_take

@@ -85,6 +85,8 @@ class QuadPhysics:
             p.changeDynamics(b, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
             self.bodies.append(b)
         self.motor_pos, self.spin = motor_layout(params)
+        # thrust (N, 4) @ _arm_xy → body torques about x and y.
+        self._arm_xy = np.stack([self.motor_pos[:, 1], -self.motor_pos[:, 0]], axis=1)
         self.inertia = np.array(params.inertia)
         self.rpm = np.zeros((self.n, 4))
         self.rpm_cmd = np.zeros((self.n, 4))
@@ -102,72 +104,77 @@ class QuadPhysics:
 
     # -- state ------------------------------------------------------------------------------------
     def read_state(self) -> None:
+        """Refresh the state arrays: three cheap PyBullet calls per body, one array conversion."""
         cid = self.client
-        for i, b in enumerate(self.bodies):
+        rows = []
+        for b in self.bodies:
             pos, quat = p.getBasePositionAndOrientation(b, physicsClientId=cid)
             vel, omega = p.getBaseVelocity(b, physicsClientId=cid)
-            self.pos[i] = pos
-            self.quat[i] = quat
-            self.vel[i] = vel
-            self.omega[i] = omega
-        self.rot = quat_to_rot(self.quat)
-        self.omega_body = np.einsum("nji,nj->ni", self.rot, self.omega)
+            rows.append(pos + quat + vel + omega + p.getMatrixFromQuaternion(quat))
+        a = np.array(rows)
+        self.pos, self.quat, self.vel, self.omega = a[:, 0:3], a[:, 3:7], a[:, 7:10], a[:, 10:13]
+        self.rot = a[:, 13:22].reshape(-1, 3, 3)
+        self.omega_body = (self.rot * self.omega[:, :, None]).sum(axis=1)   # Rᵀ ω
 
     # -- forces -----------------------------------------------------------------------------------
-    def wrench(self) -> tuple[np.ndarray, np.ndarray]:
-        """Total force and torque on each body, world frame, (N, 3) each, from the motor speeds."""
+    def body_wrench(self) -> tuple[np.ndarray, np.ndarray]:
+        """Force and torque on each body in its own frame, (N, 3) each, from the motor speeds.
+
+        Optional effects use the state of the last :meth:`read_state`.
+        """
         prm, opt = self.params, self.options
-        rpm2 = self.rpm ** 2
+        rpm2 = self.rpm * self.rpm
         thrust = prm.kf * rpm2                                        # (N, 4)
         if opt.ground_effect:
-            # [GPD] / Shi et al.: f_ge = kf rpm² · c (r / 4h)², applied per motor.
+            # [GPD] / Shi et al.: f_ge = kf rpm² · c (r / 4h)², per motor, near-level only.
             h = np.maximum(self.pos[:, 2:3] - self.rest_z, 0.01)
             ge = prm.ground_effect * (prm.prop_radius / (4.0 * h)) ** 2
             thrust = thrust * (1.0 + np.where(np.abs(self.rot[:, 2:3, 2]) > 0.7, ge, 0.0))
-        f_body = np.zeros((self.n, 3))
-        f_body[:, 2] = thrust.sum(axis=1)
-        tau = np.empty((self.n, 3))
-        tau[:, 0] = thrust @ self.motor_pos[:, 1]
-        tau[:, 1] = -(thrust @ self.motor_pos[:, 0])
-        tau[:, 2] = (prm.km * rpm2) @ self.spin
-        force = np.einsum("nij,nj->ni", self.rot, f_body)
+        force = np.zeros((self.n, 3))
+        force[:, 2] = thrust.sum(axis=1)
+        torque = np.empty((self.n, 3))
+        torque[:, 0:2] = thrust @ self._arm_xy
+        torque[:, 2] = (prm.km * rpm2) @ self.spin
         if opt.drag:
-            # [GPD]: rotor drag proportional to the sum of RPMs and the body-frame velocity.
-            v_body = np.einsum("nji,nj->ni", self.rot, self.vel)
+            # [GPD]: rotor drag proportional to the sum of rotor speeds and the body velocity.
+            v_body = (self.rot * self.vel[:, :, None]).sum(axis=1)
             k = np.array([prm.drag_xy, prm.drag_xy, prm.drag_z])
-            d_body = -k * self.rpm.sum(axis=1, keepdims=True) * v_body * (2 * np.pi / 60)
-            force += np.einsum("nij,nj->ni", self.rot, d_body)
+            force -= k * self.rpm.sum(axis=1, keepdims=True) * (2 * np.pi / 60) * v_body
         if opt.downwash and self.n > 1:
-            force += self._downwash()
-        torque = np.einsum("nij,nj->ni", self.rot, tau)
+            force += (self.rot * self._downwash()[:, :, None]).sum(axis=1)
         return force, torque
 
     def _downwash(self) -> np.ndarray:
-        """[GPD] downwash: a drone below another feels a downward force, (N, 3)."""
+        """[GPD] downwash: a drone below another feels a downward force, (N, 3) world frame."""
         c1, c2, c3 = self.params.downwash
         d = self.pos[None, :, :] - self.pos[:, None, :]      # d[i, j] = pos j - pos i
-        dz = d[..., 2]                                        # > 0: j above i
+        dz = np.maximum(d[..., 2], 0.01)                      # j above i
         dxy = np.linalg.norm(d[..., :2], axis=-1)
-        above = dz > 0.01
-        alpha = c1 * (self.params.prop_radius / (4 * np.maximum(dz, 0.01))) ** 2
-        beta = c2 * np.maximum(dz, 0.01) + c3
-        fz = np.where(above, -alpha * np.exp(-0.5 * (dxy / np.maximum(beta, 1e-3)) ** 2), 0.0).sum(axis=1)
+        alpha = c1 * (self.params.prop_radius / (4 * dz)) ** 2
+        beta = np.maximum(c2 * dz + c3, 1e-3)
+        fz = np.where(d[..., 2] > 0.01, -alpha * np.exp(-0.5 * (dxy / beta) ** 2), 0.0).sum(axis=1)
         out = np.zeros((self.n, 3))
         out[:, 2] = fz
         return out
 
     # -- stepping ---------------------------------------------------------------------------------
-    def step(self) -> None:
-        """One physics step: motor lag, forces, PyBullet step, new state."""
-        alpha = min(1.0, self.dt / self.params.motor_tau)
-        self.rpm += alpha * (self.rpm_cmd - self.rpm)
-        force, torque = self.wrench()
+    def step(self, substeps: int = 1) -> None:
+        """``substeps`` physics steps at the current motor commands, then read the state once.
+
+        Forces are applied in the body (link) frame, so PyBullet rotates them with the body at
+        every substep and the state need not be read in between.
+        """
         cid = self.client
-        for i, b in enumerate(self.bodies):
-            p.applyExternalForce(b, -1, force[i], self.pos[i], p.WORLD_FRAME, physicsClientId=cid)
-            p.applyExternalTorque(b, -1, torque[i], p.WORLD_FRAME, physicsClientId=cid)
-        p.stepSimulation(physicsClientId=cid)
-        self.steps += 1
+        alpha = min(1.0, self.dt / self.params.motor_tau)
+        origin = (0.0, 0.0, 0.0)
+        for _ in range(substeps):
+            self.rpm += alpha * (self.rpm_cmd - self.rpm)
+            force, torque = self.body_wrench()
+            for b, f, t in zip(self.bodies, force.tolist(), torque.tolist()):
+                p.applyExternalForce(b, -1, f, origin, p.LINK_FRAME, physicsClientId=cid)
+                p.applyExternalTorque(b, -1, t, p.LINK_FRAME, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            self.steps += 1
         self.time = self.steps * self.dt
         self.read_state()
 

@@ -76,6 +76,8 @@ class EnvConfig:
             raise ValueError(f"metric must be 'hd' or 'ptp', got {self.metric!r}")
         if self.episode_length < 1 or self.dropout_interval < 0 or self.drag < 0:
             raise ValueError("episode_length must be >= 1, dropout_interval and drag >= 0")
+        if self.delta_safe >= self.delta_obs:
+            raise ValueError(f"delta_safe ({self.delta_safe}) must be smaller than delta_obs ({self.delta_obs})")
         if not 2 <= self.dropout_floor:
             raise ValueError(f"dropout_floor must be >= 2, got {self.dropout_floor}")
 
@@ -105,7 +107,7 @@ class FormationEnv:
     """
 
     def __init__(self, config: EnvConfig | None = None, num_envs: int = 64, seed: int | None = None,
-                 device: str | torch.device = "cpu", **overrides):
+                 device: str | torch.device = "cpu", compile: bool = False, **overrides):
         self.config = config = EnvConfig(**{**(asdict(config) if config else {}), **overrides})
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -116,7 +118,10 @@ class FormationEnv:
         self.destination = torch.tensor(config.destination, device=self.device)
         self.targets, self.target_valid = formation_table(config.n_max, config.spacing, device=self.device)
         self._arange = torch.arange(config.n_max, device=self.device)
-        self._eye = torch.eye(config.n_max, dtype=torch.bool, device=self.device)
+        # torch.compile fuses the step into a few C++ kernels (needs a C++ compiler; the first
+        # step of each batch size compiles for ~20 s). Off by default; the benchmark measures both.
+        self._transition = (torch.compile(self._transition_eager, dynamic=False) if compile
+                            else self._transition_eager)
         self.state: EnvState | None = None
         self.obs: Observation | None = None
 
@@ -160,49 +165,56 @@ class FormationEnv:
             raise ValueError(f"actions must have shape {tuple(s.pos.shape)}, got {tuple(actions.shape)}")
         if not torch.isfinite(actions).all():
             raise ValueError("actions contain NaN or inf")
-        act = s.active.unsqueeze(-1).to(s.pos.dtype)
-        accel = actions.clamp(-c.accel_limit, c.accel_limit) * act
-        vel = s.vel * (1.0 - c.drag * c.dt) + accel * c.dt
-        speed = vel.norm(dim=-1, keepdim=True)
-        vel = vel * (c.speed_limit / speed.clamp(min=c.speed_limit))
-        pos = s.pos + vel * c.dt
-        s.travelled = s.travelled + (pos - s.pos).norm(dim=-1)
-        s.pos, s.vel = pos, vel
-        s.t = s.t + 1
+        drop_score = None
         if c.dropout_interval:
-            self._dropout()
-
-        metric, hd, centroid_dist, collisions = self.formation_metrics()
-        r_f = -metric - c.omega_1 * s.r_f  # eq. (1)
-        r_v = -centroid_dist - c.omega_2 * s.r_v  # eq. (2)
-        reward = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * collisions  # eq. (4)
-        s.r_f, s.r_v = r_f, r_v
-        formed = metric < c.formed_tol
-        s.formed_at = torch.where(formed & (s.formed_at < 0), s.t, s.formed_at)
+            drop_score = torch.rand(s.active.shape, generator=self.generator, device=self.device)
+        (s.pos, s.vel, s.active, s.t, s.r_f, s.r_v, s.travelled, s.formed_at, obs, reward, info) = \
+            self._transition(s.pos, s.vel, s.active, s.t, s.r_f, s.r_v, s.travelled, s.formed_at,
+                             actions, messages, drop_score)
         done = s.t >= c.episode_length
-        n_active = s.active.sum(-1)
-        info = {"metric": metric, "hd": hd, "formed": formed, "collisions": collisions,
-                "distance_to_destination": centroid_dist, "n_active": n_active,
-                "travelled": s.travelled.sum(-1) / n_active, "formed_at": s.formed_at,
-                "reward_terms": (r_f, r_v, collisions)}
         if bool(done.any()):
             info["final"] = {k: v.clone() for k, v in info.items() if isinstance(v, torch.Tensor)}
-            info["final"]["success"] = formed & (centroid_dist < c.arrive_tol)
+            info["final"]["success"] = info["formed"] & (info["distance_to_destination"] < c.arrive_tol)
             self._reset_where(done)
             if messages is not None:
                 messages = messages * (~done).view(-1, 1, 1).to(messages.dtype)
-        self.obs = self._observe(messages)
-        return self.obs, reward, done, info
+            obs = self._observe(messages)
+        self.obs = obs
+        return obs, reward, done, info
 
-    def _dropout(self) -> None:
-        c, s = self.config, self.state
-        due = (s.t % c.dropout_interval == 0) & (s.active.sum(-1) > c.dropout_floor)
-        score = torch.rand(s.active.shape, generator=self.generator, device=self.device)
-        victim = torch.where(s.active, score, torch.full_like(score, -1.0)).argmax(-1)
-        drop = due.unsqueeze(-1) & (self._arange.unsqueeze(0) == victim.unsqueeze(-1))
-        s.active = s.active & ~drop
-        keep = (~drop).unsqueeze(-1).to(s.pos.dtype)
-        s.pos, s.vel = s.pos * keep, s.vel * keep
+    def _transition_eager(self, pos, vel, active, t, r_f, r_v, travelled, formed_at, actions,
+                          messages, drop_score):
+        """One step of every episode as a pure function of tensors (compiled when ``compile``)."""
+        c = self.config
+        act = active.unsqueeze(-1).to(pos.dtype)
+        accel = actions.clamp(-c.accel_limit, c.accel_limit) * act
+        new_vel = vel * (1.0 - c.drag * c.dt) + accel * c.dt
+        speed = new_vel.norm(dim=-1, keepdim=True)
+        new_vel = new_vel * (c.speed_limit / speed.clamp(min=c.speed_limit))
+        new_pos = pos + new_vel * c.dt
+        travelled = travelled + (new_pos - pos).norm(dim=-1)
+        t = t + 1
+        if drop_score is not None:  # dropout schedule: one random active agent every interval
+            due = (t % c.dropout_interval == 0) & (active.sum(-1) > c.dropout_floor)
+            victim = drop_score.masked_fill(~active, -1.0).argmax(-1)
+            drop = due.unsqueeze(-1) & (self._arange.unsqueeze(0) == victim.unsqueeze(-1))
+            active = active & ~drop
+            keep = (~drop).unsqueeze(-1).to(pos.dtype)
+            new_pos, new_vel = new_pos * keep, new_vel * keep
+        obs = build_observation(new_pos, new_vel, active, self.destination, c.delta_obs, self.n_max,
+                                messages=messages)
+        metric, hd, centroid_dist, collisions = self._metrics(new_pos, active, obs)
+        r_f = -metric - c.omega_1 * r_f  # eq. (1)
+        r_v = -centroid_dist - c.omega_2 * r_v  # eq. (2)
+        reward = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * collisions  # eq. (4)
+        formed = metric < c.formed_tol
+        formed_at = torch.where(formed & (formed_at < 0), t, formed_at)
+        n_active = active.sum(-1)
+        info = {"metric": metric, "hd": hd, "formed": formed, "collisions": collisions,
+                "distance_to_destination": centroid_dist, "n_active": n_active,
+                "travelled": travelled.sum(-1) / n_active, "formed_at": formed_at,
+                "r_f": r_f, "r_v": r_v}
+        return new_pos, new_vel, active, t, r_f, r_v, travelled, formed_at, obs, reward, info
 
     def _reset_where(self, done: torch.Tensor) -> None:
         idx = done.nonzero().squeeze(-1)
@@ -211,26 +223,28 @@ class FormationEnv:
             getattr(self.state, name)[idx] = value
 
     # ------------------------------------------------------------------ metrics
-    def formation_metrics(self):
-        """``(metric, hd, centroid distance to destination, collisions)``, each ``(B,)``."""
-        c, s = self.config, self.state
-        act = s.active
-        actf = act.unsqueeze(-1).to(s.pos.dtype)
-        n_active = act.sum(-1)
-        centroid = (s.pos * actf).sum(1) / n_active.unsqueeze(-1)
-        rel = (s.pos - centroid.unsqueeze(1)) * actf
+    def formation_metrics(self, obs: Observation | None = None):
+        """``(metric, hd, centroid distance to destination, collisions)`` now, each ``(B,)``."""
+        s = self.state
+        return self._metrics(s.pos, s.active, self._observe() if obs is None else obs)
+
+    def _metrics(self, pos, active, obs: Observation):
+        # Collisions come from the observation's neighbour distances: delta_safe < delta_obs, so
+        # every pair closer than delta_safe is a visible pair (counted once per direction, eq. 3).
+        c = self.config
+        actf = active.unsqueeze(-1).to(pos.dtype)
+        n_active = active.sum(-1)
+        centroid = (pos * actf).sum(1) / n_active.unsqueeze(-1)
+        rel = (pos - centroid.unsqueeze(1)) * actf
         targets, valid = self.targets[n_active], self.target_valid[n_active]
-        hd = hausdorff(rel, targets, act, valid)
+        hd = hausdorff(rel, targets, active, valid)
         if c.metric == "hd":
             metric = hd
         else:  # PTP: active agents in slot order fly to the slots of the same rank
-            rank = (act.long().cumsum(-1) - 1).clamp(min=0)
-            metric = ptp_distance(rel, targets, rank, act)
+            rank = (active.long().cumsum(-1) - 1).clamp(min=0)
+            metric = ptp_distance(rel, targets, rank, active)
         centroid_dist = (centroid - self.destination).norm(dim=-1)
-        diff = s.pos.unsqueeze(1) - s.pos.unsqueeze(2)
-        close = diff.square().sum(-1) < c.delta_safe ** 2
-        close &= act.unsqueeze(1) & act.unsqueeze(2) & ~self._eye
-        collisions = close.sum((-1, -2)).to(s.pos.dtype)
+        collisions = ((obs.distance < c.delta_safe) & obs.visible).sum((-1, -2)).to(pos.dtype)
         return metric, hd, centroid_dist, collisions
 
     def _observe(self, messages: torch.Tensor | None = None) -> Observation:

@@ -1,0 +1,167 @@
+"""Building blocks every formation network shares: config, init, input encoding, masked attention.
+
+Every model maps one ``consdecaf.observation.Observation`` of ``(batch, agents)`` local states to
+``(action_mean (B, A, 2), next_message (B, A, M) or None, h (B, A, H) or None,
+global_estimate (B, A, n_max*4) or None)`` in ONE batched forward — no loop over agents — which is
+also exactly what a single drone in flight runs with ``B = A = 1``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from consdecaf.observation import NEIGHBOUR_FEATURES, OWN_FEATURES, Observation, observation_size
+
+HIDDEN_GAIN = math.sqrt(2.0)
+POLICY_GAIN = 0.01
+VALUE_GAIN = 1.0
+
+
+@dataclass
+class ModelConfig:
+    """Network sizes and options; defaults are the paper's Table I."""
+
+    hidden: int = 256  #: width of every hidden MLP layer (paper: 256)
+    message_size: int = 256  #: message and aggregated-vector size M (paper: 256)
+    distance_code: int = 32  #: distance-encoder output size (eq. 8, Φ_d)
+    heads: int = 4  #: attention heads (paper: 4)
+    agent_id: bool = False  #: append a one-hot agent slot index to o_i (symmetry breaker, see docs/training.md)
+
+
+def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
+    """Orthogonal weights with an explicit gain, zero bias — the ONE init helper (CleanRL style).
+    Gains: ``HIDDEN_GAIN`` (sqrt 2) for hidden layers, ``POLICY_GAIN`` (0.01) for the action
+    head, ``VALUE_GAIN`` (1.0) for the value head."""
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(inputs: int, hidden: int, outputs: int, layers: int = 2, out_gain: float = HIDDEN_GAIN) -> nn.Sequential:
+    """``layers`` tanh hidden layers of width ``hidden`` then a linear output (paper: MLPs of 2 layers)."""
+    mods: list[nn.Module] = []
+    size = inputs
+    for _ in range(layers):
+        mods += [layer_init(nn.Linear(size, hidden), HIDDEN_GAIN), nn.Tanh()]
+        size = hidden
+    mods.append(layer_init(nn.Linear(size, outputs), out_gain))
+    return nn.Sequential(*mods)
+
+
+# Fixed input scaling so tanh layers are not saturated: positions relative to the destination
+# start ~10 m away, neighbour offsets are within delta_obs, speeds within a few m/s.
+_OWN_SCALE = (0.2, 0.2, 0.5, 0.5)
+_NEIGHBOUR_SCALE = (0.5, 0.5, 0.5, 0.5, 0.5, 1.0)
+
+
+class FormationModel(nn.Module):
+    """Base class: observation encoding shared by all models. Subclasses implement ``forward``."""
+
+    uses_messages = True
+
+    def __init__(self, n_max: int, config: ModelConfig | None = None):
+        super().__init__()
+        self.n_max, self.config = n_max, config or ModelConfig()
+        self.message_size = self.config.message_size if self.uses_messages else 0
+        self.obs_size = observation_size(n_max) + (n_max if self.config.agent_id else 0)
+        self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
+        self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
+
+    def encode_observation(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
+        """``o_i (B, A, obs_size)``: own state and visible neighbours (padding rows forced to zero so
+        what is not visible cannot leak in), scaled; plus the one-hot slot index when configured.
+        ``agent_index (B, A)`` overrides the slot index (a single drone in flight passes its own)."""
+        act = obs.active.unsqueeze(-1).to(obs.own.dtype)
+        own = obs.own * self.own_scale * act
+        nbr = obs.neighbours * self.neighbour_scale * obs.visible.unsqueeze(-1).to(obs.own.dtype)
+        parts = [own, nbr.flatten(-2) * act]
+        if self.config.agent_id:
+            B, A = obs.active.shape
+            if agent_index is None:
+                agent_index = torch.arange(A, device=own.device).expand(B, A)
+            parts.append(nn.functional.one_hot(agent_index.long(), self.n_max).to(own.dtype) * act)
+        return torch.cat(parts, dim=-1)
+
+    def received_messages(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(own_message (B, A, M), neighbour messages (B, A, K, M))``, invisible rows zeroed."""
+        B, A = obs.active.shape
+        K, M = self.n_max - 1, self.message_size
+        if obs.messages is None:  # first step, or a caller that sends none: silence
+            zeros = obs.own.new_zeros(B, A, M)
+            return zeros, obs.own.new_zeros(B, A, K, M)
+        vis = obs.visible.unsqueeze(-1).to(obs.messages.dtype)
+        return obs.own_message * obs.active.unsqueeze(-1).to(obs.own.dtype), obs.messages * vis
+
+    def token_mask(self, obs: Observation) -> torch.Tensor:
+        """``(B, A, 1 + K)`` keys the attention may look at: the agent itself and visible neighbours."""
+        own = torch.ones_like(obs.visible[..., :1])
+        return torch.cat([own, obs.visible], dim=-1)
+
+    @staticmethod
+    def finish(obs: Observation, *outputs):
+        """Zero every per-agent output in inactive slots (paper: inactive drones are all-zero)."""
+        act = obs.active.unsqueeze(-1)
+        return tuple(None if o is None else o * act.to(o.dtype) for o in outputs)
+
+    def auxiliary_loss(self, global_estimate: torch.Tensor | None, obs: Observation) -> torch.Tensor | None:
+        """The model's own supervised loss (CE, reconstruction), or None."""
+        return None
+
+    def auxiliary_parameters(self) -> list[nn.Parameter]:
+        """Parameters trained only by ``auxiliary_loss``; the PPO loss must not reach them."""
+        return []
+
+
+class MaskedAttention(nn.Module):
+    """Multi-head attention (eq. 10) of the agent's own token over its ``1 + K`` tokens.
+
+    ``tokens (N, T, D)``, ``mask (N, T)`` bool (token 0 is the agent itself, always valid).
+    Only the own token's query is computed: that row is the agent's aggregated vector ``h``.
+    Batched matmuls over all ``N = B * A`` agents at once; masked keys get ``-inf`` scores.
+    """
+
+    def __init__(self, dim: int, out: int, heads: int, query_dim: int | None = None):
+        super().__init__()
+        self.heads = heads
+        self.head_dim = max(1, out // heads)
+        inner = self.head_dim * heads
+        self.w_q = layer_init(nn.Linear(query_dim or dim, inner), 1.0)
+        self.w_k = layer_init(nn.Linear(dim, inner), 1.0)
+        self.w_v = layer_init(nn.Linear(dim, inner), 1.0)
+        self.w_o = layer_init(nn.Linear(inner, out), 1.0)
+
+    def forward(self, query: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        N, T, _ = tokens.shape
+        H, dh = self.heads, self.head_dim
+        q = self.w_q(query).view(N, H, 1, dh)
+        k = self.w_k(tokens).view(N, T, H, dh).transpose(1, 2)
+        v = self.w_v(tokens).view(N, T, H, dh).transpose(1, 2)
+        scores = (q @ k.transpose(-1, -2)) / math.sqrt(dh)  # (N, H, 1, T), ε = head size
+        scores = scores.masked_fill(~mask.view(N, 1, 1, T), float("-inf"))
+        heads = torch.softmax(scores, dim=-1) @ v  # (N, H, 1, dh)
+        return self.w_o(heads.reshape(N, H * dh))
+
+
+def consensus_loss(global_estimate: torch.Tensor, obs: Observation) -> torch.Tensor:
+    """Eq. (12): pointwise KL(softmax(o_g) || ê), averaged over active agents.
+
+    ``global_estimate (B, A, n_max*4)`` is a log-softmax; ``obs.global_obs (B, n_max, 4)``."""
+    target = torch.softmax(obs.global_obs.flatten(1), dim=-1).unsqueeze(1)  # (B, 1, n_max*4)
+    kl = (target * (torch.log(target.clamp_min(1e-12)) - global_estimate)).sum(-1)  # (B, A)
+    act = obs.active.to(kl.dtype)
+    return (kl * act).sum() / act.sum().clamp_min(1.0)
+
+
+class Critic(nn.Module):
+    """Centralized value function V_φ: a 3-layer MLP on ``FormationEnv.global_state()`` (B, 5N+3)."""
+
+    def __init__(self, state_size: int, hidden: int = 256):
+        super().__init__()
+        self.net = mlp(state_size, hidden, 1, layers=3, out_gain=VALUE_GAIN)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return self.net(state * 0.2).squeeze(-1)

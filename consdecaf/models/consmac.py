@@ -1,0 +1,84 @@
+"""ConsMAC (paper Sec. III-A): a Consensus Establishment (CE) module and a Policy Execution (PE) module.
+
+CE, parameters Ψ = [ψ_D, ψ_M, ψ_A, ψ_E]:
+    Φ_d      = distance_encoder(d)                       one linear layer on the neighbour distance
+    m'_i0    = memory_updater([m_i0(t) || o_i])          eq. (7)
+    E_m      = [m'_i0 || Φ_0, m_i1 || Φ_d1, ...]         eq. (8), itself + visible neighbours
+    h_i      = MultiHead(E_m, E_m, E_m)                  eqs. (9)-(10), 4 heads, key-padding mask
+    ê_i      = global_estimator(h_i)                     eq. (11), a log-softmax over n_max*4 entries
+PE, parameters Θ = [θ_O, θ_W, θ_E]:
+    E_o, w   = observation_encoder(o_i), weight_encoder(o_i)     eq. (13)
+    m(t+1)   = E_o + w * h_i                                     eq. (14)
+    μ_i      = executor(m(t+1))                                  eq. (15), one linear layer
+
+"The PPO loss doesn't backpropagate to the CE module": the PE sees ``h.detach()``, so only the CE
+loss (eq. 12) trains Ψ. ``consmac_no_ce`` is the ablation without the CE loss: no estimator, and
+the PPO loss trains the whole network end to end (otherwise Ψ would never be trained at all).
+The weight ``w`` goes through a sigmoid: the message is fed back every step, and an unbounded
+weight let messages grow without limit over an episode.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from consdecaf.observation import Observation
+
+from .base import POLICY_GAIN, FormationModel, MaskedAttention, ModelConfig, consensus_loss, layer_init, mlp
+
+
+class ConsMAC(FormationModel):
+    with_ce = True
+
+    def __init__(self, n_max: int, config: ModelConfig | None = None):
+        super().__init__(n_max, config)
+        c, M, O = self.config, self.message_size, self.obs_size
+        # --- Consensus Establishment module
+        self.distance_encoder = layer_init(nn.Linear(1, c.distance_code), 1.0)
+        self.memory_updater = mlp(M + O, c.hidden, M)
+        self.attention = MaskedAttention(M + c.distance_code, M, c.heads)
+        self.global_estimator = mlp(M, c.hidden, n_max * 4) if self.with_ce else None
+        # --- Policy Execution module
+        self.observation_encoder = mlp(O, c.hidden, M)
+        self.weight_encoder = mlp(O, c.hidden, 1)
+        self.executor = layer_init(nn.Linear(M, 2), POLICY_GAIN)
+
+    def ce_module(self) -> list[nn.Module]:
+        return [self.distance_encoder, self.memory_updater, self.attention, self.global_estimator]
+
+    def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
+        B, A = obs.active.shape
+        K, M = self.n_max - 1, self.message_size
+        o = self.encode_observation(obs, agent_index)  # (B, A, O)
+        own_msg, nbr_msgs = self.received_messages(obs)
+        # CE: eqs. (7)-(11)
+        distance = torch.cat([torch.zeros_like(obs.distance[..., :1]), obs.distance], dim=-1)
+        phi = self.distance_encoder(distance.unsqueeze(-1))  # (B, A, 1+K, D)
+        mem = self.memory_updater(torch.cat([own_msg, o], dim=-1))  # eq. (7)
+        messages = torch.cat([mem.unsqueeze(2), nbr_msgs], dim=2)  # (B, A, 1+K, M)
+        tokens = torch.cat([messages, phi], dim=-1).view(B * A, 1 + K, -1)  # eq. (8)
+        h = self.attention(tokens[:, 0], tokens, self.token_mask(obs).view(B * A, 1 + K)).view(B, A, M)
+        estimate = None
+        if self.global_estimator is not None:
+            estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
+        # PE: eqs. (13)-(15); the PPO loss stops at h when the CE loss trains the CE module
+        h_pe = h.detach() if self.with_ce else h
+        w = torch.sigmoid(self.weight_encoder(o))
+        next_message = self.observation_encoder(o) + w * h_pe  # eq. (14)
+        action_mean = self.executor(next_message)  # eq. (15)
+        return self.finish(obs, action_mean, next_message, h, estimate)
+
+    def auxiliary_loss(self, global_estimate, obs):
+        return None if global_estimate is None else consensus_loss(global_estimate, obs)
+
+    def auxiliary_parameters(self):
+        if not self.with_ce:
+            return []
+        return [p for m in self.ce_module() for p in m.parameters()]
+
+
+class ConsMACNoCE(ConsMAC):
+    """Ablation: ConsMAC without the global estimator and CE loss (trained end to end by PPO)."""
+
+    with_ce = False

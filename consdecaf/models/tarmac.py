@@ -1,0 +1,59 @@
+"""TarMAC (Das et al., 2019) adapted to the feed-forward PPO actor, and TarMAC + the CE loss.
+
+Each message is ``[signature k (M/4) || value v (3M/4)]``. The receiver forms a query from its own
+observation encoding, attends (4 heads, key-padding mask) over the signatures of its own previous
+message and its visible neighbours' messages, and aggregates their values into ``c_i``; the policy
+state is ``z_i = F([e_i || c_i])``, the action ``μ = executor(z_i)`` and the next message
+``[W_k z_i || W_v z_i]``. Without recurrence, the previous step's messages stand in for TarMAC's
+recurrent state. ``tarmac_ce`` adds ConsMAC's global estimator on ``c_i`` with the eq. (12) loss;
+the estimator is trained only by that loss (the aggregation by both).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from consdecaf.observation import Observation
+
+from .base import POLICY_GAIN, FormationModel, MaskedAttention, consensus_loss, layer_init, mlp
+
+
+class TarMAC(FormationModel):
+    with_ce = False
+
+    def __init__(self, n_max, config=None):
+        super().__init__(n_max, config)
+        c, M = self.config, self.message_size
+        self.key_size = M // 4
+        H = c.hidden
+        self.observation_encoder = mlp(self.obs_size, H, H)
+        # keys are the signatures, values the rest: attention over signature-tagged messages
+        self.attention = MaskedAttention(M, M - self.key_size, c.heads, query_dim=H)
+        self.state_encoder = mlp(H + M - self.key_size, H, H, layers=1)
+        self.message_head = layer_init(nn.Linear(H, M), 1.0)
+        self.executor = layer_init(nn.Linear(H, 2), POLICY_GAIN)
+        self.global_estimator = mlp(M - self.key_size, H, n_max * 4) if self.with_ce else None
+
+    def forward(self, obs: Observation, agent_index=None):
+        B, A = obs.active.shape
+        K, M = self.n_max - 1, self.message_size
+        e = self.observation_encoder(self.encode_observation(obs, agent_index))
+        own_msg, nbr_msgs = self.received_messages(obs)
+        tokens = torch.cat([own_msg.unsqueeze(2), nbr_msgs], dim=2).view(B * A, 1 + K, M)
+        c = self.attention(e.view(B * A, -1), tokens, self.token_mask(obs).view(B * A, 1 + K)).view(B, A, -1)
+        z = torch.tanh(self.state_encoder(torch.cat([e, c], dim=-1)))
+        estimate = None
+        if self.global_estimator is not None:
+            estimate = torch.log_softmax(self.global_estimator(c), dim=-1)
+        return self.finish(obs, self.executor(z), self.message_head(z), c, estimate)
+
+    def auxiliary_loss(self, global_estimate, obs):
+        return None if global_estimate is None else consensus_loss(global_estimate, obs)
+
+    def auxiliary_parameters(self):
+        return list(self.global_estimator.parameters()) if self.global_estimator is not None else []
+
+
+class TarMACCE(TarMAC):
+    with_ce = True

@@ -1,0 +1,165 @@
+"""Policy files: save, load (weights-only), and the inference helper flight uses.
+
+A policy file is ONE ``torch.save`` of plain containers and tensors — loadable with
+``torch.load(path, weights_only=True)`` — holding the weights, the full config that built them
+(model and environment), and the metrics and command that produced them::
+
+    {"format": "consdecaf-policy", "version": 1, "algo": "consmac", "n_max": 8,
+     "model_config": {...}, "env_config": {...}, "action_scale": 2.0,
+     "state_dict": {...}, "metrics": {...}, "provenance": {...}}
+
+Flight, one drone, one control period at a time (CPU, batch of one, no grad)::
+
+    policy = load_policy("consdecaf/policies/consmac_n7.pt")
+    policy.reset()                                   # own message := zeros
+    accel, message = policy.step(p, v, nbr_p, nbr_v, nbr_messages, destination)
+    # broadcast `message`; next period pass what the link delivered as nbr_messages
+
+``step`` builds the observation with ``consdecaf.observation.local_observation`` (the same builder
+as training) from the drone's own previous message, which the policy keeps, and returns the
+acceleration command (m/s², ENU, clipped to the trained limit) and the message to send.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from consdecaf.models import ModelConfig, build_model
+from consdecaf.observation import Observation, local_observation
+
+FORMAT = "consdecaf-policy"
+VERSION = 1
+
+
+class PolicyError(ValueError):
+    """A file that is not a usable policy (one clear line)."""
+
+
+def _plain(value):
+    """Tuples → lists, recursively: what ``weights_only`` loading reads back without surprises."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def atomic_save(obj, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then ``os.replace``: never half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def policy_dict(model, algo: str, env_config: dict, action_scale: float, metrics: dict | None = None,
+                provenance: dict | None = None, half: bool = False) -> dict:
+    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
+             for k, v in model.state_dict().items()}
+    return {"format": FORMAT, "version": VERSION, "algo": algo, "n_max": int(model.n_max),
+            "model_config": _plain(asdict(model.config)), "env_config": _plain(env_config),
+            "action_scale": float(action_scale), "state_dict": state,
+            "metrics": _plain(metrics or {}), "provenance": _plain(provenance or {})}
+
+
+def save_policy(path, model, algo: str, env_config: dict, action_scale: float, metrics=None,
+                provenance=None, half: bool = False) -> None:
+    """Write a policy file atomically (float16 weights with ``half=True``)."""
+    atomic_save(policy_dict(model, algo, env_config, action_scale, metrics, provenance, half), path)
+
+
+def read_policy_file(path) -> dict:
+    """Load and validate the dict of a policy (or training checkpoint holding one)."""
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyError(f"{path}: no such policy file")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, corrupt, or not a torch file at all
+        reason = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise PolicyError(f"{path}: not a readable policy file ({reason})") from None
+    if isinstance(data, dict) and isinstance(data.get("policy"), dict):
+        data = data["policy"]  # a training checkpoint: use the policy inside it
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise PolicyError(f"{path}: not a consdecaf policy file (train one with `consdecaf train`)")
+    if data.get("version") != VERSION:
+        raise PolicyError(f"{path}: policy format version {data.get('version')!r}, this code reads {VERSION}")
+    return data
+
+
+def model_from_dict(data: dict, path="policy"):
+    known = {f.name for f in fields(ModelConfig)}
+    config = ModelConfig(**{k: v for k, v in data["model_config"].items() if k in known})
+    model = build_model(data["algo"], int(data["n_max"]), config)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in data["state_dict"].items()}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        raise PolicyError(f"{path}: weights do not match the {data['algo']} network ({str(exc).splitlines()[0][:100]})") from None
+    return model.eval()
+
+
+class Policy:
+    """A trained formation policy for inference: deterministic (Gaussian mean) actions."""
+
+    def __init__(self, model, algo: str, env_config: dict, action_scale: float, metrics=None, provenance=None):
+        self.model, self.algo = model, algo
+        self.env_config, self.metrics, self.provenance = env_config, metrics or {}, provenance or {}
+        self.n_max = model.n_max
+        self.delta_obs = float(env_config.get("delta_obs", 3.0))
+        self.accel_limit = float(env_config.get("accel_limit", 0.5))
+        self.action_scale = float(action_scale)
+        self.message_size = model.message_size
+        self.message: torch.Tensor | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the own message (start of a flight, or after a drop-out)."""
+        self.message = torch.zeros(self.message_size) if self.message_size else None
+
+    @torch.no_grad()
+    def forward(self, obs: Observation, agent_index=None):
+        """Batched inference: ``(acceleration (B, A, 2) clipped, next_message or None, h, estimate)``."""
+        mean, message, h, estimate = self.model(obs, agent_index)
+        accel = (mean * self.action_scale).clamp(-self.accel_limit, self.accel_limit)
+        return accel, message, h, estimate
+
+    @torch.no_grad()
+    def act(self, obs: Observation, agent_index: int | None = None) -> tuple[np.ndarray, torch.Tensor | None]:
+        """One drone: ``obs`` from ``local_observation`` (batch and agent size 1).
+        Returns ``(acceleration (2,) m/s² numpy, message (M,) or None)`` and keeps the message."""
+        index = None if agent_index is None else torch.tensor([[int(agent_index)]])
+        accel, message, _, _ = self.forward(obs, index)
+        self.message = None if message is None else message[0, 0].clone()
+        return accel[0, 0].numpy().astype(np.float64), self.message
+
+    def step(self, own_position, own_velocity, neighbour_positions, neighbour_velocities,
+             neighbour_messages, destination, agent_index: int | None = None):
+        """Build the local observation (with the kept own message) and act; see the module docstring."""
+        use = self.message is not None
+        if use and neighbour_messages is None and len(neighbour_positions):
+            neighbour_messages = torch.zeros(len(neighbour_positions), self.message_size)  # nothing received
+        obs = local_observation(own_position, own_velocity, neighbour_positions, neighbour_velocities,
+                                destination, self.delta_obs, self.n_max,
+                                own_message=self.message if use else None,
+                                neighbour_messages=neighbour_messages if use else None)
+        return self.act(obs, agent_index)
+
+
+def load_policy(path) -> Policy:
+    """Load a policy (or the policy inside a training checkpoint); ``PolicyError`` if it is not one."""
+    data = read_policy_file(path)
+    try:
+        model = model_from_dict(data, path)
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, PolicyError):
+            raise
+        raise PolicyError(f"{path}: incomplete policy file ({type(exc).__name__}: {exc})") from None
+    return Policy(model, data["algo"], data["env_config"], data["action_scale"], data.get("metrics"),
+                  data.get("provenance"))

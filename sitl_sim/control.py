@@ -1,0 +1,168 @@
+"""PX4-style control cascade, vectorized over N drones (numpy, no per-drone loop).
+
+position → velocity → acceleration → thrust vector → attitude → body rates → motor mix.
+
+Setpoints follow PX4's trajectory-setpoint convention: a NaN component is "not controlled".
+A finite position is tracked (velocity is its feed-forward); a NaN position with a finite
+velocity is velocity control; with both NaN the acceleration is used open-loop. World frame
+ENU, body frame FLU. Each class is usable without the simulator (see tests/test_sim_control.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .params import GRAVITY, QuadParams
+
+
+def _nan0(a: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(a), a, 0.0)
+
+
+class PositionControl:
+    """Position P and velocity PI to an acceleration setpoint (PX4 ``PositionControl``)."""
+
+    def __init__(self, n: int, params: dict):
+        self.n = n
+        self.params = params
+        self.vel_int = np.zeros((n, 3))
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Re-read the gains from ``params`` (after a PARAM_SET)."""
+        prm = self.params
+        self.kp = np.array([prm["MPC_XY_P"], prm["MPC_XY_P"], prm["MPC_Z_P"]])
+        self.kv = np.array([prm["MPC_XY_VEL_P_ACC"], prm["MPC_XY_VEL_P_ACC"], prm["MPC_Z_VEL_P_ACC"]])
+        self.ki = np.array([prm["MPC_XY_VEL_I_ACC"], prm["MPC_XY_VEL_I_ACC"], prm["MPC_Z_VEL_I_ACC"]])
+        self.vmax = (prm["MPC_XY_VEL_MAX"], prm["MPC_Z_VEL_MAX_DN"], prm["MPC_Z_VEL_MAX_UP"])
+
+    def reset(self, mask: np.ndarray) -> None:
+        self.vel_int[mask] = 0.0
+
+    def update(self, dt: float, pos, vel, pos_sp, vel_sp, acc_sp) -> np.ndarray:
+        """Acceleration setpoint (N, 3) from state and (NaN-able) setpoints, all (N, 3)."""
+        has_pos = np.isfinite(pos_sp)
+        vel_cmd = np.where(has_pos, self.kp * (pos_sp - pos), 0.0) + _nan0(vel_sp)
+        # Horizontal speed limit on the norm, vertical asymmetric (PX4 MPC_* limits).
+        vxy, vdn, vup = self.vmax
+        hnorm = np.sqrt(vel_cmd[:, 0] ** 2 + vel_cmd[:, 1] ** 2)
+        vel_cmd[:, :2] *= np.minimum(1.0, vxy / np.maximum(hnorm, 1e-9))[:, None]
+        np.clip(vel_cmd[:, 2], -vdn, vup, out=vel_cmd[:, 2])
+        has_vel = has_pos | np.isfinite(vel_sp)
+        err = np.where(has_vel, vel_cmd - vel, 0.0)
+        # Anti-windup: clamp, and reset where velocity is not controlled.
+        self.vel_int = np.where(has_vel, np.clip(self.vel_int + self.ki * err * dt, -3.0, 3.0), 0.0)
+        return np.where(has_vel, self.kv * err + self.vel_int, 0.0) + _nan0(acc_sp)
+
+
+class AttitudeControl:
+    """Acceleration → thrust vector (tilt-limited) → attitude setpoint → body-rate setpoint.
+
+    The attitude error is the geometric SO(3) error e_R = ½ vee(R_dᵀR − RᵀR_d) (Lee et al. 2010),
+    equivalent to PX4's quaternion P controller for small errors.
+    """
+
+    def __init__(self, n: int, params: dict, quad: QuadParams):
+        self.n = n
+        self.params = params
+        self.quad = quad
+        self.refresh()
+
+    def refresh(self) -> None:
+        prm = self.params
+        self.kp = np.array([prm["MC_ROLL_P"], prm["MC_PITCH_P"], prm["MC_YAW_P"]])
+        self.tilt_tan = np.tan(np.deg2rad(prm["MPC_TILTMAX_AIR"]))
+        self.gravity = np.array([0.0, 0.0, GRAVITY])
+
+    def thrust_vector(self, acc_sp: np.ndarray) -> np.ndarray:
+        """Desired force (N, 3), world frame, with PX4's tilt limit and a minimum lift."""
+        m = self.quad.mass
+        f = m * (acc_sp + self.gravity)
+        np.maximum(f[:, 2], 0.1 * m * GRAVITY, out=f[:, 2])
+        h = np.sqrt(f[:, 0] ** 2 + f[:, 1] ** 2)
+        scale = np.minimum(1.0, self.tilt_tan * f[:, 2] / np.maximum(h, 1e-12))
+        f[:, :2] *= scale[:, None]
+        return f
+
+    def update(self, rot: np.ndarray, force_sp: np.ndarray, yaw_sp: np.ndarray):
+        """Rate setpoint (N, 3) FLU and collective thrust (N,) in newtons."""
+        n = force_sp.shape[0]
+        rd = np.empty((n, 3, 3))                                          # columns b1, b2, b3
+        b3 = force_sp / np.sqrt((force_sp ** 2).sum(axis=1))[:, None]
+        rd[:, :, 2] = b3
+        # b2 = b3 × (cos ψ, sin ψ, 0), normalised; b1 = b2 × b3.
+        c, s_ = np.cos(yaw_sp), np.sin(yaw_sp)
+        b2 = np.empty((n, 3))
+        b2[:, 0] = -b3[:, 2] * s_
+        b2[:, 1] = b3[:, 2] * c
+        b2[:, 2] = b3[:, 0] * s_ - b3[:, 1] * c
+        b2 /= np.maximum(np.sqrt((b2 ** 2).sum(axis=1)), 1e-9)[:, None]
+        rd[:, :, 1] = b2
+        rd[:, :, 0] = np.cross(b2, b3)
+        e = np.transpose(rd, (0, 2, 1)) @ rot                             # R_dᵀ R
+        e_r = 0.5 * np.stack([e[:, 2, 1] - e[:, 1, 2], e[:, 0, 2] - e[:, 2, 0], e[:, 1, 0] - e[:, 0, 1]], axis=1)
+        rate_sp = np.clip(-self.kp * e_r, -10.0, 10.0)
+        thrust = (force_sp * rot[:, :, 2]).sum(axis=1)                    # project on body z (PX4)
+        return rate_sp, np.maximum(thrust, 0.0)
+
+
+class RateControl:
+    """Body-rate P controller with gyroscopic compensation → body torque (N, 3)."""
+
+    def __init__(self, params: dict, quad: QuadParams):
+        self.params = params
+        self.inertia = np.array(quad.inertia)
+        self.refresh()
+
+    def refresh(self) -> None:
+        prm = self.params
+        self.gain = self.inertia * np.array([prm["MC_ROLLRATE_P"], prm["MC_PITCHRATE_P"], prm["MC_YAWRATE_P"]])
+
+    def update(self, omega_body: np.ndarray, rate_sp: np.ndarray) -> np.ndarray:
+        return self.gain * (rate_sp - omega_body) + np.cross(omega_body, self.inertia * omega_body)
+
+
+class Mixer:
+    """Collective thrust and body torques → motor RPM commands for the quad X of ``physics``."""
+
+    def __init__(self, quad: QuadParams, motor_pos: np.ndarray, spin: np.ndarray):
+        self.quad = quad
+        alloc = np.stack([np.ones(4), motor_pos[:, 1], -motor_pos[:, 0], spin * quad.km / quad.kf])
+        self.inv = np.linalg.inv(alloc)                                     # (4, 4)
+        self.fmax = quad.max_motor_thrust
+        # Yaw has the least authority; PX4 gives roll/pitch priority, approximated by a yaw cap.
+        self.max_yaw_torque = 0.2 * self.fmax * quad.km / quad.kf
+
+    def update(self, thrust: np.ndarray, torque: np.ndarray) -> np.ndarray:
+        wrench = np.empty((thrust.shape[0], 4))
+        wrench[:, 0] = np.minimum(thrust, 4 * self.fmax)
+        wrench[:, 1:3] = torque[:, :2]
+        wrench[:, 3] = np.clip(torque[:, 2], -self.max_yaw_torque, self.max_yaw_torque)
+        f = wrench @ self.inv.T
+        np.clip(f, 0.0, self.fmax, out=f)
+        return np.sqrt(f * (1.0 / self.quad.kf))
+
+
+class Cascade:
+    """The whole cascade for N drones: one call from state and setpoints to motor RPM commands."""
+
+    def __init__(self, n: int, params: dict, quad: QuadParams, motor_pos, spin):
+        self.position = PositionControl(n, params)
+        self.attitude = AttitudeControl(n, params, quad)
+        self.rate = RateControl(params, quad)
+        self.mixer = Mixer(quad, motor_pos, spin)
+        self.thrust = np.zeros(n)
+
+    def refresh(self) -> None:
+        """Re-read every gain from the shared parameter dict."""
+        self.position.refresh()
+        self.attitude.refresh()
+        self.rate.refresh()
+
+    def update(self, dt, pos, vel, rot, omega_body, pos_sp, vel_sp, acc_sp, yaw_sp) -> np.ndarray:
+        acc = self.position.update(dt, pos, vel, pos_sp, vel_sp, acc_sp)
+        force = self.attitude.thrust_vector(acc)
+        rate_sp, thrust = self.attitude.update(rot, force, yaw_sp)
+        self.thrust = thrust
+        torque = self.rate.update(omega_body, rate_sp)
+        return self.mixer.update(thrust, torque)
