@@ -172,8 +172,7 @@ def build(sim, s: Snapshot, i: int, msgid: int):
     if msgid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
         version = (1 << 24) | (15 << 16) | (0 << 8) | 255   # 1.15.0 release, PX4 style
         return mavlink.MAVLink_autopilot_version_message(
             caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1000 + i, [0] * 18)

@@ -1,0 +1,288 @@
+"""The simulator: physics + autopilots + one MAVLink endpoint per drone, paced against the clock.
+
+    sim = Simulator(num_drones=4, speedup=10)
+    sim.start()          # background thread; or sim.run_forever() in the foreground
+    ...
+    sim.stop()
+
+Time: simulated time runs ``speedup`` times faster than the wall clock (``speedup=0``: as fast
+as possible); every MAVLink timestamp is simulated time. The physics runs at ``physics_rate``
+(240 Hz), the autopilot at ``control_rate`` (120 Hz, a divisor of it) and the MAVLink I/O
+(receive, mode supervision, telemetry) at ``io_rate`` (60 Hz), all in simulated time.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .autopilot import Autopilot
+from .frames import DEFAULT_ORIGIN, GeodeticOrigin
+from .mavlink import Endpoint, PortInUseError
+from .mavlink.commands import CommandHandler
+from .mavlink.telemetry import Streams
+from .params import CF2X, QuadParams, ardupilot_defaults, px4_defaults
+from .physics import PhysicsOptions, QuadPhysics
+
+
+def grid_homes(n: int, spacing: float = 1.0) -> np.ndarray:
+    """Homes (n, 3) on a square grid centred at the origin, ``spacing`` metres apart, row by row
+    from south-west to north-east (drone i at column i % cols, row i // cols)."""
+    cols = int(math.ceil(math.sqrt(n)))
+    rows = int(math.ceil(n / cols))
+    idx = np.arange(n)
+    x = (idx % cols - (cols - 1) / 2.0) * spacing
+    y = (idx // cols - (rows - 1) / 2.0) * spacing
+    return np.stack([x, y, np.zeros(n)], axis=1)
+
+
+@dataclass
+class Fault:
+    drone: int
+    time: float
+    kind: str = "kill"
+
+
+class Simulator:
+    """N simulated quadcopters, each with its own autopilot and MAVLink endpoint.
+
+    Args:
+        num_drones: fleet size N; drone i has system id i+1.
+        speedup: simulated seconds per wall second (0 = unpaced, as fast as possible).
+        autopilot: ``"px4"`` or ``"ardupilot"`` (heartbeat, mode numbers, GUIDED semantics).
+        vehicle_base, client_base: drone i binds UDP ``vehicle_base + i`` and sends to
+            ``client_host:client_base + i`` (PX4 SITL: 14580 and 14540).
+        gcs_port: also send telemetry to ``client_host:gcs_port`` (e.g. 14550), None = off.
+        homes: (N, 2|3) ENU home positions in metres; default ``grid_homes(N, home_spacing)``.
+        origin: (lat, lon, alt AMSL) of ENU (0, 0, 0); default PX4 SITL's Zürich home.
+        signing_key: 32-byte MAVLink 2 signing secret (or hex string); unsigned/wrongly signed
+            messages are rejected unless ``allow_unsigned``.
+        battery_mah: battery capacity per drone; gps_noise: std-dev (m) added to GPS messages.
+        kills: list of (drone, sim_time) faults; seed: for every random draw.
+    """
+
+    def __init__(self, num_drones: int = 1, speedup: float = 1.0, autopilot: str = "px4",
+                 vehicle_base: int = 14580, client_base: int = 14540, client_host: str = "127.0.0.1",
+                 bind_host: str = "0.0.0.0", gcs_port: int | None = None, homes=None,
+                 home_spacing: float = 1.0, origin=DEFAULT_ORIGIN, signing_key=None,
+                 allow_unsigned: bool = False, battery_mah: float | None = None,
+                 gps_noise: float = 0.0, kills=(), seed: int = 0, physics_rate: float = 240.0,
+                 control_rate: float = 120.0, io_rate: float = 60.0,
+                 physics_options: PhysicsOptions | None = None, quad: QuadParams = CF2X,
+                 params: dict | None = None):
+        if num_drones < 1:
+            raise ValueError("num_drones must be at least 1")
+        if speedup < 0 or not math.isfinite(speedup):
+            raise ValueError("speedup must be a finite number >= 0 (0 = as fast as possible)")
+        self.n = num_drones
+        self.speedup = float(speedup)
+        self.flavour = autopilot
+        self.params = (ardupilot_defaults() if autopilot == "ardupilot" else px4_defaults()) \
+            if autopilot in ("px4", "ardupilot") else None
+        if self.params is None:
+            raise ValueError(f"unknown autopilot {autopilot!r}: use 'px4' or 'ardupilot'")
+        if params:
+            self.params.update(params)
+        if battery_mah is not None:
+            self.params["BAT_CAPACITY"] = float(battery_mah)
+        homes = grid_homes(num_drones, home_spacing) if homes is None else np.asarray(homes, float)
+        if homes.shape[1] == 2:
+            homes = np.concatenate([homes, np.zeros((len(homes), 1))], axis=1)
+        if homes.shape != (num_drones, 3):
+            raise ValueError(f"homes must have one (x, y[, z]) row per drone, got shape {homes.shape}")
+        self.homes = homes
+        self.origin = GeodeticOrigin(*origin)
+        self.rng = np.random.default_rng(seed)
+        self.gps_noise = float(gps_noise)
+        self.physics = QuadPhysics(homes, quad, physics_rate, physics_options)
+        self.substeps = max(1, int(round(physics_rate / control_rate)))
+        self.io_every = max(1, int(round(control_rate / io_rate)))
+        self.autopilot = Autopilot(homes, quad, self.params, autopilot, self.physics.motor_pos,
+                                   self.physics.spin)
+        self.streams = Streams(self, num_drones)
+        self.commands = CommandHandler(self)
+        self.faults = sorted((Fault(int(d), float(t)) for d, t in kills), key=lambda f: f.time)
+        for f in self.faults:
+            if not 0 <= f.drone < num_drones:
+                raise ValueError(f"kill: no drone {f.drone} (drones are 0..{num_drones - 1})")
+        key = signing_key
+        if isinstance(key, str):
+            key = bytes.fromhex(key)
+        if key is not None and len(key) != 32:
+            raise ValueError("signing key must be 32 bytes (64 hex digits)")
+        self.vehicle_base, self.client_base = vehicle_base, client_base
+        self.endpoints: list[Endpoint] = []
+        try:
+            for i in range(num_drones):
+                gcs = (client_host, gcs_port) if gcs_port else None
+                self.endpoints.append(Endpoint(i, vehicle_base + i, (client_host, client_base + i),
+                                               bind_host, gcs, key, allow_unsigned))
+        except Exception:
+            self.close()
+            raise
+        self.lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._ticks = 0
+        self.wall_start = None
+
+    # -- properties ---------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return self.physics.time
+
+    def ports(self) -> list[tuple[int, int]]:
+        """(vehicle port, client port) per drone."""
+        return [(e.port, e.client[1]) for e in self.endpoints]
+
+    def alive(self) -> np.ndarray:
+        return np.array([not e.silent for e in self.endpoints])
+
+    # -- Python API (thread-safe) -----------------------------------------------------------------
+    def kill(self, drone: int) -> None:
+        """Fault: motors stop now and the drone's link goes silent."""
+        with self.lock:
+            self.autopilot.kill(drone)
+            self.endpoints[drone].silent = True
+
+    def schedule_kill(self, drone: int, at: float) -> None:
+        with self.lock:
+            self.faults.append(Fault(drone, at))
+            self.faults.sort(key=lambda f: f.time)
+
+    def set_battery(self, drone: int, remaining: float) -> None:
+        """Fault: set the remaining battery fraction of one drone (0..1)."""
+        with self.lock:
+            ap = self.autopilot
+            ap.used_mah[drone] = (1.0 - float(np.clip(remaining, 0, 1))) * ap.capacity_mah[drone]
+
+    def set_gps_noise(self, std_m: float) -> None:
+        with self.lock:
+            self.gps_noise = float(std_m)
+
+    def set_param(self, name: str, value: float) -> None:
+        with self.lock:
+            self.params[name] = value
+            self.autopilot.cascade.refresh()
+            if name == "BAT_CAPACITY":
+                self.autopilot.capacity_mah[:] = value
+
+    def state(self) -> dict:
+        """A snapshot of the fleet (ENU world frame) for status lines and tests."""
+        with self.lock:
+            ap, ph = self.autopilot, self.physics
+            return {
+                "time": self.time, "pos": ph.pos.copy(), "vel": ph.vel.copy(),
+                "armed": ap.armed.copy(), "landed": ap.landed.copy(), "dead": ap.dead.copy(),
+                "mode": [ap.modes.labels[m] for m in ap.mode], "battery": ap.battery_remaining(),
+                "collisions_drone": ph.collisions_drone, "collisions_ground": ph.collisions_ground.copy(),
+                "rejected_signature": [e.rejected_signature for e in self.endpoints],
+                "bad_frames": [e.bad_frames for e in self.endpoints],
+            }
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def step_control(self) -> None:
+        """One control tick: autopilot → ``substeps`` physics steps; every ``io_every`` ticks the
+        MAVLink I/O, supervision, faults and contact counting."""
+        ph, ap = self.physics, self.autopilot
+        dt = ph.dt * self.substeps
+        ph.rpm_cmd = ap.control(dt, ph.pos, ph.vel, ph.rot, ph.omega_body)
+        ph.step(self.substeps)
+        self._ticks += 1
+        if self._ticks % self.io_every == 0:
+            self.io_tick()
+
+    def io_tick(self) -> None:
+        t = self.time
+        ph, ap = self.physics, self.autopilot
+        while self.faults and self.faults[0].time <= t:
+            f = self.faults.pop(0)
+            ap.kill(f.drone)
+            self.endpoints[f.drone].silent = True
+        self.receive()
+        ap.supervise(t, ph.pos, ph.vel)
+        ph.expect_ground = ap.landed | ap.dead | (ap.mode == 3) | (ap.mode == 4)
+        ph.count_contacts()
+        self.streams.tick(t, self.endpoints, self.alive())
+        for e in self.endpoints:
+            e.flush()
+
+    def receive(self) -> None:
+        for i, e in enumerate(self.endpoints):
+            for msg in e.poll():
+                self.commands.handle(i, msg)
+            e.flush()
+
+    def run_for(self, sim_seconds: float) -> None:
+        """Advance unpaced by ``sim_seconds`` (tests, benchmarks) in the caller's thread."""
+        ticks = int(round(sim_seconds / (self.physics.dt * self.substeps)))
+        with self.lock:
+            for _ in range(ticks):
+                self.step_control()
+
+    def run_forever(self, on_status=None, status_period: float = 1.0) -> None:
+        """Run paced until :meth:`stop` (or Ctrl-C in the caller). ``on_status(sim)`` is called
+        every ``status_period`` wall seconds."""
+        self._stop.clear()
+        socks = [e.sock for e in self.endpoints]
+        tick_dt = self.physics.dt * self.substeps
+        wall0, sim0 = time.monotonic(), self.time
+        self.wall_start = wall0
+        next_status = wall0 + status_period
+        while not self._stop.is_set():
+            with self.lock:
+                for _ in range(self.io_every):
+                    self.step_control()
+            now = time.monotonic()
+            if self.speedup > 0:
+                target = wall0 + (self.time - sim0) / self.speedup
+                if target - now > 0.2:   # far ahead (e.g. after a pause): never sleep that long
+                    wall0 -= target - now - 0.2
+                    target = now + 0.2
+                while target - now > 0.0005 and not self._stop.is_set():
+                    ready, _, _ = select.select(socks, [], [], target - now)
+                    if ready:
+                        with self.lock:
+                            self.receive()
+                    now = time.monotonic()
+                if now - target > 1.0:   # cannot keep up: do not try to catch up forever
+                    wall0 += now - target - 1.0
+            if on_status is not None and now >= next_status:
+                next_status = now + status_period
+                on_status(self)
+
+    def start(self) -> "Simulator":
+        """Run :meth:`run_forever` in a daemon thread."""
+        if self._thread is not None:
+            raise RuntimeError("simulator already started")
+        self._thread = threading.Thread(target=self.run_forever, name="sitl_sim", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+        self.close()
+
+    def close(self) -> None:
+        for e in self.endpoints:
+            e.close()
+        self.endpoints = []
+        if getattr(self, "physics", None) is not None:
+            self.physics.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+__all__ = ["Simulator", "PortInUseError", "grid_homes"]
