@@ -1,0 +1,149 @@
+"""The MAPPO update (paper eqs. 5, 6, 16), read top to bottom.
+
+Shared parameters: one actor network for every agent, one centralized critic on the global state.
+The reward is shared by the swarm, so the critic gives one value per environment step and its
+advantage is every active agent's advantage. Per minibatch of environment steps:
+
+    ratio      = exp(log π(u|z) - log π_old(u|z))                    per active agent
+    L_clip     = -min(ratio * A, clip(ratio, 1 - ε, 1 + ε) * A)       eq. (5)
+    L_value    = max((V - R)², (V_old + clip(V - V_old, ±ε_v) - R)²)  eq. (5), normalised targets
+    entropy    = H(π(.|z))                                           eq. (6)
+    L_aux      = the model's CE loss (eq. 12) or reconstruction loss  eq. (16)
+    loss       = L_clip + c_v L_value - α entropy + c_ce L_aux
+
+Losses and advantages ignore inactive agent slots. The CE module only receives ``L_aux``
+gradients: ConsMAC detaches ``h`` where the policy uses it.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from training.rollout import OBS_FIELDS, observation_from
+
+
+def gae(rewards, values, dones, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation over ``(T, B)`` tensors.
+
+    ``dones[t]`` = the episode ended after step t (no bootstrap across it). Returns
+    ``(advantages, returns)`` with ``returns = advantages + values``."""
+    T = rewards.shape[0]
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(T)):
+        next_value = last_value if t == T - 1 else values[t + 1]
+        nonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_value * nonterminal - values[t]
+        last = delta + gamma * lam * nonterminal * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def clipped_surrogate(ratio, advantages, clip: float):
+    """Elementwise PPO clipped objective loss (eq. 5), to be averaged: ``-min(r A, clip(r) A)``."""
+    return -torch.min(ratio * advantages, ratio.clamp(1.0 - clip, 1.0 + clip) * advantages)
+
+
+def clipped_value_loss(value, old_value, target, clip: float):
+    """Elementwise clipped value loss (eq. 5): ``max((V-R)², (V_old + clip(V-V_old) - R)²)``."""
+    clipped = old_value + (value - old_value).clamp(-clip, clip)
+    return torch.max((value - target).square(), (clipped - target).square())
+
+
+class ValueNorm(nn.Module):
+    """Running mean and variance of the value targets (MAPPO's value normalisation)."""
+
+    def __init__(self, beta: float = 0.999):
+        super().__init__()
+        self.beta = beta
+        self.register_buffer("mean", torch.zeros(()))
+        self.register_buffer("mean_sq", torch.zeros(()))
+        self.register_buffer("debias", torch.zeros(()))
+
+    def update(self, x: torch.Tensor) -> None:
+        b = self.beta
+        self.mean.mul_(b).add_(x.mean() * (1 - b))
+        self.mean_sq.mul_(b).add_(x.square().mean() * (1 - b))
+        self.debias.mul_(b).add_(1 - b)
+
+    def stats(self):
+        d = self.debias.clamp_min(1e-5)
+        mean, mean_sq = self.mean / d, self.mean_sq / d
+        return mean, (mean_sq - mean.square()).clamp_min(1e-4).sqrt()
+
+    def normalize(self, x):
+        mean, std = self.stats()
+        return (x - mean) / std
+
+    def denormalize(self, x):
+        mean, std = self.stats()
+        return x * std + mean
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    m = mask.to(x.dtype)
+    return (x * m).sum() / m.sum().clamp_min(1.0)
+
+
+def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: ValueNorm | None,
+           generator: torch.Generator | None = None) -> dict:
+    """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms."""
+    # --- advantages and returns (real units), then flatten (T, B) → N env-steps
+    values = steps["values"]
+    real_values = value_norm.denormalize(values) if value_norm is not None else values
+    real_last = value_norm.denormalize(steps["last_value"]) if value_norm is not None else steps["last_value"]
+    advantages, returns = gae(steps["rewards"], real_values, steps["dones"], real_last, cfg.gamma, cfg.gae_lambda)
+    if value_norm is not None:
+        value_norm.update(returns)
+        old_values = value_norm.normalize(real_values)
+        targets = value_norm.normalize(returns)
+    else:
+        old_values, targets = values, returns
+    flat = lambda x: x.flatten(0, 1)  # noqa: E731
+    obs = {k: flat(steps[k]) for k in OBS_FIELDS}
+    state, actions, old_logprobs = flat(steps["state"]), flat(steps["actions"]), flat(steps["logprobs"])
+    advantages, targets, old_values = flat(advantages), flat(targets), flat(old_values)
+
+    N = state.shape[0]
+    size = max(1, N // cfg.minibatches)
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    log = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "aux_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+    count = 0
+    for _ in range(cfg.epochs):
+        order = torch.randperm(N, generator=generator, device="cpu").to(state.device)
+        for start in range(0, N - size + 1, size):
+            idx = order[start:start + size]
+            mb_obs = observation_from({k: v[idx] for k, v in obs.items()}, model.message_size)
+            active = mb_obs.active
+            mean, _, _, estimate = model(mb_obs)
+            dist = torch.distributions.Normal(mean, sigma_fn())
+            logprob = dist.log_prob(actions[idx]).sum(-1)  # (mb, A)
+            entropy = dist.entropy().sum(-1)
+            log_ratio = logprob - old_logprobs[idx]
+            ratio = log_ratio.exp()
+            mb_adv = advantages[idx]
+            if cfg.norm_advantages:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)  # shared reward: one advantage per agent
+            policy_loss = masked_mean(clipped_surrogate(ratio, mb_adv, cfg.clip), active)
+            entropy_loss = masked_mean(entropy, active)
+            value = critic(state[idx])
+            value_loss = 0.5 * clipped_value_loss(value, old_values[idx], targets[idx], cfg.value_clip).mean()
+            aux = model.auxiliary_loss(estimate, mb_obs)
+            aux_loss = aux if aux is not None else value.new_zeros(())
+            loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy_loss + cfg.ce_coef * aux_loss
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+            with torch.no_grad():
+                log["policy_loss"] += float(policy_loss)
+                log["value_loss"] += float(value_loss)
+                log["entropy"] += float(entropy_loss)
+                log["aux_loss"] += float(aux_loss)
+                log["approx_kl"] += float(masked_mean((ratio - 1) - log_ratio, active))
+                log["clipfrac"] += float(masked_mean(((ratio - 1).abs() > cfg.clip).float(), active))
+            count += 1
+    return {k: v / max(count, 1) for k, v in log.items()}

@@ -1,0 +1,96 @@
+"""Rollouts: one synchronous episode per environment, every agent in one batched forward per step.
+
+The stored batch holds exactly what the update needs to recompute the policy: each step's local
+observation fields, the messages agents had received (stored as the senders' messages plus the
+neighbour index, and gathered again in the update — received messages are inputs, no BPTT), the
+critic's global state, actions, log-probabilities, values, rewards and done flags.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from consdecaf.observation import Observation
+
+# Observation fields kept per step (global_obs is the CE label; own_message the sent messages).
+OBS_FIELDS = ("own", "neighbours", "visible", "distance", "neighbour_index", "active", "own_message", "global_obs")
+
+
+def gather_messages(own_message: torch.Tensor, neighbour_index: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """Received messages ``(B, A, K, M)`` from every agent's sent message ``(B, A, M)``, exactly as
+    ``build_observation`` places them (nearest neighbour first, zeros where not visible)."""
+    B = own_message.shape[0]
+    batch = torch.arange(B, device=own_message.device).view(B, 1, 1)
+    return own_message[batch, neighbour_index.clamp(min=0)] * visible.unsqueeze(-1).to(own_message.dtype)
+
+
+def observation_from(fields: dict[str, torch.Tensor], message_size: int) -> Observation:
+    """Rebuild an ``Observation`` from stored fields (a minibatch of env-steps)."""
+    messages = own_message = None
+    if message_size:
+        own_message = fields["own_message"]
+        messages = gather_messages(own_message, fields["neighbour_index"], fields["visible"])
+    return Observation(own=fields["own"], neighbours=fields["neighbours"], visible=fields["visible"],
+                       distance=fields["distance"], neighbour_index=fields["neighbour_index"],
+                       active=fields["active"], messages=messages, own_message=own_message,
+                       global_obs=fields["global_obs"])
+
+
+@dataclass
+class Batch:
+    """``(T * B, ...)`` flattened rollout; ``obs`` fields per OBS_FIELDS."""
+
+    obs: dict[str, torch.Tensor]
+    state: torch.Tensor
+    actions: torch.Tensor  #: (N, A, 2) sampled u, in units of the action scale
+    logprobs: torch.Tensor  #: (N, A)
+    values: torch.Tensor  #: (N,) critic output (normalised units when value_norm is on)
+    advantages: torch.Tensor  #: (N,)
+    returns: torch.Tensor  #: (N,) real (scaled-reward) units
+
+    def __len__(self):
+        return self.state.shape[0]
+
+
+def collect(env, model, critic, sigma: torch.Tensor, action_scale: float, reward_scale: float, value_norm=None):
+    """Run one episode in every env. Returns ``(steps dict of (T, B, ...) tensors, episode stats)``."""
+    obs = env.reset()
+    T = env.config.episode_length
+    B, A = obs.active.shape
+    M = model.message_size
+    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "state", "actions", "logprobs", "values", "rewards", "dones")}
+    episode_return = torch.zeros(B, device=env.device)
+    final = {}
+    for _ in range(T):
+        state = env.global_state()
+        with torch.no_grad():
+            mean, message, _, _ = model(obs)
+            value = critic(state)
+            dist = torch.distributions.Normal(mean, sigma)
+            u = dist.sample()
+            logp = dist.log_prob(u).sum(-1)
+        for k in OBS_FIELDS:
+            v = getattr(obs, k)
+            if k == "own_message":
+                v = v if v is not None else obs.own.new_zeros(B, A, M)
+            store[k].append(v)
+        obs, reward, done, info = env.step(u * action_scale, message)
+        episode_return += reward
+        store["state"].append(state)
+        store["actions"].append(u)
+        store["logprobs"].append(logp)
+        store["values"].append(value)
+        store["rewards"].append(reward * reward_scale)
+        store["dones"].append(done.to(reward.dtype))
+        if "final" in info:
+            final = info["final"]
+    steps = {k: torch.stack(v) for k, v in store.items()}
+    with torch.no_grad():
+        steps["last_value"] = critic(env.global_state())
+    stats = {"return": float(episode_return.mean())}
+    if final:
+        stats.update(success=float(final["success"].float().mean()), metric=float(final["metric"].mean()),
+                     hd=float(final["hd"].mean()), distance_to_destination=float(final["distance_to_destination"].mean()))
+    return steps, stats

@@ -1,0 +1,171 @@
+"""The training loop: rollout → MAPPO update → log → evaluate → checkpoint, resumable.
+
+Writes under ``cfg.out``: ``config.toml`` (the full config), ``metrics.csv`` (one row per update),
+TensorBoard events in ``tb/``, ``checkpoint.pt`` (atomic, every ``checkpoint_every`` updates:
+weights, optimiser, value-norm statistics, config, RNG states, progress), ``best.pt`` (the policy
+with the best evaluation so far) and ``final.pt`` (the last policy). ``policy.pt`` is the file to
+use: a copy of ``best.pt`` (or ``final.pt`` when no evaluation ran).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from consdecaf.models import Critic, build_model
+from consdecaf.policy import atomic_save, policy_dict
+from training import mappo
+from training.config import TrainConfig, config_from_dict
+from training.env import FormationEnv
+from training.evaluate import better, evaluate
+from training.rollout import collect
+
+CSV_FIELDS = ("update", "agent_steps", "wall_s", "sigma", "return", "success", "metric", "hd",
+              "distance_to_destination", "policy_loss", "value_loss", "aux_loss", "entropy", "approx_kl",
+              "clipfrac", "eval_success", "eval_return", "eval_collisions", "eval_hd")
+
+
+class ResumeError(RuntimeError):
+    pass
+
+
+def _sigma(cfg: TrainConfig, log_std: nn.Parameter | None, progress: float):
+    if log_std is not None:
+        return lambda: log_std.exp()
+    value = cfg.sigma_start + (cfg.sigma_end - cfg.sigma_start) * min(1.0, progress)
+    return lambda: torch.tensor(value)
+
+
+def _write_toml(cfg: TrainConfig, path: Path) -> None:
+    import tomli_w
+
+    data = cfg.to_dict()
+    path.write_text(tomli_w.dumps(data))
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, command: str = "") -> dict:
+    """Train; returns the best evaluation metrics (or the last training stats)."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    ckpt_path = out / "checkpoint.pt"
+    saved = None
+    if resume:
+        if not ckpt_path.is_file():
+            raise ResumeError(f"nothing to resume: {ckpt_path} does not exist")
+        try:
+            saved = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+            old = config_from_dict(saved["config"])
+        except Exception as exc:
+            raise ResumeError(f"{ckpt_path} is not a readable training checkpoint ({type(exc).__name__})") from None
+        old.updates, old.time_budget_s = cfg.updates, cfg.time_budget_s  # a resumed run may be extended
+        old.out = cfg.out
+        cfg = old
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    env = FormationEnv(cfg.env, num_envs=cfg.num_envs, seed=cfg.seed, device=device)
+    model = build_model(cfg.algo, env.n_max, cfg.model).to(device)
+    critic = Critic(env.state_size, cfg.model.hidden).to(device)
+    value_norm = mappo.ValueNorm().to(device) if cfg.value_norm else None
+    log_std = nn.Parameter(torch.full((2,), math.log(cfg.sigma_start), device=device)) if cfg.sigma_mode == "learned" else None
+    params = list(model.parameters()) + list(critic.parameters()) + ([log_std] if log_std is not None else [])
+    optimizer = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
+    start, elapsed_before, best = 0, 0.0, None
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        critic.load_state_dict(saved["critic"])
+        optimizer.load_state_dict(saved["optimizer"])
+        if value_norm is not None:
+            value_norm.load_state_dict(saved["value_norm"])
+        if log_std is not None:
+            log_std.data.copy_(saved["log_std"])
+        torch.set_rng_state(saved["rng"]["torch"])
+        env.generator.set_state(saved["rng"]["env"])
+        start, elapsed_before, best = saved["update"], saved["wall_s"], saved.get("best")
+    else:
+        for name in ("metrics.csv",):
+            if (out / name).exists():
+                (out / name).unlink()
+    _write_toml(cfg, out / "config.toml")
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(out / "tb"))
+    new_csv = not (out / "metrics.csv").exists()
+    csv_file = open(out / "metrics.csv", "a", newline="")
+    rows = csv.DictWriter(csv_file, fieldnames=CSV_FIELDS)
+    if new_csv:
+        rows.writeheader()
+    provenance = {"command": command, "seed": cfg.seed, "algo": cfg.algo}
+
+    def save_policy(path, metrics):
+        atomic_save(policy_dict(model, cfg.algo, cfg.to_dict()["env"], cfg.action_scale, metrics,
+                                {**provenance, "update": update + 1, "wall_s": wall()}), path)
+
+    def checkpoint():
+        atomic_save({"format": "consdecaf-checkpoint", "config": cfg.to_dict(), "update": update + 1,
+                     "wall_s": wall(), "model": model.state_dict(), "critic": critic.state_dict(),
+                     "optimizer": optimizer.state_dict(),
+                     "value_norm": value_norm.state_dict() if value_norm is not None else {},
+                     "log_std": log_std.detach().clone() if log_std is not None else torch.zeros(2),
+                     "rng": {"torch": torch.get_rng_state(), "env": env.generator.get_state()},
+                     "best": best, "policy": policy_dict(model, cfg.algo, cfg.to_dict()["env"], cfg.action_scale,
+                                                         {}, provenance)}, ckpt_path)
+
+    t0 = time.time()
+    wall = lambda: elapsed_before + time.time() - t0  # noqa: E731
+    agents_per_step = cfg.num_envs * (sum(cfg.env.agents) / 2)
+    bar = None
+    if progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.updates, initial=start, desc=f"{cfg.algo}", file=sys.stderr, dynamic_ncols=True)
+    stats: dict = {}
+    update = start - 1
+    for update in range(start, cfg.updates):
+        progress = update / max(cfg.updates, 1)
+        if cfg.time_budget_s:
+            progress = max(progress, wall() / cfg.time_budget_s)
+        sigma_fn = _sigma(cfg, log_std, progress)
+        steps, stats = collect(env, model, critic, sigma_fn().detach(), cfg.action_scale, cfg.reward_scale, value_norm)
+        losses = mappo.update(model, critic, optimizer, steps, cfg, sigma_fn, value_norm)
+        row = {"update": update + 1, "agent_steps": int((update + 1) * cfg.env.episode_length * agents_per_step),
+               "wall_s": round(wall(), 2), "sigma": float(sigma_fn().mean()), **stats, **losses}
+        if cfg.eval_every and ((update + 1) % cfg.eval_every == 0 or update + 1 == cfg.updates):
+            ev = evaluate(model, cfg.env, cfg.action_scale, cfg.eval_episodes, seed=cfg.seed + 10_000, device=cfg.device)
+            row.update(eval_success=ev["success_rate"], eval_return=ev["return"], eval_collisions=ev["collisions"],
+                       eval_hd=ev["final_hd"])
+            if better(ev, best):
+                best = {**ev, "update": update + 1}
+                save_policy(out / "best.pt", best)
+        for k, v in row.items():
+            if isinstance(v, (int, float)) and k != "update":
+                writer.add_scalar(k, v, update + 1)
+        rows.writerow({k: (round(v, 5) if isinstance(v, float) else v) for k, v in row.items() if k in CSV_FIELDS})
+        csv_file.flush()
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(ret=f"{stats['return']:.0f}", succ=f"{stats.get('success', 0):.2f}",
+                            hd=f"{stats.get('hd', math.nan):.2f}",
+                            best=f"{best['success_rate']:.2f}" if best else "-")
+        if (update + 1) % max(cfg.checkpoint_every, 1) == 0:
+            checkpoint()
+        if cfg.time_budget_s and wall() >= cfg.time_budget_s:
+            break
+    if bar is not None:
+        bar.close()
+    checkpoint()
+    save_policy(out / "final.pt", {**stats, "update": update + 1})
+    shutil.copyfile(out / "best.pt" if (out / "best.pt").exists() else out / "final.pt", out / ".policy.tmp")
+    os.replace(out / ".policy.tmp", out / "policy.pt")
+    writer.close()
+    csv_file.close()
+    return best or stats
