@@ -1,0 +1,164 @@
+"""Command line of the simulator, shared by ``python -m sitl_sim`` and ``consdecaf sim``.
+
+This module imports only the standard library at import time, so ``consdecaf --help`` stays
+instant; the simulator itself loads inside :func:`run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+
+class UsageError(Exception):
+    """A bad argument or an unusable port: one line for the user."""
+
+
+def _kill(text: str) -> tuple[int, float]:
+    try:
+        drone, at = text.split("@")
+        return int(drone), float(at)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DRONE@SECONDS (e.g. 3@20), got {text!r}")
+
+
+def _homes(text: str) -> list:
+    try:
+        return [tuple(float(v) for v in pair.split(",")) for pair in text.split(";") if pair.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'x,y;x,y;...' in metres, got {text!r}")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--drones", type=int, default=1, help="number of drones (default 1)")
+    parser.add_argument("--speedup", type=float, default=1.0,
+                        help="simulated seconds per wall second (default 1; 0 = as fast as possible)")
+    parser.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
+                        help="MAVLink flavour (default px4)")
+    parser.add_argument("--base-port", type=int, default=14580,
+                        help="drone i binds UDP BASE+i (default 14580, PX4 SITL)")
+    parser.add_argument("--client-port", type=int, default=14540,
+                        help="drone i sends to CLIENT_HOST:CLIENT+i (default 14540, PX4 SITL)")
+    parser.add_argument("--client-host", default="127.0.0.1", help="where telemetry goes (default 127.0.0.1)")
+    parser.add_argument("--bind-host", default="0.0.0.0", help="address the drones bind (default 0.0.0.0)")
+    parser.add_argument("--gcs-port", type=int, default=None,
+                        help="also stream to CLIENT_HOST:PORT for a GCS (e.g. 14550); default off")
+    parser.add_argument("--homes", type=_homes, default=None,
+                        help="home positions 'x,y;x,y;...' in metres ENU (default: a grid)")
+    parser.add_argument("--home-spacing", type=float, default=1.0, help="grid spacing in metres (default 1)")
+    parser.add_argument("--origin", type=lambda s: tuple(float(v) for v in s.split(",")),
+                        default=None, help="geodetic origin 'lat,lon,alt' of ENU (0,0,0) (default PX4 Zürich)")
+    parser.add_argument("--kill", type=_kill, action="append", default=[], metavar="DRONE@SECONDS",
+                        help="kill a drone at a simulated time (repeatable)")
+    parser.add_argument("--battery-capacity", type=float, default=None, metavar="MAH",
+                        help="battery capacity per drone in mAh (default 250, a Crazyflie)")
+    parser.add_argument("--gps-noise", type=float, default=0.0, metavar="M", help="GPS noise std-dev in metres")
+    parser.add_argument("--signing-key", default=None, metavar="HEX",
+                        help="MAVLink 2 signing secret, 64 hex digits; unsigned commands are rejected")
+    parser.add_argument("--allow-unsigned", action="store_true",
+                        help="with --signing-key, still accept unsigned messages (e.g. for MAVSDK)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--status-period", type=float, default=1.0,
+                        help="seconds between status lines (0 = none)")
+    parser.add_argument("--json", action="store_true", help="print the ready and status lines as JSON")
+
+
+def make_simulator(args):
+    """Build a Simulator from parsed arguments; bad values raise :class:`UsageError`."""
+    from .mavlink.endpoint import PortInUseError
+    from .sim import Simulator
+
+    if args.drones < 1:
+        raise UsageError("--drones must be at least 1")
+    if args.signing_key is not None:
+        try:
+            key = bytes.fromhex(args.signing_key)
+        except ValueError:
+            raise UsageError("--signing-key must be hex digits (64 of them, a 32-byte secret)")
+        if len(key) != 32:
+            raise UsageError(f"--signing-key must be 32 bytes (64 hex digits), got {len(key)} bytes")
+    kwargs = dict(num_drones=args.drones, speedup=args.speedup, autopilot=args.autopilot,
+                  vehicle_base=args.base_port, client_base=args.client_port,
+                  client_host=args.client_host, bind_host=args.bind_host, gcs_port=args.gcs_port,
+                  homes=args.homes, home_spacing=args.home_spacing, signing_key=args.signing_key,
+                  allow_unsigned=args.allow_unsigned, battery_mah=args.battery_capacity,
+                  gps_noise=args.gps_noise, kills=args.kill, seed=args.seed)
+    if args.origin is not None:
+        if len(args.origin) != 3:
+            raise UsageError("--origin must be 'lat,lon,alt'")
+        kwargs["origin"] = args.origin
+    try:
+        return Simulator(**kwargs)
+    except PortInUseError as exc:
+        raise UsageError(exc.strerror)
+    except ValueError as exc:
+        raise UsageError(str(exc))
+
+
+def _status(sim, as_json: bool) -> None:
+    st = sim.state()
+    if as_json:
+        print(json.dumps({"status": {"time": round(st["time"], 2), "drones": [
+            {"id": i, "mode": st["mode"][i], "armed": bool(st["armed"][i]), "dead": bool(st["dead"][i]),
+             "enu": [round(v, 2) for v in st["pos"][i].tolist()], "battery": round(float(st["battery"][i]), 3)}
+            for i in range(sim.n)]}}), flush=True)
+        return
+    print(f"t={st['time']:8.1f}s  collisions drone-drone {st['collisions_drone']}, "
+          f"ground {int(st['collisions_ground'].sum())}", flush=True)
+    for i in range(sim.n):
+        x, y, z = st["pos"][i]
+        flag = "DEAD " if st["dead"][i] else ("ARMED" if st["armed"][i] else "     ")
+        print(f"  drone {i} sys {i + 1}: {st['mode'][i]:<12} {flag} "
+              f"enu ({x:6.2f},{y:6.2f},{z:5.2f}) m  battery {100 * st['battery'][i]:3.0f}%", flush=True)
+
+
+def run(args) -> int:
+    """Start the simulator, print the ports and a ready line, run until Ctrl-C / SIGTERM."""
+    sim = make_simulator(args)
+
+    def _terminate(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        # SIGINT too: a shell starts background children with SIGINT ignored.
+        signal.signal(signal.SIGTERM, _terminate)
+        signal.signal(signal.SIGINT, _terminate)
+    except ValueError:
+        pass  # not the main thread
+    try:
+        ports = sim.ports()
+        if args.json:
+            print(json.dumps({"ready": {"drones": sim.n, "autopilot": args.autopilot, "speedup": sim.speedup,
+                                        "origin": [sim.origin.lat, sim.origin.lon, sim.origin.alt],
+                                        "endpoints": [{"id": i, "sysid": i + 1, "vehicle_port": v,
+                                                       "client_port": c, "home_enu": sim.homes[i].tolist()}
+                                                      for i, (v, c) in enumerate(ports)]}}), flush=True)
+        else:
+            for i, (v, c) in enumerate(ports):
+                hx, hy, _ = sim.homes[i]
+                print(f"drone {i}: sysid {i + 1}, UDP {v} -> {args.client_host}:{c} "
+                      f"(connect udpin:0.0.0.0:{c}), home enu ({hx:.2f},{hy:.2f})", flush=True)
+            print(f"ready: {sim.n} drones, autopilot {args.autopilot}, speedup {sim.speedup:g}", flush=True)
+        period = args.status_period
+        sim.run_forever(on_status=(lambda s: _status(s, args.json)) if period > 0 else None,
+                        status_period=period if period > 0 else 1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.close()
+    print("stopped", flush=True)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sitl_sim",
+                                     description="PyBullet quadcopters that speak MAVLink like PX4 SITL.")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except UsageError as exc:
+        print(f"sitl_sim: error: {exc}", file=sys.stderr)
+        return 2
