@@ -73,15 +73,16 @@ def bench_env(args) -> int:
     rows = []
     for num_envs in args.num_envs:
         row = {"num_envs": num_envs, "agents": args.agents}
-        makers = {"eager": lambda: _ours(num_envs, args.agents, False),
-                  "compiled": lambda: _ours(num_envs, args.agents, True)}
+        makers = {"eager": lambda: _ours(num_envs, args.agents, False)}
+        if not args.no_compile:
+            makers["compiled"] = lambda: _ours(num_envs, args.agents, True)
         if have_vmas:
             makers["vmas"] = lambda: _vmas(num_envs, args.agents)
         steppers = {name: make() for name, make in makers.items()}
         for name, step in steppers.items():
             rates = [_rate(step, num_envs, args.seconds, args.steps) for _ in range(args.repeats)]
             row[f"{name}_env_steps_s"] = statistics.median(rates)
-        row["best_env_steps_s"] = max(row["eager_env_steps_s"], row["compiled_env_steps_s"])
+        row["best_env_steps_s"] = max(row["eager_env_steps_s"], row.get("compiled_env_steps_s", 0.0))
         row["agent_steps_s"] = row["best_env_steps_s"] * args.agents
         if have_vmas:
             row["ratio_vs_vmas"] = row["best_env_steps_s"] / row["vmas_env_steps_s"]
@@ -102,7 +103,7 @@ def _print_row(row: dict, have_vmas: bool, header: bool) -> None:
     if header:
         print(" | ".join(f"{c:>20s}" for c in cols))
     values = [f"{row['num_envs']:>20d}", f"{row['eager_env_steps_s']:>20,.0f}",
-              f"{row['compiled_env_steps_s']:>20,.0f}", f"{row['agent_steps_s']:>20,.0f}"]
+              f"{row.get('compiled_env_steps_s', float('nan')):>20,.0f}", f"{row['agent_steps_s']:>20,.0f}"]
     if have_vmas:
         values += [f"{row['vmas_env_steps_s']:>20,.0f}", f"{row['ratio_vs_vmas']:>19.2f}x",
                    f"{row['eager_ratio_vs_vmas']:>19.2f}x"]

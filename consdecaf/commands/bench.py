@@ -29,6 +29,7 @@ def register(sub) -> None:
     env.add_argument("--repeats", type=int, default=3, help="repeats per size; the median is reported")
     env.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     env.add_argument("--no-vmas", action="store_true", help="skip the VMAS baseline")
+    env.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd env step")
     env.add_argument("--json", action="store_true", help="print JSON instead of a table")
     env.set_defaults(func=_run_env)
 

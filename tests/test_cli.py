@@ -1,0 +1,34 @@
+import json
+import subprocess
+import sys
+
+from consdecaf.cli import main
+
+
+def test_help_is_instant_and_lists_commands():
+    out = subprocess.run([sys.executable, "-m", "consdecaf.cli", "--help"], capture_output=True, text=True,
+                         check=True).stdout
+    assert "formations" in out and "bench" in out
+    # --help must not import torch or the simulator
+    code = "import sys; from consdecaf.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_formations_plot(tmp_path, capsys):
+    path = tmp_path / "shapes.png"
+    assert main(["formations", "--plot", str(path)]) == 0
+    assert path.stat().st_size > 1000
+    assert "wedge" in capsys.readouterr().out
+
+
+def test_formations_bad_size_is_one_line(capsys):
+    assert main(["formations", "--sizes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "n must be" in err[0]
+
+
+def test_bench_env_json(capsys):
+    assert main(["bench", "env", "--num-envs", "1,8", "--seconds", "0.05", "--repeats", "1",
+                 "--no-compile", "--no-vmas", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [r["num_envs"] for r in rows] == [1, 8] and all(r["eager_env_steps_s"] > 0 for r in rows)

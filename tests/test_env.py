@@ -1,0 +1,190 @@
+import math
+
+import pytest
+import torch
+
+from consdecaf.formations import formation
+from consdecaf.metrics import hausdorff
+from training.env import EnvConfig, FormationEnv
+
+
+def test_one_step_by_hand_and_clipping():
+    env = FormationEnv(num_envs=1, seed=0, agents=5, drag=0.5, speed_limit=10.0)
+    env.reset()
+    p0, v0 = env.state.pos.clone(), env.state.vel.clone()
+    action = torch.zeros(1, 8, 2)
+    action[0, 0] = torch.tensor([0.2, 3.0])  # y is clipped to accel_limit 0.5
+    action[0, 6] = torch.tensor([1.0, 1.0])  # slot 6 is inactive: ignored
+    env.step(action)
+    c = env.config
+    accel = torch.tensor([0.2, 0.5])
+    v_expected = v0[0, 0] * (1 - c.drag * c.dt) + accel * c.dt
+    assert torch.allclose(env.state.vel[0, 0], v_expected)
+    assert torch.allclose(env.state.pos[0, 0], p0[0, 0] + v_expected * c.dt)
+    assert torch.all(env.state.pos[0, 5:] == 0) and torch.all(env.state.vel[0, 5:] == 0)
+
+
+def test_speed_limit():
+    env = FormationEnv(num_envs=1, seed=0, agents=5, speed_limit=0.3, accel_limit=100.0)
+    env.reset()
+    for _ in range(3):
+        env.step(torch.full((1, 8, 2), 100.0))
+    assert env.state.vel[0, :5].norm(dim=-1).max().item() == pytest.approx(0.3, rel=1e-5)
+
+
+def test_reward_terms_match_equations_on_a_hand_made_state():
+    env = FormationEnv(num_envs=1, seed=0, agents=5, delta_safe=0.4, spacing=1.0)
+    shape = formation(5)
+    pos = shape + torch.tensor([0.0, 3.0])
+    pos[1] = pos[0] + torch.tensor([0.1, 0.0])  # agent 1 now collides with agent 0
+    full = torch.zeros(1, 8, 2)
+    full[0, :5] = pos
+    env.reset(positions=full)
+    c = env.config
+    prev_rf, prev_rv = 0.0, 0.0
+    for step in range(3):
+        before = env.state.pos.clone()
+        _, reward, _, info = env.step(torch.zeros(1, 8, 2))
+        p = env.state.pos[0, :5]
+        assert torch.allclose(p, before[0, :5])  # at rest, zero action: nothing moves
+        centroid = p.mean(0)
+        d_hd = hausdorff(p - centroid, shape).item()
+        d_nav = (centroid - torch.tensor(c.destination)).norm().item()
+        r_f = -d_hd - c.omega_1 * prev_rf  # eq. (1)
+        r_v = -d_nav - c.omega_2 * prev_rv  # eq. (2)
+        r_c = 2  # eq. (3): the pair (0, 1) counted in both orders
+        expected = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * r_c  # eq. (4)
+        assert reward.item() == pytest.approx(expected, rel=1e-5)
+        assert info["collisions"].item() == 2 and info["hd"].item() == pytest.approx(d_hd, rel=1e-5)
+        prev_rf, prev_rv = r_f, r_v
+
+
+def test_inactive_agents_never_count():
+    env = FormationEnv(num_envs=1, seed=0, agents=5)
+    pos = torch.zeros(1, 8, 2)
+    pos[0, :5] = formation(5) + torch.tensor([0.0, 10.0])  # formed, at the destination
+    env.reset(positions=pos)
+    env.state.pos[0, 6] = env.state.pos[0, 0]  # garbage in an inactive slot right on top of agent 0
+    _, _, _, info = env.step(torch.zeros(1, 8, 2))
+    assert info["collisions"].item() == 0
+    assert info["hd"].item() == pytest.approx(0.0, abs=1e-5)
+    assert bool(info["formed"][0])
+    assert not env.obs.visible[0, 6].any() and torch.all(env.obs.flat()[0, 6] == 0)
+    assert not (env.obs.neighbour_index[0] == 6).any()
+
+
+def test_ptp_metric():
+    env = FormationEnv(num_envs=1, seed=0, agents=5, metric="ptp")
+    pos = torch.zeros(1, 8, 2)
+    shape = formation(5)
+    pos[0, :5] = shape[[1, 0, 2, 3, 4]]  # HD 0, but slots 0 and 1 swapped for PTP
+    env.reset(positions=pos)
+    _, _, _, info = env.step(torch.zeros(1, 8, 2))
+    assert info["hd"].item() == pytest.approx(0.0, abs=1e-5)
+    assert info["metric"].item() == pytest.approx((shape[0] - shape[1]).norm().item(), rel=1e-5)
+
+
+def test_seeding_reproduces():
+    def rollout(seed):
+        env = FormationEnv(num_envs=4, seed=seed, dropout_interval=7)
+        env.reset()
+        gen = torch.Generator().manual_seed(0)
+        rewards = []
+        for _ in range(120):  # crosses an auto-reset
+            _, r, _, _ = env.step(torch.rand(4, 8, 2, generator=gen) - 0.5)
+            rewards.append(r)
+        return torch.stack(rewards), env.state.pos.clone()
+
+    r1, p1 = rollout(3)
+    r2, p2 = rollout(3)
+    r3, _ = rollout(4)
+    assert torch.equal(r1, r2) and torch.equal(p1, p2)
+    assert not torch.equal(r1, r3)
+
+
+def test_dropout_schedule_floor_and_auto_reset():
+    env = FormationEnv(num_envs=32, seed=1, agents=8, dropout_interval=10, dropout_floor=5)
+    env.reset()
+    counts = []
+    for t in range(1, 101):
+        before = env.state.active.sum(-1)
+        _, _, done, info = env.step(torch.zeros(32, 8, 2))
+        n = info["n_active"]
+        if t % 10 == 0:
+            assert torch.all(n == torch.clamp(before - 1, min=5))  # exactly one per interval
+        else:
+            assert torch.equal(n, before)
+        counts.append(n)
+    assert min(int(c.min()) for c in counts) == 5
+    assert bool(done.all())
+    assert torch.all(env.state.active.sum(-1) == 8)  # auto-reset restored the swarm
+    assert torch.all(env.state.t == 0)
+
+
+def test_final_info_and_success():
+    env = FormationEnv(num_envs=2, seed=0, agents=5, episode_length=3)
+    pos = torch.zeros(2, 8, 2)
+    pos[0, :5] = formation(5) + torch.tensor([0.0, 10.0])
+    pos[1, :5] = formation(5)
+    env.reset(positions=pos)
+    for _ in range(3):
+        _, _, done, info = env.step(torch.zeros(2, 8, 2))
+    assert done.all()
+    assert info["final"]["success"].tolist() == [True, False]
+    assert info["final"]["formed_at"].tolist() == [1, 1]
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    (dict(agents=9), "n_max"), (dict(delta_obs=-1.0), "delta_obs"), (dict(metric="l2"), "metric"),
+    (dict(agents=1), "agents"), (dict(delta_safe=4.0), "delta_safe"), (dict(dt=float("nan")), "dt"),
+])
+def test_bad_config(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        EnvConfig(**kwargs)
+
+
+def test_nan_actions_and_bad_shapes():
+    env = FormationEnv(num_envs=2, seed=0)
+    env.reset()
+    bad = torch.zeros(2, 8, 2)
+    bad[1, 3, 0] = math.nan
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(bad)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(torch.zeros(2, 5, 2))
+    with pytest.raises(ValueError, match="n_agents"):
+        env.reset(n_agents=9)
+
+
+def test_messages_reach_next_observation_and_reset_clears_them():
+    env = FormationEnv(num_envs=2, seed=0, agents=8, episode_length=2, delta_obs=100.0, delta_safe=0.1)
+    env.reset()
+    msgs = torch.randn(2, 8, 3)
+    obs, _, _, _ = env.step(torch.zeros(2, 8, 2), messages=msgs)
+    assert torch.equal(obs.own_message, msgs)
+    j = obs.neighbour_index[0, 0, 0]
+    assert torch.equal(obs.messages[0, 0, 0], msgs[0, j])
+    obs, _, done, _ = env.step(torch.zeros(2, 8, 2), messages=msgs)
+    assert done.all() and torch.all(obs.own_message == 0)
+
+
+def test_pettingzoo_api():
+    from pettingzoo.test import parallel_api_test
+
+    from training.pettingzoo_env import FormationParallelEnv
+
+    parallel_api_test(FormationParallelEnv(5), num_cycles=150)
+    parallel_api_test(FormationParallelEnv(8, dropout_interval=10), num_cycles=150)
+
+
+@pytest.mark.slow
+def test_compiled_step_equals_eager():
+    outs = []
+    for compile in (False, True):
+        env = FormationEnv(num_envs=8, seed=5, compile=compile, dropout_interval=5)
+        env.reset()
+        gen = torch.Generator().manual_seed(0)
+        rewards = [env.step(torch.rand(8, 8, 2, generator=gen) - 0.5)[1] for _ in range(30)]
+        outs.append((torch.stack(rewards), env.obs.flat()))
+    assert torch.allclose(outs[0][0], outs[1][0], atol=1e-4)
+    assert torch.allclose(outs[0][1], outs[1][1], atol=1e-5)
