@@ -15,6 +15,15 @@ import numpy as np
 from .params import GRAVITY, QuadParams
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays (np.cross is slow for small N)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def _nan0(a: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(a), a, 0.0)
 
@@ -98,7 +107,7 @@ class AttitudeControl:
         b2[:, 2] = b3[:, 0] * s_ - b3[:, 1] * c
         b2 /= np.maximum(np.sqrt((b2 ** 2).sum(axis=1)), 1e-9)[:, None]
         rd[:, :, 1] = b2
-        rd[:, :, 0] = np.cross(b2, b3)
+        rd[:, :, 0] = _cross(b2, b3)
         e = np.transpose(rd, (0, 2, 1)) @ rot                             # R_dᵀ R
         e_r = 0.5 * np.stack([e[:, 2, 1] - e[:, 1, 2], e[:, 0, 2] - e[:, 2, 0], e[:, 1, 0] - e[:, 0, 1]], axis=1)
         rate_sp = np.clip(-self.kp * e_r, -10.0, 10.0)
@@ -119,7 +128,7 @@ class RateControl:
         self.gain = self.inertia * np.array([prm["MC_ROLLRATE_P"], prm["MC_PITCHRATE_P"], prm["MC_YAWRATE_P"]])
 
     def update(self, omega_body: np.ndarray, rate_sp: np.ndarray) -> np.ndarray:
-        return self.gain * (rate_sp - omega_body) + np.cross(omega_body, self.inertia * omega_body)
+        return self.gain * (rate_sp - omega_body) + _cross(omega_body, self.inertia * omega_body)
 
 
 class Mixer:

@@ -165,10 +165,12 @@ class QuadPhysics:
         every substep and the state need not be read in between.
         """
         cid = self.client
-        alpha = min(1.0, self.dt / self.params.motor_tau)
+        # Motor lag over all substeps at once: rpm_k = cmd + (rpm_0 - cmd)·(1 - α)^k.
+        decay = (1.0 - min(1.0, self.dt / self.params.motor_tau)) ** np.arange(1, substeps + 1)
+        rpm0, cmd = self.rpm, self.rpm_cmd
         origin = (0.0, 0.0, 0.0)
-        for _ in range(substeps):
-            self.rpm += alpha * (self.rpm_cmd - self.rpm)
+        for k in range(substeps):
+            self.rpm = cmd + (rpm0 - cmd) * decay[k]
             force, torque = self.body_wrench()
             for b, f, t in zip(self.bodies, force.tolist(), torque.tolist()):
                 p.applyExternalForce(b, -1, f, origin, p.LINK_FRAME, physicsClientId=cid)

@@ -7,7 +7,8 @@
 
 Time: simulated time runs ``speedup`` times faster than the wall clock (``speedup=0``: as fast
 as possible); every MAVLink timestamp is simulated time. The physics runs at ``physics_rate``
-(240 Hz), the autopilot at ``control_rate`` (120 Hz, a divisor of it) and the MAVLink I/O
+(240 Hz), the autopilot at ``control_rate`` (60 Hz, a divisor of it; the cascade behaves the same
+as at 240 Hz for this airframe, see tests/test_sim_control.py) and the MAVLink I/O
 (receive, mode supervision, telemetry) at ``io_rate`` (60 Hz), all in simulated time.
 """
 
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .autopilot import Autopilot
+from .modes import LAND, TAKEOFF
 from .frames import DEFAULT_ORIGIN, GeodeticOrigin
 from .mavlink import Endpoint, PortInUseError
 from .mavlink.commands import CommandHandler
@@ -72,7 +74,7 @@ class Simulator:
                  home_spacing: float = 1.0, origin=DEFAULT_ORIGIN, signing_key=None,
                  allow_unsigned: bool = False, battery_mah: float | None = None,
                  gps_noise: float = 0.0, kills=(), seed: int = 0, physics_rate: float = 240.0,
-                 control_rate: float = 120.0, io_rate: float = 60.0,
+                 control_rate: float = 60.0, io_rate: float = 60.0,
                  physics_options: PhysicsOptions | None = None, quad: QuadParams = CF2X,
                  params: dict | None = None):
         if num_drones < 1:
@@ -125,10 +127,18 @@ class Simulator:
         except Exception:
             self.close()
             raise
+        self._poller = select.epoll()
+        self._by_fd = {}
+        for i, e in enumerate(self.endpoints):
+            self._poller.register(e.fileno(), select.EPOLLIN)
+            self._by_fd[e.fileno()] = i
         self.lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._ticks = 0
+        self._io_ticks = 0
+        # Mode transitions, land detector and battery at 20 Hz: commands act at once regardless.
+        self.supervise_every = max(1, int(round(io_rate / 20.0)))
         self.wall_start = None
 
     # -- properties ---------------------------------------------------------------------------------
@@ -205,18 +215,25 @@ class Simulator:
             ap.kill(f.drone)
             self.endpoints[f.drone].silent = True
         self.receive()
-        ap.supervise(t, ph.pos, ph.vel)
-        ph.expect_ground = ap.landed | ap.dead | (ap.mode == 3) | (ap.mode == 4)
+        self._io_ticks += 1
+        if self._io_ticks % self.supervise_every == 0:
+            ap.supervise(t, ph.pos, ph.vel)
+            ph.expect_ground = ap.landed | ap.dead | (ap.mode == TAKEOFF) | (ap.mode == LAND)
         ph.count_contacts()
         self.streams.tick(t, self.endpoints, self.alive())
         for e in self.endpoints:
             e.flush()
 
-    def receive(self) -> None:
-        for i, e in enumerate(self.endpoints):
+    def receive(self, timeout: float = 0.0) -> bool:
+        """Handle what arrived (waiting up to ``timeout`` s for something); True if anything did."""
+        events = self._poller.poll(timeout)
+        for fd, _ in events:
+            i = self._by_fd[fd]
+            e = self.endpoints[i]
             for msg in e.poll():
                 self.commands.handle(i, msg)
             e.flush()
+        return bool(events)
 
     def run_for(self, sim_seconds: float) -> None:
         """Advance unpaced by ``sim_seconds`` (tests, benchmarks) in the caller's thread."""
@@ -229,7 +246,6 @@ class Simulator:
         """Run paced until :meth:`stop` (or Ctrl-C in the caller). ``on_status(sim)`` is called
         every ``status_period`` wall seconds."""
         self._stop.clear()
-        socks = [e.sock for e in self.endpoints]
         tick_dt = self.physics.dt * self.substeps
         wall0, sim0 = time.monotonic(), self.time
         self.wall_start = wall0
@@ -245,8 +261,7 @@ class Simulator:
                     wall0 -= target - now - 0.2
                     target = now + 0.2
                 while target - now > 0.0005 and not self._stop.is_set():
-                    ready, _, _ = select.select(socks, [], [], target - now)
-                    if ready:
+                    if self._poller.poll(target - now):
                         with self.lock:
                             self.receive()
                     now = time.monotonic()
@@ -275,6 +290,8 @@ class Simulator:
         for e in self.endpoints:
             e.close()
         self.endpoints = []
+        if getattr(self, "_poller", None) is not None:
+            self._poller.close()
         if getattr(self, "physics", None) is not None:
             self.physics.close()
 

@@ -7,8 +7,6 @@ SET_MESSAGE_INTERVAL changes them per drone.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -35,7 +33,8 @@ PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 
 
 class Snapshot:
-    """Every telemetry quantity of all drones at one instant, vectorized, MAVLink units."""
+    """Every telemetry quantity of all drones at one instant, computed vectorized and kept as
+    Python lists (cheap to index and pack), MAVLink units."""
 
     def __init__(self, sim):
         ph, ap = sim.physics, sim.autopilot
@@ -43,20 +42,30 @@ class Snapshot:
         self.time_boot_ms = int(t * 1000) & 0xFFFFFFFF
         self.time_usec = int(t * 1e6)
         rel = ph.pos - sim.homes
-        self.pos_ned = frames.enu_to_ned(rel)
-        self.vel_ned = frames.enu_to_ned(ph.vel)
-        self.roll, self.pitch, self.yaw = frames.euler_frd_ned(ph.rot)
-        self.rates = frames.rates_flu_to_frd(ph.omega_body)
+        vel_ned = frames.enu_to_ned(ph.vel)
+        self.pos_ned = frames.enu_to_ned(rel).tolist()
+        self.vel_ned = vel_ned.tolist()
+        roll, pitch, yaw = frames.euler_frd_ned(ph.rot)
+        self.att = np.stack([roll, pitch, yaw], axis=1).tolist()
+        self.rates = frames.rates_flu_to_frd(ph.omega_body).tolist()
         world = ph.pos
         if sim.gps_noise > 0:
             world = world + sim.rng.normal(0.0, sim.gps_noise, world.shape)
-        self.lat, self.lon, self.alt = sim.origin.to_geodetic(world)
-        self.rel_alt = world[:, 2] - sim.homes[:, 2]
-        self.hdg = np.mod(np.degrees(self.yaw), 360.0)
-        self.remaining = ap.battery_remaining()
-        self.voltage = 3.0 + 1.2 * self.remaining           # 1S LiPo, linear is close enough here
-        self.current = ap.current_a
-        self.used = ap.used_mah
+        lat, lon, alt = sim.origin.to_geodetic(world)
+        hdg = np.mod(np.degrees(yaw), 360.0)
+        rel_alt = world[:, 2] - sim.homes[:, 2]
+        vel_cm = np.rint(vel_ned * 100)
+        # GLOBAL_POSITION_INT / GPS_RAW_INT integer fields, one row per drone.
+        self.gpi = np.stack([np.rint(lat * 1e7), np.rint(lon * 1e7), np.rint(alt * 1000),
+                             np.rint(rel_alt * 1000), vel_cm[:, 0], vel_cm[:, 1], vel_cm[:, 2],
+                             np.rint(hdg * 100) % 36000], axis=1).astype(np.int64).tolist()
+        ground = np.hypot(vel_ned[:, 0], vel_ned[:, 1])
+        cog = np.mod(np.degrees(np.arctan2(vel_ned[:, 1], vel_ned[:, 0])), 360.0)
+        self.gps = np.stack([np.rint(ground * 100), np.rint(cog * 100) % 36000], axis=1).astype(np.int64).tolist()
+        remaining = ap.battery_remaining()
+        voltage = 3.0 + 1.2 * remaining                      # 1S LiPo, linear is close enough here
+        self.battery = np.stack([np.rint(voltage * 1000), np.rint(ap.current_a * 100),
+                                 np.rint(remaining * 100), np.rint(ap.used_mah)], axis=1).astype(np.int64).tolist()
 
 
 def _i(x) -> int:
@@ -94,13 +103,13 @@ class Streams:
         return -1 if not np.isfinite(v) else int(v * 1e6)
 
     def tick(self, t: float, endpoints, alive: np.ndarray) -> None:
-        due = (self.next_due <= t) & alive[:, None]
+        due = (self.next_due <= t + 1e-6) & alive[:, None]
         if not due.any():
             return
         snap = Snapshot(self.sim)
         ii, kk = np.nonzero(due)
         nxt = self.next_due[ii, kk] + self.interval[ii, kk]
-        self.next_due[ii, kk] = np.where(nxt <= t, t + self.interval[ii, kk], nxt)
+        self.next_due[ii, kk] = np.where(nxt <= t + 1e-6, t + self.interval[ii, kk], nxt)
         for i, k in zip(ii.tolist(), kk.tolist()):
             endpoints[i].send(build(self.sim, snap, i, self.ids[k]))
 
@@ -130,50 +139,77 @@ def landed_state(ap, i: int) -> int:
     return mavlink.MAV_LANDED_STATE_IN_AIR
 
 
-def build(sim, s: Snapshot, i: int, msgid: int):
-    """The message ``msgid`` for drone i from snapshot ``s``."""
+def _attitude(sim, s, i):
+    a, r = s.att[i], s.rates[i]
+    return mavlink.MAVLink_attitude_message(s.time_boot_ms, a[0], a[1], a[2], r[0], r[1], r[2])
+
+
+def _local_position(sim, s, i):
+    p, v = s.pos_ned[i], s.vel_ned[i]
+    return mavlink.MAVLink_local_position_ned_message(s.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+
+
+def _global_position(sim, s, i):
+    return mavlink.MAVLink_global_position_int_message(s.time_boot_ms, *s.gpi[i])
+
+
+def _gps_raw(sim, s, i):
+    g, (vel, cog) = s.gpi[i], s.gps[i]
+    return mavlink.MAVLink_gps_raw_int_message(s.time_usec, mavlink.GPS_FIX_TYPE_3D_FIX, g[0], g[1], g[2],
+                                               80, 120, vel, cog, 12)
+
+
+def _sys_status(sim, s, i):
     ap = sim.autopilot
-    if msgid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-        return heartbeat(sim, i)
-    if msgid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-        r = s.rates[i]
-        return mavlink.MAVLink_attitude_message(s.time_boot_ms, s.roll[i], s.pitch[i], s.yaw[i], r[0], r[1], r[2])
-    if msgid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        p, v = s.pos_ned[i], s.vel_ned[i]
-        return mavlink.MAVLink_local_position_ned_message(s.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
-    if msgid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-        v = s.vel_ned[i] * 100
-        return mavlink.MAVLink_global_position_int_message(
-            s.time_boot_ms, _i(s.lat[i] * 1e7), _i(s.lon[i] * 1e7), _i(s.alt[i] * 1000),
-            _i(s.rel_alt[i] * 1000), _i(v[0]), _i(v[1]), _i(v[2]), _i(s.hdg[i] * 100) % 36000)
-    if msgid == mavlink.MAVLINK_MSG_ID_GPS_RAW_INT:
-        v = s.vel_ned[i]
-        cog = math.degrees(math.atan2(v[1], v[0])) % 360.0
-        return mavlink.MAVLink_gps_raw_int_message(
-            s.time_usec, mavlink.GPS_FIX_TYPE_3D_FIX, _i(s.lat[i] * 1e7), _i(s.lon[i] * 1e7),
-            _i(s.alt[i] * 1000), 80, 120, _i(math.hypot(v[0], v[1]) * 100), _i(cog * 100) % 36000, 12)
-    if msgid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
-        health = SENSORS | (PREARM if ap.landed[i] and not ap.dead[i] else 0)
-        return mavlink.MAVLink_sys_status_message(
-            SENSORS | PREARM, SENSORS | PREARM, health, 250, _i(s.voltage[i] * 1000),
-            _i(s.current[i] * 100), _i(s.remaining[i] * 100), 0, 0, 0, 0, 0, 0)
-    if msgid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed_state(ap, i))
-    if msgid == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
-        cells = [_i(s.voltage[i] * 1000)] + [65535] * 9
-        return mavlink.MAVLink_battery_status_message(
-            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells,
-            _i(s.current[i] * 100), _i(s.used[i]), -1, _i(s.remaining[i] * 100))
-    if msgid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
-        lat, lon, alt = sim.origin.to_geodetic(sim.homes[i])
-        return mavlink.MAVLink_home_position_message(
-            _i(lat * 1e7), _i(lon * 1e7), _i(alt * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
-            0.0, 0.0, 0.0, s.time_usec)
-    if msgid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-        caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
-        version = (1 << 24) | (15 << 16) | (0 << 8) | 255   # 1.15.0 release, PX4 style
-        return mavlink.MAVLink_autopilot_version_message(
-            caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1000 + i, [0] * 18)
-    return None
+    mv, ca, pct, _ = s.battery[i]
+    health = SENSORS | (PREARM if ap.landed[i] and not ap.dead[i] else 0)
+    return mavlink.MAVLink_sys_status_message(SENSORS | PREARM, SENSORS | PREARM, health, 250, mv, ca, pct,
+                                              0, 0, 0, 0, 0, 0)
+
+
+def _extended_sys_state(sim, s, i):
+    return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                                      landed_state(sim.autopilot, i))
+
+
+def _battery(sim, s, i):
+    mv, ca, pct, used = s.battery[i]
+    return mavlink.MAVLink_battery_status_message(
+        0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, [mv] + [65535] * 9,
+        ca, used, -1, pct)
+
+
+def _home(sim, s, i):
+    lat, lon, alt = sim.origin.to_geodetic(sim.homes[i])
+    return mavlink.MAVLink_home_position_message(
+        _i(lat * 1e7), _i(lon * 1e7), _i(alt * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+        0.0, 0.0, 0.0, s.time_usec)
+
+
+def _autopilot_version(sim, s, i):
+    caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+    version = (1 << 24) | (15 << 16) | (0 << 8) | 255   # 1.15.0 release, PX4 style
+    return mavlink.MAVLink_autopilot_version_message(
+        caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1000 + i, [0] * 18)
+
+
+BUILDERS = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: lambda sim, s, i: heartbeat(sim, i),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: _attitude,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _local_position,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _global_position,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: _gps_raw,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: _sys_status,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _extended_sys_state,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _battery,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: _home,
+    mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _autopilot_version,
+}
+
+
+def build(sim, s: Snapshot, i: int, msgid: int):
+    """The message ``msgid`` for drone i from snapshot ``s`` (None if not one we build)."""
+    fn = BUILDERS.get(msgid)
+    return None if fn is None else fn(sim, s, i)
