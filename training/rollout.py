@@ -12,18 +12,11 @@ from dataclasses import dataclass
 
 import torch
 
+from consdecaf.models.base import gather_senders
 from consdecaf.observation import Observation
 
 # Observation fields kept per step (global_obs is the CE label; own_message the sent messages).
 OBS_FIELDS = ("own", "neighbours", "visible", "distance", "neighbour_index", "active", "own_message", "global_obs")
-
-
-def gather_messages(own_message: torch.Tensor, neighbour_index: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
-    """Received messages ``(B, A, K, M)`` from every agent's sent message ``(B, A, M)``, exactly as
-    ``build_observation`` places them (nearest neighbour first, zeros where not visible)."""
-    B = own_message.shape[0]
-    batch = torch.arange(B, device=own_message.device).view(B, 1, 1)
-    return own_message[batch, neighbour_index.clamp(min=0)] * visible.unsqueeze(-1).to(own_message.dtype)
 
 
 def observation_from(fields: dict[str, torch.Tensor], message_size: int) -> Observation:
@@ -31,7 +24,7 @@ def observation_from(fields: dict[str, torch.Tensor], message_size: int) -> Obse
     messages = own_message = None
     if message_size:
         own_message = fields["own_message"]
-        messages = gather_messages(own_message, fields["neighbour_index"], fields["visible"])
+        messages = gather_senders(own_message, fields["neighbour_index"], fields["visible"])
     return Observation(own=fields["own"], neighbours=fields["neighbours"], visible=fields["visible"],
                        distance=fields["distance"], neighbour_index=fields["neighbour_index"],
                        active=fields["active"], messages=messages, own_message=own_message,

@@ -39,11 +39,30 @@ def register(sub) -> None:
     sim.add_argument("--json", action="store_true", help="print JSON instead of a table")
     sim.set_defaults(func=_run_sim)
 
+    train = bench.add_parser("train", help="training agent-samples/s (rollout + update) vs plain MAPPO")
+    train.add_argument("--algo", type=lambda t: [a for a in t.split(",") if a], default=["consmac"],
+                       help="comma-separated algorithms (default consmac; mappo is always the baseline)")
+    train.add_argument("--agents", type=int, default=7, help="active agents (default 7)")
+    train.add_argument("--num-envs", type=int, default=32, help="parallel episodes (default 32)")
+    train.add_argument("--episode-length", type=int, default=100, help="steps per rollout (default 100)")
+    train.add_argument("--hidden", type=int, default=64, help="hidden size (default 64, the CPU preset)")
+    train.add_argument("--message-size", type=int, default=64, help="message size (default 64, the CPU preset)")
+    train.add_argument("--updates", type=int, default=2, help="timed updates after one warm-up (default 2)")
+    train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    train.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    train.set_defaults(func=_run_train)
+
 
 def _run_env(args) -> int:
     from training.bench import bench_env
 
     return bench_env(args)
+
+
+def _run_train(args) -> int:
+    from training.bench_train import bench_train
+
+    return bench_train(args)
 
 
 def _run_sim(args) -> int:

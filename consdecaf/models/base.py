@@ -96,6 +96,22 @@ class FormationModel(nn.Module):
         vis = obs.visible.unsqueeze(-1).to(obs.messages.dtype)
         return obs.own_message * obs.active.unsqueeze(-1).to(obs.own.dtype), obs.messages * vis
 
+    def project_received(self, obs: Observation, weight: torch.Tensor) -> torch.Tensor:
+        """``F.linear(received neighbour messages, weight)`` ``(B, A, K, out)``.
+
+        When the batch holds whole swarms (training), every sender's message is projected once and
+        gathered for its receivers — the same numbers as projecting each received copy, K times
+        cheaper. A single drone (flight) projects the copies it received."""
+        B, A = obs.active.shape
+        if obs.messages is None:
+            return obs.own.new_zeros(B, A, self.n_max - 1, weight.shape[0])
+        if obs.own_message is not None and A > 1 and int(obs.neighbour_index.max()) < A:
+            # no visibility multiply: the attention mask gives invisible keys exactly zero weight
+            sent = nn.functional.linear(obs.own_message, weight)
+            batch = torch.arange(B, device=sent.device).view(B, 1, 1)
+            return sent[batch, obs.neighbour_index.clamp(min=0)]
+        return nn.functional.linear(self.received_messages(obs)[1], weight)
+
     def token_mask(self, obs: Observation) -> torch.Tensor:
         """``(B, A, 1 + K)`` keys the attention may look at: the agent itself and visible neighbours."""
         own = torch.ones_like(obs.visible[..., :1])
@@ -119,31 +135,44 @@ class FormationModel(nn.Module):
 class MaskedAttention(nn.Module):
     """Multi-head attention (eq. 10) of the agent's own token over its ``1 + K`` tokens.
 
-    ``tokens (N, T, D)``, ``mask (N, T)`` bool (token 0 is the agent itself, always valid).
     Only the own token's query is computed: that row is the agent's aggregated vector ``h``.
-    Batched matmuls over all ``N = B * A`` agents at once; masked keys get ``-inf`` scores.
+    ``attend`` works on projected ``q (N, inner)``, ``k, v (N, T, inner)`` and ``mask (N, T)``
+    (token 0 is the agent itself, always valid; masked keys get ``-inf``). With at most 8 tokens,
+    broadcast multiply-and-sum beats tiny batched matmuls and needs no transposes. Models project
+    the tokens themselves (``w_q``, ``w_k``, ``w_v`` hold the weights) so that a neighbour's
+    message is projected once per sender, not once per receiver (``FormationModel.project_received``).
     """
 
     def __init__(self, dim: int, out: int, heads: int, query_dim: int | None = None):
         super().__init__()
         self.heads = heads
         self.head_dim = max(1, out // heads)
-        inner = self.head_dim * heads
+        self.inner = inner = self.head_dim * heads
         self.w_q = layer_init(nn.Linear(query_dim or dim, inner), 1.0)
         self.w_k = layer_init(nn.Linear(dim, inner), 1.0)
         self.w_v = layer_init(nn.Linear(dim, inner), 1.0)
         self.w_o = layer_init(nn.Linear(inner, out), 1.0)
 
-    def forward(self, query: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        N, T, _ = tokens.shape
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        N, T, _ = k.shape
         H, dh = self.heads, self.head_dim
-        q = self.w_q(query).view(N, H, 1, dh)
-        k = self.w_k(tokens).view(N, T, H, dh).transpose(1, 2)
-        v = self.w_v(tokens).view(N, T, H, dh).transpose(1, 2)
-        scores = (q @ k.transpose(-1, -2)) / math.sqrt(dh)  # (N, H, 1, T), ε = head size
-        scores = scores.masked_fill(~mask.view(N, 1, 1, T), float("-inf"))
-        heads = torch.softmax(scores, dim=-1) @ v  # (N, H, 1, dh)
-        return self.w_o(heads.reshape(N, H * dh))
+        k, v = k.view(N, T, H, dh), v.view(N, T, H, dh)
+        scores = (q.view(N, 1, H, dh) * k).sum(-1) / math.sqrt(dh)  # (N, T, H); ε = head size
+        scores = scores.masked_fill(~mask.view(N, T, 1), float("-inf"))
+        weights = torch.softmax(scores, dim=1).unsqueeze(-1)  # (N, T, H, 1)
+        return self.w_o((weights * v).sum(1).reshape(N, H * dh))
+
+    def forward(self, query: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Plain form: ``query (N, Dq)``, ``tokens (N, T, D)``."""
+        return self.attend(self.w_q(query), self.w_k(tokens), self.w_v(tokens), mask)
+
+
+def gather_senders(sent: torch.Tensor, neighbour_index: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """Rows of ``sent (B, A, F)`` for each agent's neighbours: ``(B, A, K, F)``, zeros where not
+    visible — exactly how ``build_observation`` places received messages."""
+    B = sent.shape[0]
+    batch = torch.arange(B, device=sent.device).view(B, 1, 1)
+    return sent[batch, neighbour_index.clamp(min=0)] * visible.unsqueeze(-1).to(sent.dtype)
 
 
 def consensus_loss(global_estimate: torch.Tensor, obs: Observation) -> torch.Tensor:

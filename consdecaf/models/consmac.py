@@ -53,12 +53,9 @@ class ConsMAC(FormationModel):
         o = self.encode_observation(obs, agent_index)  # (B, A, O)
         own_msg, nbr_msgs = self.received_messages(obs)
         # CE: eqs. (7)-(11)
-        distance = torch.cat([torch.zeros_like(obs.distance[..., :1]), obs.distance], dim=-1)
-        phi = self.distance_encoder(distance.unsqueeze(-1))  # (B, A, 1+K, D)
         mem = self.memory_updater(torch.cat([own_msg, o], dim=-1))  # eq. (7)
-        messages = torch.cat([mem.unsqueeze(2), nbr_msgs], dim=2)  # (B, A, 1+K, M)
-        tokens = torch.cat([messages, phi], dim=-1).view(B * A, 1 + K, -1)  # eq. (8)
-        h = self.attention(tokens[:, 0], tokens, self.token_mask(obs).view(B * A, 1 + K)).view(B, A, M)
+        h = self.attention.attend(*self._project_tokens(obs, mem), self.token_mask(obs).view(B * A, 1 + K))
+        h = h.view(B, A, M)
         estimate = None
         if self.global_estimator is not None:
             estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
@@ -68,6 +65,29 @@ class ConsMAC(FormationModel):
         next_message = self.observation_encoder(o) + w * h_pe  # eq. (14)
         action_mean = self.executor(next_message)  # eq. (15)
         return self.finish(obs, action_mean, next_message, h, estimate)
+
+    def _project_tokens(self, obs: Observation, mem: torch.Tensor):
+        """q, k, v of the eq. (8) tokens ``[m'_i0 || Φ_0], [m_ij || Φ_dj]`` without building them.
+
+        The projections are linear in the token, so ``W [m || Φ] = W_m m + W_Φ Φ``; and the distance
+        encoder is one linear layer, ``Φ(d) = W_d d + b_d``, so ``W_Φ Φ(d) = d (W_Φ W_d) + W_Φ b_d``.
+        Neighbour messages are projected once per sender (``project_received``)."""
+        B, A, M = mem.shape
+        K = self.n_max - 1
+        de, att = self.distance_encoder, self.attention
+        d = torch.cat([torch.zeros_like(obs.distance[..., :1]), obs.distance], dim=-1).unsqueeze(-1)  # (B, A, 1+K, 1)
+
+        def project(layer, neighbours: bool):
+            w_m, w_phi = layer.weight[:, :M], layer.weight[:, M:]
+            slope = (w_phi @ de.weight).squeeze(-1)  # (inner,)
+            offset = w_phi @ de.bias + layer.bias
+            own = nn.functional.linear(mem, w_m).unsqueeze(2)
+            if not neighbours:
+                return (own.squeeze(2) + offset).view(B * A, -1)  # query: own token, d = 0
+            msgs = torch.cat([own, self.project_received(obs, w_m)], dim=2)  # (B, A, 1+K, inner)
+            return (msgs + d * slope + offset).view(B * A, 1 + K, -1)
+
+        return project(att.w_q, False), project(att.w_k, True), project(att.w_v, True)
 
     def auxiliary_loss(self, global_estimate, obs):
         return None if global_estimate is None else consensus_loss(global_estimate, obs)

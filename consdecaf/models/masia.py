@@ -11,6 +11,7 @@ trains a decoder to rebuild the joint observation (here the global observation `
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 from consdecaf.observation import Observation
 
@@ -31,9 +32,14 @@ class MASIA(FormationModel):
         K, M = self.n_max - 1, self.message_size
         o = self.encode_observation(obs, agent_index)
         own = self.message_encoder(o)
-        _, nbr_msgs = self.received_messages(obs)
-        tokens = torch.cat([own.unsqueeze(2), nbr_msgs], dim=2).view(B * A, 1 + K, M)
-        z = self.aggregator(tokens[:, 0], tokens, self.token_mask(obs).view(B * A, 1 + K)).view(B, A, M)
+        att = self.aggregator
+
+        def tokens(layer):
+            received = self.project_received(obs, layer.weight) + layer.bias
+            return torch.cat([layer(own).unsqueeze(2), received], dim=2).view(B * A, 1 + K, -1)
+
+        z = att.attend(att.w_q(own).view(B * A, -1), tokens(att.w_k), tokens(att.w_v),
+                       self.token_mask(obs).view(B * A, 1 + K)).view(B, A, M)
         action_mean = self.actor(torch.cat([o, z], dim=-1))
         return self.finish(obs, action_mean, own, z, self.decoder(z))
 

@@ -39,9 +39,19 @@ class TarMAC(FormationModel):
         B, A = obs.active.shape
         K, M = self.n_max - 1, self.message_size
         e = self.observation_encoder(self.encode_observation(obs, agent_index))
-        own_msg, nbr_msgs = self.received_messages(obs)
-        tokens = torch.cat([own_msg.unsqueeze(2), nbr_msgs], dim=2).view(B * A, 1 + K, M)
-        c = self.attention(e.view(B * A, -1), tokens, self.token_mask(obs).view(B * A, 1 + K)).view(B, A, -1)
+        own_msg, _ = self.received_messages(obs)
+        att, ks = self.attention, self.key_size
+        # keys from the signature part of each message, values from the value part
+        w_k = nn.functional.pad(att.w_k.weight[:, :ks], (0, M - ks))
+        w_v = nn.functional.pad(att.w_v.weight[:, ks:], (ks, 0))
+
+        def tokens(weight, bias):
+            own = nn.functional.linear(own_msg, weight).unsqueeze(2)
+            return (torch.cat([own, self.project_received(obs, weight)], dim=2) + bias).view(B * A, 1 + K, -1)
+
+        q = att.w_q(e).view(B * A, -1)
+        c = att.attend(q, tokens(w_k, att.w_k.bias), tokens(w_v, att.w_v.bias),
+                       self.token_mask(obs).view(B * A, 1 + K)).view(B, A, -1)
         z = torch.tanh(self.state_encoder(torch.cat([e, c], dim=-1)))
         estimate = None
         if self.global_estimator is not None:

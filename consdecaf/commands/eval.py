@@ -1,0 +1,67 @@
+"""``consdecaf eval CKPT``: the paper's evaluation protocol (50 episodes) for a policy file."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from consdecaf.cli import CliError
+
+ROWS = (("return", "mean return", "{:.1f}"), ("success_rate", "success rate", "{:.0%}"),
+        ("formed_rate", "formed at some step", "{:.0%}"), ("time_to_form_s", "time to form (s)", "{:.1f}"),
+        ("distance_per_agent_m", "distance per agent (m)", "{:.2f}"),
+        ("collisions", "collisions / episode", "{:.2f}"), ("collision_steps", "collision pair-steps / episode", "{:.2f}"),
+        ("final_hd", "final Hausdorff distance (m)", "{:.3f}"),
+        ("final_distance_to_destination", "final centroid error (m)", "{:.2f}"))
+
+
+def register(sub) -> None:
+    parser = sub.add_parser("eval", help="evaluate a policy file (mean return, success, time to form, ...)")
+    parser.add_argument("checkpoint", metavar="CKPT", help="policy file (policy.pt, best.pt) or a run directory")
+    parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default 50, paper protocol)")
+    parser.add_argument("--agents", type=int, default=None, help="active agents (default: the training range)")
+    parser.add_argument("--delta-obs", type=float, default=None, help="override the observation range (m)")
+    parser.add_argument("--seed", type=int, default=12345, help="evaluation seed (default 12345)")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    import torch
+
+    from consdecaf.policy import PolicyError, load_policy
+    from training.env import EnvConfig
+    from training.evaluate import evaluate
+
+    torch.set_num_threads(1)
+    path = Path(args.checkpoint)
+    if path.is_dir():
+        path = path / "policy.pt"
+    if args.episodes < 1:
+        raise CliError(f"--episodes must be >= 1, got {args.episodes}")
+    try:
+        policy = load_policy(path)
+    except PolicyError as exc:
+        raise CliError(str(exc)) from None
+    env = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.env_config.items()}
+    if args.delta_obs is not None:
+        env["delta_obs"] = args.delta_obs
+    if args.agents is not None and not 2 <= args.agents <= env["n_max"]:
+        raise CliError(f"--agents must be between 2 and the policy's n_max={env['n_max']}, got {args.agents}")
+    try:
+        env_config = EnvConfig(**env)
+    except (TypeError, ValueError) as exc:
+        raise CliError(f"{path}: unusable environment config in the policy ({exc})") from None
+    result = evaluate(policy.model, env_config, policy.action_scale, args.episodes, args.agents, seed=args.seed)
+    result["policy"] = str(path)
+    result["algo"] = policy.algo
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"{path}  ({policy.algo}, agents {result['agents']}, delta_obs {env_config.delta_obs:g} m, "
+          f"{args.episodes} episodes)")
+    for key, label, fmt in ROWS:
+        value = result[key]
+        print(f"  {label:<32} {'-' if isinstance(value, float) and math.isnan(value) else fmt.format(value)}")
+    return 0

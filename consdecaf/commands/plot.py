@@ -1,0 +1,31 @@
+"""``consdecaf plot curves RUN_DIR...``: learning curves, mean and spread over seeds, as PNG."""
+
+from __future__ import annotations
+
+from consdecaf.cli import CliError
+
+
+def register(sub) -> None:
+    parser = sub.add_parser("plot", help="plots of training runs")
+    what = parser.add_subparsers(dest="plot", metavar="WHAT", required=True)
+    curves = what.add_parser("curves", help="learning curves of run directories (metrics.csv), grouped by label")
+    curves.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories written by `consdecaf train`")
+    curves.add_argument("--out", default="curves.png", help="output PNG (default curves.png)")
+    curves.add_argument("--metric", default="eval_success",
+                        help="metrics.csv column to plot (default eval_success; e.g. return, success, eval_return)")
+    curves.add_argument("--x", default="wall_s", choices=("wall_s", "update", "agent_steps"), help="x axis (default wall_s)")
+    curves.add_argument("--label", default="algo",
+                        help="group runs by this config field (default algo); runs of one group are seeds")
+    curves.add_argument("--title", default=None, help="figure title")
+    curves.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from training.plots import PlotError, plot_curves
+
+    try:
+        groups = plot_curves(args.runs, args.out, metric=args.metric, x=args.x, label=args.label, title=args.title)
+    except PlotError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {args.out}: " + ", ".join(f"{k} ({n} runs)" for k, n in groups.items()))
+    return 0

@@ -1,0 +1,91 @@
+"""Learning curves from run directories (``metrics.csv`` + ``config.toml``), mean and spread over seeds."""
+
+from __future__ import annotations
+
+import csv
+import math
+import tomllib
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+
+class PlotError(ValueError):
+    pass
+
+
+def read_run(run: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """``(config dict, {column: array})`` of one run directory."""
+    run = Path(run)
+    if not (run / "metrics.csv").is_file():
+        raise PlotError(f"{run}: no metrics.csv (is it a `consdecaf train --out` directory?)")
+    config = {}
+    if (run / "config.toml").is_file():
+        config = tomllib.loads((run / "config.toml").read_text())
+    with open(run / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise PlotError(f"{run}: metrics.csv has no rows yet")
+    cols = {k: np.array([float(r[k]) if r.get(k) not in (None, "") else math.nan for r in rows]) for k in rows[0]}
+    return config, cols
+
+
+def _label(config: dict, key: str) -> str:
+    for table in (config, config.get("env", {}), config.get("model", {})):
+        if key in table:
+            return str(table[key])
+    return "?"
+
+
+def curve_groups(runs, metric: str, x: str, label: str):
+    """``{label: [(x, y), ...]}`` with NaN rows of ``metric`` dropped."""
+    groups = defaultdict(list)
+    for run in runs:
+        config, cols = read_run(run)
+        if metric not in cols:
+            raise PlotError(f"{run}: metrics.csv has no column {metric!r}; columns: {', '.join(cols)}")
+        keep = ~np.isnan(cols[metric])
+        if keep.any():
+            groups[_label(config, label)].append((cols[x][keep], cols[metric][keep]))
+    return groups
+
+
+def mean_spread(curves, points: int = 100):
+    """Interpolate every seed's curve onto a common x grid (up to the shortest run): mean, min, max."""
+    hi = min(c[0][-1] for c in curves)
+    lo = max(c[0][0] for c in curves)
+    grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
+    ys = np.stack([np.interp(grid, cx, cy) for cx, cy in curves])
+    return grid, ys.mean(0), ys.min(0), ys.max(0)
+
+
+def plot_curves(runs, out: str, metric: str = "eval_success", x: str = "wall_s", label: str = "algo",
+                title: str | None = None, ax=None) -> dict[str, int]:
+    """Draw one line per label (mean over its runs) with a min–max band; returns runs per label."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = curve_groups(runs, metric, x, label)
+    if not groups:
+        raise PlotError(f"no run has values in column {metric!r} yet")
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name, curves in sorted(groups.items()):
+        grid, mean, low, high = mean_spread(curves)
+        line, = ax.plot(grid / (60.0 if x == "wall_s" else 1.0), mean, label=f"{name} (n={len(curves)})")
+        ax.fill_between(grid / (60.0 if x == "wall_s" else 1.0), low, high, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel({"wall_s": "wall clock (min)", "update": "update", "agent_steps": "agent steps"}[x])
+    ax.set_ylabel(metric)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    if own:
+        fig.tight_layout()
+        fig.savefig(out, dpi=120)
+        plt.close(fig)
+    return {k: len(v) for k, v in groups.items()}
