@@ -1,0 +1,97 @@
+from dataclasses import asdict
+
+import pytest
+import torch
+
+from consdecaf.cli import main
+from consdecaf.models import ModelConfig, build_model
+from consdecaf.policy import load_policy, save_policy
+from training.distill import DistillConfig, DistillError, collect_replay, distill, load_teachers
+from training.env import EnvConfig, FormationEnv
+
+TINY = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2)
+
+
+def _teacher(tmp_path, n, algo="consmac", seed=0, model=TINY, **env):
+    torch.manual_seed(seed + n)
+    net = build_model(algo, 8, model)
+    with torch.no_grad():  # an untrained net's action head is ~0 (gain 0.01): give it something to teach
+        for p in net.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    cfg = asdict(EnvConfig(agents=(n, n), episode_length=20, **env))
+    path = tmp_path / f"{algo}_n{n}.pt"
+    save_policy(path, net, algo, cfg, action_scale=cfg["accel_limit"])
+    return str(path)
+
+
+@pytest.mark.parametrize("algo", ["consmac", "mappo"])
+def test_distillation_reduces_mse_and_student_loads(tmp_path, algo):
+    teachers = {n: _teacher(tmp_path, n, algo) for n in (5, 6)}
+    cfg = DistillConfig(teachers=teachers, sizes=(5, 6), steps_per_teacher=600, num_envs=8, iterations=300,
+                        batch=100, lr=2e-3)
+    out = tmp_path / "student.pt"
+    result = distill(cfg, str(out), progress_bar=False)
+    assert result["loss_last_100"] < 0.7 * result["loss_first_100"]
+    assert result["final"]["action_mse"] < 0.5 * result["initial"]["action_mse"]
+    student = load_policy(out)  # the same path as teachers
+    assert student.algo == algo and student.env_config["agents"] == [5, 6]
+    if algo == "mappo":
+        assert result["final"]["h_mse"] == 0.0
+
+
+def test_replay_holds_zero_padded_teacher_inputs(tmp_path):
+    teacher = load_policy(_teacher(tmp_path, 5))
+    replay = collect_replay(teacher, 5, 200, num_envs=4, seed=0)
+    assert replay["active"].shape[1] == 8  # N_max slots
+    assert replay["active"].sum(-1).eq(5).all()
+    assert replay["active"].sum() >= 200
+    inactive = ~replay["active"]
+    assert torch.all(replay["own"][inactive] == 0) and torch.all(replay["own_message"][inactive] == 0)
+    assert torch.all(replay["u"][inactive] == 0)
+
+
+def test_teacher_and_student_see_identical_inputs_for_a_5_agent_state(tmp_path):
+    teacher = load_policy(_teacher(tmp_path, 5))
+    student = build_model("consmac", 8, TINY)
+    env = FormationEnv(EnvConfig(**{**teacher.env_config}), num_envs=3, seed=1)
+    obs = env.reset(n_agents=5)
+    assert teacher.n_max == student.n_max == env.n_max
+    assert torch.equal(teacher.model.encode_observation(obs), student.encode_observation(obs))
+
+
+def test_bad_inputs(tmp_path):
+    t5, t6 = _teacher(tmp_path, 5), _teacher(tmp_path, 6)
+    with pytest.raises(DistillError, match="no teacher for n=7"):
+        load_teachers(DistillConfig(teachers={5: t5, 6: t6}, sizes=(5, 6, 7)))
+    other = _teacher(tmp_path, 6, model=ModelConfig(hidden=32, message_size=8, distance_code=4, heads=2))
+    with pytest.raises(DistillError, match="incompatible: model config"):
+        load_teachers(DistillConfig(teachers={5: t5, 6: other}, sizes=(5, 6)))
+    far = _teacher(tmp_path, 6, algo="consmac", delta_obs=2.0)
+    with pytest.raises(DistillError, match="incompatible: delta_obs"):
+        load_teachers(DistillConfig(teachers={5: t5, 6: far}, sizes=(5, 6)))
+    with pytest.raises(DistillError, match="trained for n=6"):
+        load_teachers(DistillConfig(teachers={5: t6}, sizes=(5,)))
+    with pytest.raises(DistillError, match="empty replay"):
+        distill(DistillConfig(teachers={5: t5}, sizes=(5,), steps_per_teacher=0), str(tmp_path / "s.pt"), False)
+
+
+def test_cli_one_line_errors(tmp_path, capsys):
+    t5 = _teacher(tmp_path, 5)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a policy")
+    assert main(["distill", t5, "--sizes", "5,6", "--out", str(tmp_path / "s.pt")]) == 2
+    assert "no teacher for n=6" in capsys.readouterr().err
+    assert main(["distill", str(junk), "--out", str(tmp_path / "s.pt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "junk.pt" in err[0]
+    assert not (tmp_path / "s.pt").exists()
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    teachers = [_teacher(tmp_path, n) for n in (5, 6)]
+    out = tmp_path / "student.pt"
+    assert main(["distill", *teachers, "--sizes", "5,6", "--steps-per-teacher", "300", "--iterations", "20",
+                 "--num-envs", "4", "--eval-episodes", "4", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "student written" in text and "teacher success" in text
+    assert load_policy(out).algo == "consmac"

@@ -1,0 +1,199 @@
+"""Policy distillation (paper Sec. III-B, Algorithm 1 lines 16-21, eq. 17).
+
+One teacher per swarm size ``n`` flies its own formation in ``FormationEnv`` (``n`` active agents
+in ``n_max`` slots, so its local states are zero-padded to ``N_max`` by construction); every
+active agent's step adds one ``<z, u, h>`` tuple to the replay memory ``R``: its local state (the
+observation fields, including the messages it received), the teacher's action (the Gaussian mean)
+and the teacher's attention output ``h``. A fresh student of the same architecture is then trained
+by minimising ``||u - u_S||² + ||h - h_S||²`` over batches drawn from all teachers at once.
+For plain MAPPO (the MAPPO-AF baseline) there is no ``h`` and only the action term remains.
+
+Steps are stored as whole swarm steps (all ``n_max`` slots), because a received message is stored
+as the sender's message plus the receiver's neighbour index, exactly as in training rollouts.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from consdecaf.policy import PolicyError, load_policy, save_policy
+from training.env import EnvConfig, FormationEnv
+from training.rollout import OBS_FIELDS, observation_from
+
+
+class DistillError(ValueError):
+    """Bad distillation input (one clear line)."""
+
+
+@dataclass
+class DistillConfig:
+    """A distillation run; defaults from the paper where it gives them."""
+
+    teachers: dict[int, str] = field(default_factory=dict)  #: swarm size n -> teacher policy file
+    sizes: tuple[int, ...] = (5, 6, 7, 8)  #: sizes the student must cover (a teacher for each)
+    steps_per_teacher: int = 60_000  #: <z, u, h> tuples stored per teacher (paper: 60,000)
+    num_envs: int = 64  #: parallel episodes while collecting
+    lr: float = 2e-4  #: Adam learning rate (paper: 2e-4)
+    batch: int = 500  #: tuples per batch (paper: 500), split evenly between teachers
+    iterations: int = 3000  #: optimisation steps
+    h_coef: float = 1.0  #: weight of the attention-output term ||h - h_S||² (eq. 17)
+    seed: int = 0  #: seed of collection, sampling and the student's initialisation
+    threads: int = 1  #: torch CPU threads
+
+
+def _teacher_size(policy, path) -> int:
+    lo, hi = policy.env_config.get("agents", (None, None))
+    if lo != hi:
+        raise DistillError(f"{path}: teacher was trained on {lo}..{hi} agents, not one fixed swarm size")
+    return int(lo)
+
+
+def load_teachers(cfg: DistillConfig) -> dict[int, object]:
+    """Load and cross-check the teachers: same network, slots and range; one per size."""
+    missing = [n for n in cfg.sizes if n not in cfg.teachers]
+    if missing:
+        raise DistillError(f"no teacher for n={', '.join(map(str, missing))} "
+                           f"(sizes to cover: {', '.join(map(str, cfg.sizes))})")
+    teachers = {}
+    for n in cfg.sizes:
+        try:
+            policy = load_policy(cfg.teachers[n])
+        except PolicyError as exc:
+            raise DistillError(str(exc)) from None
+        trained_n = _teacher_size(policy, cfg.teachers[n])
+        if trained_n != n:
+            raise DistillError(f"{cfg.teachers[n]}: given as the teacher for n={n} but trained for n={trained_n}")
+        teachers[n] = policy
+    ref_n = cfg.sizes[0]
+    ref = teachers[ref_n]
+    for n, policy in teachers.items():
+        for what, a, b in (("network", policy.algo, ref.algo), ("n_max", policy.n_max, ref.n_max),
+                           ("delta_obs", policy.delta_obs, ref.delta_obs),
+                           ("accel_limit", policy.accel_limit, ref.accel_limit),
+                           ("model config", policy.model.config, ref.model.config)):
+            if a != b:
+                raise DistillError(f"teachers are incompatible: {what} is {a!r} for n={n} but {b!r} for n={ref_n}")
+    return teachers
+
+
+@torch.no_grad()
+def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int) -> dict[str, torch.Tensor]:
+    """Fly ``policy`` with ``n`` agents until ``tuples`` agent-steps are stored; whole swarm steps."""
+    if tuples < 1:
+        raise DistillError(f"steps_per_teacher must be >= 1 (an empty replay teaches nothing), got {tuples}")
+    env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n), "dropout_interval": 0})
+    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
+    obs = env.reset(n_agents=n)
+    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h")}
+    stored = 0
+    M = policy.message_size
+    while stored < tuples:
+        mean, message, h, _ = policy.model(obs)
+        for k in OBS_FIELDS:
+            v = getattr(obs, k)
+            store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, M))
+        store["u"].append(mean)
+        store["h"].append(h if h is not None else mean.new_zeros(*mean.shape[:2], 0))
+        accel = (mean * policy.action_scale).clamp(-policy.accel_limit, policy.accel_limit)
+        obs, _, _, _ = env.step(accel, message)
+        stored += num_envs * n
+    replay = {k: torch.cat(v) for k, v in store.items()}
+    keep = math.ceil(tuples / n)  # whole swarm steps holding at least `tuples` agent-steps
+    return {k: v[:keep] for k, v in replay.items()}
+
+
+def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float) -> tuple[torch.Tensor, dict]:
+    """Eq. (17), averaged over the active agents of the batch."""
+    obs = observation_from(batch, student.message_size)
+    mean, _, h, _ = student(obs)
+    act = batch["active"].to(mean.dtype)
+    count = act.sum().clamp_min(1.0)
+    action_term = ((mean - batch["u"]).square().sum(-1) * act).sum() / count
+    h_term = mean.new_zeros(())
+    if h is not None and batch["h"].shape[-1]:
+        h_term = ((h - batch["h"]).square().sum(-1) * act).sum() / count
+    return action_term + h_coef * h_term, {"action_mse": float(action_term.detach()), "h_mse": float(h_term.detach())}
+
+
+def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: str = "") -> dict:
+    """Collect the replay from every teacher, train the student, write ``out`` (a policy file)."""
+    from consdecaf.models import build_model
+
+    torch.set_num_threads(cfg.threads)
+    if cfg.batch < len(cfg.sizes):
+        raise DistillError(f"batch must hold at least one tuple per teacher, got {cfg.batch}")
+    if cfg.iterations < 1:
+        raise DistillError(f"iterations must be >= 1, got {cfg.iterations}")
+    teachers = load_teachers(cfg)
+    t0 = time.time()
+    replays = {n: collect_replay(p, n, cfg.steps_per_teacher, cfg.num_envs, cfg.seed + n) for n, p in teachers.items()}
+    collect_s = time.time() - t0
+    ref = teachers[cfg.sizes[0]]
+    torch.manual_seed(cfg.seed)
+    student = build_model(ref.algo, ref.n_max, ref.model.config)
+    optimizer = torch.optim.Adam(student.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    per_teacher = {n: max(1, round(cfg.batch / len(cfg.sizes) / n)) for n in cfg.sizes}  # swarm steps
+
+    def sample() -> dict[str, torch.Tensor]:
+        parts = []
+        for n, replay in replays.items():
+            idx = torch.randint(len(replay["u"]), (per_teacher[n],), generator=gen)
+            parts.append({k: v[idx] for k, v in replay.items()})
+        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+    with torch.no_grad():
+        first = distillation_loss(student, sample(), cfg.h_coef)[1]
+    bar = None
+    if progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.iterations, desc="distill", file=sys.stderr, dynamic_ncols=True)
+    history = []
+    for it in range(cfg.iterations):
+        loss, parts = distillation_loss(student, sample(), cfg.h_coef)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        history.append(float(loss))
+        if bar is not None:
+            bar.update(1)
+            if it % 20 == 0:
+                bar.set_postfix(loss=f"{loss.item():.4f}", u=f"{parts['action_mse']:.4f}", h=f"{parts['h_mse']:.3f}")
+    if bar is not None:
+        bar.close()
+    student.eval()
+    with torch.no_grad():
+        last = distillation_loss(student, sample(), cfg.h_coef)[1]
+    env_config = {**ref.env_config, "agents": [min(cfg.sizes), max(cfg.sizes)]}
+    metrics = {"initial": first, "final": last, "collect_s": round(collect_s, 1),
+               "train_s": round(time.time() - t0 - collect_s, 1),
+               "loss_first_100": sum(history[:100]) / len(history[:100]),
+               "loss_last_100": sum(history[-100:]) / len(history[-100:])}
+    save_policy(out, student, ref.algo, env_config, ref.action_scale, metrics,
+                {"command": command, "seed": cfg.seed, "teachers": {str(n): str(p) for n, p in cfg.teachers.items()},
+                 "steps_per_teacher": cfg.steps_per_teacher, "iterations": cfg.iterations})
+    return {"out": str(out), **metrics}
+
+
+def compare_per_size(student_path: str, teachers: dict[int, str], episodes: int = 50, seed: int = 4242) -> list[dict]:
+    """Evaluate the student and each teacher on the teacher's own swarm size (same episodes)."""
+    from training.evaluate import evaluate
+
+    student = load_policy(student_path)
+    rows = []
+    for n, path in sorted(teachers.items()):
+        teacher = load_policy(path)
+        env_cfg = EnvConfig(**{**teacher.env_config, "agents": (n, n)})
+        t = evaluate(teacher.model, env_cfg, teacher.action_scale, episodes, agents=n, seed=seed)
+        s = evaluate(student.model, env_cfg, student.action_scale, episodes, agents=n, seed=seed)
+        keep = s["success_rate"] / t["success_rate"] if t["success_rate"] > 0 else math.nan
+        rows.append({"n": n, "teacher_success": t["success_rate"], "student_success": s["success_rate"],
+                     "kept": keep, "teacher_collisions": t["collisions"], "student_collisions": s["collisions"],
+                     "teacher_hd": t["final_hd"], "student_hd": s["final_hd"]})
+    return rows
