@@ -160,7 +160,7 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        history.append(float(loss))
+        history.append(float(loss.detach()))
         if bar is not None:
             bar.update(1)
             if it % 20 == 0:
