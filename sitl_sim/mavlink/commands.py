@@ -127,6 +127,11 @@ class CommandHandler:
         vel_ned = pick((msg.vx, msg.vy, msg.vz), IGNORE_VEL)
         acc_ned = pick((msg.afx, msg.afy, msg.afz), IGNORE_ACC)
         yaw = None if mask & IGNORE_YAW else float(frames.yaw_ned_to_enu(msg.yaw))
+        # A field the mask says is used must be a finite number (NaN there is rejected, not "unset").
+        fields = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)
+        if any(not mask & b and not math.isfinite(v) for v, b in zip(fields, IGNORE_POS + IGNORE_VEL + IGNORE_ACC)):
+            self.rejected_setpoints[i] += 1
+            return
         ok = self.sim.autopilot.setpoint(i, home + frames.ned_to_enu(pos_ned), frames.ned_to_enu(vel_ned),
                                          frames.ned_to_enu(acc_ned), yaw)
         if not ok:
