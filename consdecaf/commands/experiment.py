@@ -1,0 +1,82 @@
+"""``consdecaf experiment {table2,adaptive}``: reproduce the paper's Table II and Fig. 5."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    parser = sub.add_parser("experiment", help="reproduce the paper's experiments into docs/results/")
+    exp = parser.add_subparsers(dest="experiment", metavar="NAME", required=True)
+
+    t2 = exp.add_parser("table2", help="Table II: HD vs PTP formation cost, with the oracle bound")
+    t2.add_argument("--sizes", default="5,6,7,8", help="swarm sizes (default 5,6,7,8)")
+    t2.add_argument("--runs-dir", default="runs/table2", help="where training runs live (reused if present)")
+    t2.add_argument("--out", default="docs/results", help="where table2.csv and table2.md go")
+    t2.add_argument("--updates", type=int, default=400, help="PPO updates per training run")
+    t2.add_argument("--time-budget", type=float, default=300.0, help="wall-clock seconds per training run (0 = none)")
+    t2.add_argument("--episodes", type=int, default=50, help="evaluation episodes (paper: 50)")
+    t2.add_argument("--seed", type=int, default=0)
+    t2.add_argument("--no-train", action="store_true", help="only evaluate existing runs")
+    t2.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a training setting, e.g. env.accel_limit=2.0 or num_envs=128 (repeatable)")
+    t2.set_defaults(func=_table2)
+
+    ad = exp.add_parser("adaptive", help="Fig. 5: drop-outs 8 -> 5, Cons-DecAF vs MAPPO-AF")
+    ad.add_argument("--consdecaf", default="bundled", help="Cons-DecAF student policy (default: the bundled one)")
+    ad.add_argument("--mappo-af", required=False, help="MAPPO-AF student policy")
+    ad.add_argument("--episodes", type=int, default=100)
+    ad.add_argument("--interval", type=int, default=100, help="steps between drop-outs (paper: 100)")
+    ad.add_argument("--seed", type=int, default=2024)
+    ad.add_argument("--out", default="docs/results")
+    ad.set_defaults(func=_adaptive)
+
+
+def _parse_set(items):
+    import tomllib
+
+    from consdecaf.cli import CliError
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise CliError(f"--set must look like KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = value
+    return out
+
+
+def _table2(args) -> int:
+    from consdecaf.cli import CliError
+    from consdecaf.policy import PolicyError
+    from training.config import ConfigError
+    from training.experiments.table2 import run_table2
+
+    try:
+        sizes = tuple(int(s) for s in args.sizes.split(","))
+    except ValueError:
+        raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
+    try:
+        run_table2(args.runs_dir, args.out, sizes, updates=args.updates, time_budget_s=args.time_budget,
+                   episodes=args.episodes, seed=args.seed, train=not args.no_train, overrides=_parse_set(args.set))
+    except (ConfigError, PolicyError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {args.out}/table2.csv and {args.out}/table2.md")
+    return 0
+
+
+def _adaptive(args) -> int:
+    from consdecaf.cli import CliError
+    from consdecaf.policy import PolicyError
+    from training.experiments.adaptive import run_adaptive
+
+    policies = {"Cons-DecAF": args.consdecaf}
+    if args.mappo_af:
+        policies["MAPPO-AF"] = args.mappo_af
+    try:
+        run_adaptive(policies, args.out, args.episodes, args.interval, args.seed)
+    except PolicyError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {args.out}/adaptive.csv, adaptive_summary.md and adaptive.png")
+    return 0

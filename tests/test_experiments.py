@@ -1,0 +1,61 @@
+from dataclasses import asdict
+
+import torch
+
+from consdecaf.cli import main
+from consdecaf.models import ModelConfig, build_model
+from consdecaf.policy import load_policy, save_policy
+from training.env import EnvConfig
+from training.experiments.adaptive import adaptive_run
+
+TINY = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2)
+
+
+def _policy(tmp_path, algo="consmac", name="p.pt"):
+    torch.manual_seed(0)
+    path = tmp_path / name
+    save_policy(path, build_model(algo, 8, TINY), algo, asdict(EnvConfig(agents=(5, 8))), action_scale=0.5)
+    return path
+
+
+def test_adaptive_schedule_removes_one_per_interval_never_below_five(tmp_path):
+    res = adaptive_run(load_policy(_policy(tmp_path)), episodes=6, interval=10)
+    n = res["n_active"]  # (T, E)
+    assert n.shape == (40, 6)
+    for t in range(40):
+        step = t + 1
+        expected = max(5, 8 - step // 10)
+        assert torch.all(n[t] == expected), (step, n[t])
+    assert [s["agents"] for s in res["segments"]] == [8, 7, 6, 5]
+    assert torch.all(res["reward"] <= 0)  # -HD, best possible 0
+
+
+def test_adaptive_cli_writes_results(tmp_path, capsys):
+    a, b = _policy(tmp_path, "consmac", "a.pt"), _policy(tmp_path, "mappo", "b.pt")
+    out = tmp_path / "results"
+    assert main(["experiment", "adaptive", "--consdecaf", str(a), "--mappo-af", str(b), "--episodes", "4",
+                 "--interval", "10", "--out", str(out)]) == 0
+    for f in ("adaptive.csv", "adaptive_summary.csv", "adaptive_summary.md", "adaptive.png"):
+        assert (out / f).stat().st_size > 0
+    assert "MAPPO-AF" in (out / "adaptive_summary.md").read_text()
+
+
+def test_table2_smoke(tmp_path):
+    out, runs = tmp_path / "results", tmp_path / "runs"
+    args = ["experiment", "table2", "--sizes", "5", "--runs-dir", str(runs), "--out", str(out), "--updates", "1",
+            "--episodes", "4", "--set", "num_envs=4", "--set", "model.hidden=16", "--set", "eval_every=0",
+            "--set", "env.episode_length=20"]
+    assert main(args) == 0
+    text = (out / "table2.md").read_text()
+    assert "oracle" in text and "paper HD" in text
+    row = (out / "table2.csv").read_text().splitlines()
+    assert row[0].startswith("n,") and row[1].startswith("5,")
+    assert (runs / "hd_n5" / "policy.pt").exists() and (runs / "ptp_n5" / "policy.pt").exists()
+    # a second run reuses the trained policies
+    assert main(args[:-8] + ["--no-train"]) == 0
+
+
+def test_table2_missing_runs_is_one_line(tmp_path, capsys):
+    assert main(["experiment", "table2", "--sizes", "5", "--runs-dir", str(tmp_path), "--no-train",
+                 "--out", str(tmp_path)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -1,0 +1,70 @@
+"""Shared pieces of the experiments: deterministic episodes with per-step traces, result files."""
+
+from __future__ import annotations
+
+import csv
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from training.env import EnvConfig, FormationEnv
+
+
+@torch.no_grad()
+def run_episodes(policy, env_config: EnvConfig, episodes: int, seed: int, n_agents: int | None = None):
+    """Fly ``policy`` deterministically for one episode in each of ``episodes`` envs.
+
+    Returns ``(initial positions (E, N, 2), initial active (E, N), trace)`` where ``trace`` maps
+    each per-step info key to a ``(T, E)`` tensor, plus ``new_contacts (T, E)``: pairs of drones
+    that came closer than ``delta_safe`` at that step and were not in contact the step before.
+    """
+    T = env_config.episode_length
+    # one extra step of episode length so the last state is read before any auto-reset
+    env = FormationEnv(EnvConfig(**{**asdict(env_config), "episode_length": T + 1}), num_envs=episodes, seed=seed)
+    obs = env.reset(n_agents=n_agents)
+    init_pos, init_active = env.state.pos.clone(), env.state.active.clone()
+    keys = ("metric", "hd", "formed", "collisions", "distance_to_destination", "n_active", "travelled", "formed_at")
+    trace = {k: [] for k in (*keys, "new_contacts")}
+    prev = _contacts(env)
+    model = policy.model.eval()
+    for _ in range(T):
+        mean, message, _, _ = model(obs)
+        accel = (mean * policy.action_scale).clamp(-policy.accel_limit, policy.accel_limit)
+        obs, _, _, info = env.step(accel, message)
+        now = _contacts(env)
+        trace["new_contacts"].append((now & ~prev).sum((-1, -2)))
+        prev = now
+        for k in keys:
+            trace[k].append(info[k])
+    return init_pos, init_active, {k: torch.stack(v) for k, v in trace.items()}
+
+
+def _contacts(env) -> torch.Tensor:
+    """Pairs (i < j) of active drones closer than ``delta_safe`` now, ``(E, N, N)``."""
+    s, c = env.state, env.config
+    diff = s.pos.unsqueeze(1) - s.pos.unsqueeze(2)
+    close = diff.square().sum(-1) < c.delta_safe ** 2
+    close &= s.active.unsqueeze(1) & s.active.unsqueeze(2)
+    return torch.triu(close, diagonal=1)
+
+
+def write_csv(path: str | Path, rows: list[dict]) -> None:
+    """Write rows atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+def write_text(path: str | Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

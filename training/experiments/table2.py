@@ -1,0 +1,125 @@
+"""Table II: formation cost of Hausdorff (HD) vs point-to-point (PTP) rewards, with the oracle bound.
+
+For each swarm size n and formation metric, a plain MAPPO policy is trained (or loaded from an
+earlier run of this experiment) at ``delta_obs`` = 3 m and flown for 50 evaluation episodes. We
+report, as the paper does, the average moving distance per agent and the time steps until the
+formation is formed, and add a third row the paper lacks: the centralized oracle bound
+(``consdecaf.metrics.oracle_bound``) on the same initial positions — the mean move per drone of the
+assignment that minimises the largest move, and the rest-to-rest steps of that move under the
+acceleration limit — so each learned number has a "how far from perfect" ratio beside it.
+
+Scenario choices (ours, documented in docs/results/table2.md):
+* The table measures forming, not travelling: the destination is the spawn centre (0, 0), so the
+  distance flown is formation cost only and comparable with the oracle's pure formation move.
+* Every agent gets its one-hot slot index (``ModelConfig.agent_id``), for both metrics: under PTP
+  an agent must know which slot is its own, and HD gets the same input so only the reward differs.
+* An episode that never forms counts its full length and its whole distance.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+
+from consdecaf.metrics import oracle_bound
+from consdecaf.policy import load_policy
+from training.env import EnvConfig
+from training.experiments.common import run_episodes, write_csv, write_text
+
+PAPER = {  # paper Table II: (distance, time) for PTP and HD, n = 5..8
+    "ptp_distance": {5: 1.81, 6: 2.47, 7: 2.72, 8: 2.84}, "hd_distance": {5: 0.76, 6: 1.13, 7: 1.64, 8: 1.37},
+    "ptp_time": {5: 27.10, 6: 41.52, 7: 43.00, 8: 53.44}, "hd_time": {5: 12.62, 6: 17.26, 7: 29.02, 8: 35.72},
+}
+
+
+def train_config(n: int, metric: str, run_dir: Path, updates: int, time_budget_s: float, seed: int,
+                 overrides: dict | None = None):
+    from training.config import config_from_dict
+
+    data = {"algo": "mappo", "seed": seed, "updates": updates, "time_budget_s": time_budget_s,
+            "out": str(run_dir), "eval_every": 10, "eval_episodes": 50,
+            "env": {"agents": [n, n], "metric": metric, "delta_obs": 3.0, "destination": [0.0, 0.0]},
+            "model": {"agent_id": True}}
+    for key, value in (overrides or {}).items():
+        section, _, name = key.rpartition(".")
+        (data.setdefault(section, {}) if section else data)[name] = value
+    return config_from_dict(data)
+
+
+def formation_cost(policy, env_config: EnvConfig, n: int, episodes: int, seed: int) -> dict:
+    """Learned and oracle formation cost over the same ``episodes`` initial positions."""
+    init_pos, init_active, trace = run_episodes(policy, env_config, episodes, seed, n_agents=n)
+    T = trace["formed"].shape[0]
+    formed_at = trace["formed_at"][-1]  # first formed step, -1 if never
+    formed = formed_at > 0
+    last = torch.full_like(formed_at, T)
+    steps = torch.where(formed, formed_at, last)
+    travelled = trace["travelled"][steps - 1, torch.arange(len(steps))]  # mean per agent until formed
+    oracle = oracle_bound(init_pos.double(), mask=init_active, spacing=env_config.spacing,
+                          accel_limit=env_config.accel_limit, speed_limit=env_config.speed_limit)
+    return {"distance": float(travelled.mean()), "time_steps": float(steps.float().mean()),
+            "formed_rate": float(formed.float().mean()),
+            "oracle_distance": float(oracle["mean_distance"].mean()),
+            "oracle_time_steps": float((oracle["time"] / env_config.dt).mean()),
+            "oracle_largest_move": float(oracle["distance"].mean())}
+
+
+def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "ptp"), updates: int = 400,
+               time_budget_s: float = 300.0, episodes: int = 50, seed: int = 0, train: bool = True,
+               overrides: dict | None = None, progress_bar: bool = True, log=print) -> list[dict]:
+    """Train (or reuse) one MAPPO policy per (n, metric), evaluate, write CSV + Markdown."""
+    from training.train import train as train_run
+
+    rows = []
+    for n in sizes:
+        row = {"n": n}
+        for metric in metrics:
+            run_dir = Path(runs_dir) / f"{metric}_n{n}"
+            policy_path = run_dir / "policy.pt"
+            if not policy_path.exists():
+                if not train:
+                    raise FileNotFoundError(f"{policy_path} missing (run without --no-train to train it)")
+                cfg = train_config(n, metric, run_dir, updates, time_budget_s, seed, overrides)
+                log(f"training MAPPO with the {metric.upper()} reward for n={n} -> {run_dir}")
+                train_run(cfg, progress_bar=progress_bar, command=f"consdecaf experiment table2 (n={n}, {metric})")
+            policy = load_policy(policy_path)
+            env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n)})
+            cost = formation_cost(policy, env_cfg, n, episodes, seed=seed + 777)
+            row.update({f"{metric}_distance": cost["distance"], f"{metric}_time": cost["time_steps"],
+                        f"{metric}_formed_rate": cost["formed_rate"],
+                        f"{metric}_train_wall_s": policy.provenance.get("wall_s", math.nan)})
+            row["oracle_distance"], row["oracle_time"] = cost["oracle_distance"], cost["oracle_time_steps"]
+        for metric in metrics:
+            row[f"{metric}_distance_vs_oracle"] = row[f"{metric}_distance"] / row["oracle_distance"]
+            row[f"{metric}_time_vs_oracle"] = row[f"{metric}_time"] / row["oracle_time"]
+        rows.append(row)
+        log(f"n={n}: " + ", ".join(f"{k}={v:.3g}" for k, v in row.items() if k != "n"))
+    out = Path(out_dir)
+    write_csv(out / "table2.csv", rows)
+    write_text(out / "table2.md", markdown(rows, metrics))
+    return rows
+
+
+def markdown(rows: list[dict], metrics=("hd", "ptp")) -> str:
+    sizes = [r["n"] for r in rows]
+    head = "| | " + " | ".join(f"n = {n}" for n in sizes) + " |\n|---|" + "---:|" * len(sizes) + "\n"
+    lines = ["**Average moving distance per agent until formed (m)** — ours (ratio to the oracle)\n", head]
+    for metric in metrics:
+        cells = [f"{r[f'{metric}_distance']:.2f} ({r[f'{metric}_distance_vs_oracle']:.2f}×)" for r in rows]
+        lines.append(f"| {metric.upper()} | " + " | ".join(cells) + " |\n")
+    lines.append("| oracle | " + " | ".join(f"{r['oracle_distance']:.2f}" for r in rows) + " |\n")
+    for metric in metrics:
+        lines.append(f"| paper {metric.upper()} | " + " | ".join(f"{PAPER[f'{metric}_distance'].get(n, math.nan):.2f}" for n in sizes) + " |\n")
+    lines += ["\n**Time steps until formed** (dt = 0.1 s) — ours (ratio to the oracle)\n", head]
+    for metric in metrics:
+        cells = [f"{r[f'{metric}_time']:.1f} ({r[f'{metric}_time_vs_oracle']:.2f}×)" for r in rows]
+        lines.append(f"| {metric.upper()} | " + " | ".join(cells) + " |\n")
+    lines.append("| oracle | " + " | ".join(f"{r['oracle_time']:.1f}" for r in rows) + " |\n")
+    for metric in metrics:
+        lines.append(f"| paper {metric.upper()} | " + " | ".join(f"{PAPER[f'{metric}_time'].get(n, math.nan):.2f}" for n in sizes) + " |\n")
+    lines += ["\n**Episodes that formed at all**\n", head]
+    for metric in metrics:
+        lines.append(f"| {metric.upper()} | " + " | ".join(f"{r[f'{metric}_formed_rate']:.0%}" for r in rows) + " |\n")
+    return "".join(lines)
