@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from training.env import EnvConfig, FormationEnv
+from training.evaluate import _contacts
 
 
 @torch.no_grad()
@@ -39,15 +40,6 @@ def run_episodes(policy, env_config: EnvConfig, episodes: int, seed: int, n_agen
         for k in keys:
             trace[k].append(info[k])
     return init_pos, init_active, {k: torch.stack(v) for k, v in trace.items()}
-
-
-def _contacts(env) -> torch.Tensor:
-    """Pairs (i < j) of active drones closer than ``delta_safe`` now, ``(E, N, N)``."""
-    s, c = env.state, env.config
-    diff = s.pos.unsqueeze(1) - s.pos.unsqueeze(2)
-    close = diff.square().sum(-1) < c.delta_safe ** 2
-    close &= s.active.unsqueeze(1) & s.active.unsqueeze(2)
-    return torch.triu(close, diagonal=1)
 
 
 def write_csv(path: str | Path, rows: list[dict]) -> None:

@@ -13,7 +13,9 @@ Scenario choices (ours, documented in docs/results/table2.md):
   distance flown is formation cost only and comparable with the oracle's pure formation move.
 * Every agent gets its one-hot slot index (``ModelConfig.agent_id``), for both metrics: under PTP
   an agent must know which slot is its own, and HD gets the same input so only the reward differs.
-* An episode that never forms counts its full length and its whole distance.
+* Distance and time are averaged over the episodes that formed (HD or PTP under ``formed_tol``);
+  the share that formed is reported beside them, and each ratio to the oracle uses the oracle on
+  those same episodes.
 """
 
 from __future__ import annotations
@@ -51,18 +53,20 @@ def train_config(n: int, metric: str, run_dir: Path, updates: int, time_budget_s
 def formation_cost(policy, env_config: EnvConfig, n: int, episodes: int, seed: int) -> dict:
     """Learned and oracle formation cost over the same ``episodes`` initial positions."""
     init_pos, init_active, trace = run_episodes(policy, env_config, episodes, seed, n_agents=n)
-    T = trace["formed"].shape[0]
     formed_at = trace["formed_at"][-1]  # first formed step, -1 if never
     formed = formed_at > 0
-    last = torch.full_like(formed_at, T)
-    steps = torch.where(formed, formed_at, last)
+    steps = formed_at.clamp(min=1)
     travelled = trace["travelled"][steps - 1, torch.arange(len(steps))]  # mean per agent until formed
     oracle = oracle_bound(init_pos.double(), mask=init_active, spacing=env_config.spacing,
                           accel_limit=env_config.accel_limit, speed_limit=env_config.speed_limit)
-    return {"distance": float(travelled.mean()), "time_steps": float(steps.float().mean()),
+    o_dist, o_time = oracle["mean_distance"].float(), (oracle["time"] / env_config.dt).float()
+    nan = torch.tensor(math.nan)
+    mean = lambda x: x[formed].mean() if bool(formed.any()) else nan  # noqa: E731
+    return {"distance": float(mean(travelled)), "time_steps": float(mean(steps.float())),
             "formed_rate": float(formed.float().mean()),
-            "oracle_distance": float(oracle["mean_distance"].mean()),
-            "oracle_time_steps": float((oracle["time"] / env_config.dt).mean()),
+            "distance_vs_oracle": float(mean(travelled) / mean(o_dist)),
+            "time_vs_oracle": float(mean(steps.float()) / mean(o_time)),
+            "oracle_distance": float(o_dist.mean()), "oracle_time_steps": float(o_time.mean()),
             "oracle_largest_move": float(oracle["distance"].mean())}
 
 
@@ -89,11 +93,10 @@ def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "
             cost = formation_cost(policy, env_cfg, n, episodes, seed=seed + 777)
             row.update({f"{metric}_distance": cost["distance"], f"{metric}_time": cost["time_steps"],
                         f"{metric}_formed_rate": cost["formed_rate"],
+                        f"{metric}_distance_vs_oracle": cost["distance_vs_oracle"],
+                        f"{metric}_time_vs_oracle": cost["time_vs_oracle"],
                         f"{metric}_train_wall_s": policy.provenance.get("wall_s", math.nan)})
             row["oracle_distance"], row["oracle_time"] = cost["oracle_distance"], cost["oracle_time_steps"]
-        for metric in metrics:
-            row[f"{metric}_distance_vs_oracle"] = row[f"{metric}_distance"] / row["oracle_distance"]
-            row[f"{metric}_time_vs_oracle"] = row[f"{metric}_time"] / row["oracle_time"]
         rows.append(row)
         log(f"n={n}: " + ", ".join(f"{k}={v:.3g}" for k, v in row.items() if k != "n"))
     out = Path(out_dir)
@@ -105,21 +108,21 @@ def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "
 def markdown(rows: list[dict], metrics=("hd", "ptp")) -> str:
     sizes = [r["n"] for r in rows]
     head = "| | " + " | ".join(f"n = {n}" for n in sizes) + " |\n|---|" + "---:|" * len(sizes) + "\n"
-    lines = ["**Average moving distance per agent until formed (m)** — ours (ratio to the oracle)\n", head]
-    for metric in metrics:
-        cells = [f"{r[f'{metric}_distance']:.2f} ({r[f'{metric}_distance_vs_oracle']:.2f}×)" for r in rows]
-        lines.append(f"| {metric.upper()} | " + " | ".join(cells) + " |\n")
-    lines.append("| oracle | " + " | ".join(f"{r['oracle_distance']:.2f}" for r in rows) + " |\n")
-    for metric in metrics:
-        lines.append(f"| paper {metric.upper()} | " + " | ".join(f"{PAPER[f'{metric}_distance'].get(n, math.nan):.2f}" for n in sizes) + " |\n")
-    lines += ["\n**Time steps until formed** (dt = 0.1 s) — ours (ratio to the oracle)\n", head]
-    for metric in metrics:
-        cells = [f"{r[f'{metric}_time']:.1f} ({r[f'{metric}_time_vs_oracle']:.2f}×)" for r in rows]
-        lines.append(f"| {metric.upper()} | " + " | ".join(cells) + " |\n")
-    lines.append("| oracle | " + " | ".join(f"{r['oracle_time']:.1f}" for r in rows) + " |\n")
-    for metric in metrics:
-        lines.append(f"| paper {metric.upper()} | " + " | ".join(f"{PAPER[f'{metric}_time'].get(n, math.nan):.2f}" for n in sizes) + " |\n")
-    lines += ["\n**Episodes that formed at all**\n", head]
+
+    def block(title: str, what: str, fmt: str) -> list[str]:
+        lines = [f"\n**{title}** — ours, over episodes that formed (ratio to the oracle)\n\n", head]
+        for metric in metrics:
+            cells = [f"{r[f'{metric}_{what}']:{fmt}} ({r[f'{metric}_{what}_vs_oracle']:.2f}×)" for r in rows]
+            lines.append(f"| {metric.upper()} | " + " | ".join(cells) + " |\n")
+        lines.append("| oracle | " + " | ".join(f"{r[f'oracle_{what}']:{fmt}}" for r in rows) + " |\n")
+        for metric in metrics:
+            paper = PAPER[f"{metric}_{what}"]
+            lines.append(f"| paper {metric.upper()} | " + " | ".join(f"{paper.get(n, math.nan):.2f}" for n in sizes) + " |\n")
+        return lines
+
+    lines = block("Average moving distance per agent until formed (m)", "distance", ".2f")
+    lines += block("Time steps until formed (dt = 0.1 s)", "time", ".1f")
+    lines += ["\n**Episodes that formed at all**\n\n", head]
     for metric in metrics:
         lines.append(f"| {metric.upper()} | " + " | ".join(f"{r[f'{metric}_formed_rate']:.0%}" for r in rows) + " |\n")
-    return "".join(lines)
+    return "".join(lines).lstrip("\n")
