@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import errno
 import socket
+import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
 MAX_DATAGRAM = 1400           # bytes; stays under a typical MTU
 MAX_DATAGRAMS_PER_POLL = 256  # a flood cannot stall the simulation loop
+SIGNING_EPOCH = 1420070400    # 2015-01-01 UTC
 
 
 class PortInUseError(OSError):
@@ -62,8 +64,13 @@ class Endpoint:
         self.received = 0
         self.silent = False
         if signing_key is not None:
-            self.mav.setup_signing(signing_key, sign_outgoing=True, link_id=0,
-                                   allow_unsigned_callback=lambda mav, msgid: allow_unsigned)
+            sig = self.mav.signing
+            sig.secret_key = bytes(signing_key)
+            sig.sign_outgoing = True
+            sig.link_id = 0
+            sig.allow_unsigned_callback = lambda mav, msgid: allow_unsigned
+            # Signing timestamps: 10 µs units since 2015-01-01, rising (wall clock, as pymavlink).
+            sig.timestamp = int((max(time.time(), SIGNING_EPOCH) - SIGNING_EPOCH) * 1e5)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -134,7 +141,7 @@ class Endpoint:
         for m in msgs:
             if m is None or m.get_type() == "BAD_DATA":
                 self.bad_frames += 1
-                if m is not None and "signature" in str(getattr(m, "reason", "")):
+                if m is not None and "signature" in str(getattr(m, "reason", "")).lower():
                     self.rejected_signature += 1
                 continue
             tsys = getattr(m, "target_system", None)
