@@ -1,0 +1,214 @@
+"""One drone's controller: its own MAVLink vehicle, its own telemetry, what the link delivers.
+
+Every control period (``dt`` of *vehicle* time, from GLOBAL_POSITION_INT's ``time_boot_ms``, so a
+simulator at speedup K is flown at K times the wall rate) one decision runs, synchronously,
+inside the telemetry callback — telemetry in → setpoint out without a scheduler hop:
+
+1. own position/velocity in the shared ENU frame (``bridge.frames``);
+2. neighbours: the newest link packet of each sender heard within ``neighbour_timeout_s``,
+   extrapolated by the packet's age (``p + v·age``);
+3. the policy's ``step`` — which builds the local state with ``consdecaf.observation``
+   (CPU, batch of one, no gradients) — gives the horizontal acceleration and the next message;
+4. SET_POSITION_TARGET_LOCAL_NED, acceleration only (type_mask 3135): x/y from the policy, z from
+   a small altitude PD holding the formation altitude (acceleration-only is what both PX4
+   OFFBOARD and ArduCopter GUIDED follow);
+5. publish ``(id, position, velocity, message)`` on the link.
+
+Before the policy takes over (and whenever the link is down) the same callback streams a
+position-hold acceleration, which keeps OFFBOARD/GUIDED fed (> 2 Hz) and the vehicle in place.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from .link import Endpoint
+from .link.packet import Packet
+from .vehicle import VehicleError
+
+HOLD, POLICY, STOPPED = "hold", "policy", "stopped"
+
+
+@dataclass
+class AgentConfig:
+    """What one controller needs to know; defaults match the training environment."""
+
+    altitude: float = 2.0               #: formation altitude above home (m)
+    destination: tuple = (0.0, 10.0)    #: ENU (m)
+    dt: float = 0.1                     #: control period, vehicle seconds (training dt)
+    speedup: float = 1.0                #: vehicle seconds per wall second (for the deadline)
+    neighbour_timeout_s: float = 0.5    #: forget a sender not heard for this long (vehicle s)
+    telemetry_timeout_s: float = 1.5    #: no telemetry for this long (wall s) → drone lost
+    alt_kp: float = 2.0                 #: altitude PD, (m/s²)/m
+    alt_kd: float = 2.5                 #: altitude PD, (m/s²)/(m/s)
+    alt_acc_limit: float = 1.5          #: |z acceleration| limit (m/s²)
+    hold_kp: float = 1.0                #: position hold, (m/s²)/m
+    hold_kd: float = 1.5
+    accel_limit: float = 0.5            #: horizontal limit of every command (training: 0.5)
+
+
+class Agent:
+    """The controller of drone ``drone_id``; see the module docstring."""
+
+    def __init__(self, drone_id: int, vehicle, endpoint: Endpoint, policy, config: AgentConfig,
+                 log=None):
+        self.id = drone_id
+        self.vehicle, self.link, self.policy, self.config, self.log = vehicle, endpoint, policy, config, log
+        self.state = HOLD
+        self.streaming = False
+        self.next_t = -math.inf
+        self.seq = 0
+        self.hold_xy = None
+        self.latencies: list[float] = []   # seconds, telemetry datagram in → setpoint sent
+        self.decisions = 0
+        self.missed = 0
+        self.last_accel = np.zeros(2)
+        self.stop_reason: str | None = None
+        self.errors = 0
+        endpoint.clock = lambda: self.vehicle.telemetry.time_s
+        vehicle.position_listeners.append(self._on_position)
+
+    # -- the decision ---------------------------------------------------------------------------------
+    def _on_position(self, tel) -> None:
+        if not self.streaming or self.state == STOPPED:
+            return
+        dt = self.config.dt
+        if tel.time_s < self.next_t - 0.25 * dt:
+            return
+        if math.isfinite(self.next_t) and tel.time_s - self.next_t >= dt:
+            self.missed += int((tel.time_s - self.next_t) // dt)     # skipped whole periods
+        self.next_t = (self.next_t + dt) if tel.time_s - self.next_t < dt else tel.time_s + dt
+        try:
+            self._decide(tel)
+        except Exception as exc:  # one bad sample must not kill the controller
+            self.errors += 1
+            if self.log is not None:
+                self.log.event(tel.time_s, "error", error=f"{type(exc).__name__}: {exc}")
+
+    def _decide(self, tel) -> None:
+        cfg = self.config
+        p, v = tel.position, tel.velocity
+        az = float(np.clip(cfg.alt_kp * (cfg.altitude - tel.rel_alt) - cfg.alt_kd * v[2],
+                           -cfg.alt_acc_limit, cfg.alt_acc_limit))
+        heard = self.link.neighbours(cfg.neighbour_timeout_s)
+        message = None
+        if self.state == POLICY and self.link.connected:
+            nbr_p = np.array([pk.position[:2] + pk.velocity[:2] * age for pk, age in heard]).reshape(-1, 2)
+            nbr_v = np.array([pk.velocity[:2] for pk, _ in heard]).reshape(-1, 2)
+            msgs = None
+            if getattr(self.policy, "message_size", 0) and heard:
+                size = self.policy.message_size
+                msgs = np.stack([pk.message if pk.message is not None and len(pk.message) == size
+                                 else np.zeros(size, np.float32) for pk, _ in heard])
+            accel, message = self.policy.step(p[:2], v[:2], nbr_p, nbr_v, msgs, cfg.destination)
+            axy = np.clip(np.asarray(accel, float), -cfg.accel_limit, cfg.accel_limit)
+            self.hold_xy = None
+        else:
+            if self.hold_xy is None:
+                self.hold_xy = p[:2].copy()
+            axy = np.clip(cfg.hold_kp * (self.hold_xy - p[:2]) - cfg.hold_kd * v[:2],
+                          -cfg.accel_limit, cfg.accel_limit)
+        self.vehicle.send_acceleration((axy[0], axy[1], az))
+        latency = time.perf_counter() - tel.rx_wall
+        self.last_accel = axy
+        if self.state == POLICY:
+            self.decisions += 1
+            self.latencies.append(latency)
+            if latency > cfg.dt / cfg.speedup:
+                self.missed += 1
+        msg_np = None if message is None else message.detach().numpy().astype(np.float32)
+        self.link.publish(Packet(self.id, self.seq, tel.time_s, p.copy(), v.copy(), msg_np))
+        self.seq += 1
+        if self.log is not None:
+            self.log.decision(tel.time_s, self.state, p, v, axy, az, len(heard), latency)
+
+    # -- phases ---------------------------------------------------------------------------------------
+    def lost(self) -> bool:
+        tel = self.vehicle.telemetry
+        return time.perf_counter() - tel.last_wall > self.config.telemetry_timeout_s
+
+    def event(self, name: str, **fields) -> None:
+        if self.log is not None:
+            self.log.event(self.vehicle.telemetry.time_s, name, **fields)
+
+    async def connect(self, timeout: float) -> None:
+        await self.vehicle.open()
+        await self.vehicle.wait_ready(timeout)
+        self.event("connected", flavour=self.vehicle.flavour.name, sysid=self.vehicle.sysid,
+                   backend=self.vehicle.backend)
+
+    async def take_off(self, timeout: float) -> None:
+        """Arm, climb to the formation altitude, stream hold setpoints, enter OFFBOARD/GUIDED."""
+        v, fl = self.vehicle, self.vehicle.flavour
+        if fl.guided_before_arm:
+            await v.start_offboard()
+        await v.arm()
+        self.event("armed")
+        await v.takeoff(self.config.altitude)
+        self.event("takeoff")
+        await self._wait(lambda: v.telemetry.rel_alt >= self.config.altitude - 0.15, timeout, "reach altitude")
+        self.streaming = True   # hold setpoints first: PX4 accepts OFFBOARD only while they stream
+        await asyncio.sleep(3 * self.config.dt / self.config.speedup + 0.05)
+        if not fl.is_offboard(v.telemetry.custom_mode):
+            await v.start_offboard()
+        self.event("offboard", mode=fl.offboard_label)
+
+    def engage(self) -> None:
+        """The policy takes over at the next control period."""
+        self.policy.reset()
+        self.state = POLICY
+        self.event("policy")
+
+    def release(self, reason: str) -> None:
+        """Stop deciding (drop-out, lost, end of mission)."""
+        if self.state != STOPPED:
+            self.state = STOPPED
+            self.stop_reason = reason
+            self.event("stopped", reason=reason)
+
+    def hold(self) -> None:
+        if self.state == POLICY:
+            self.state = HOLD
+            self.hold_xy = None
+
+    async def land(self, timeout: float) -> bool:
+        """Land and disarm; True when the vehicle reported being on the ground."""
+        v = self.vehicle
+        self.state = STOPPED
+        try:
+            await v.land()
+        except VehicleError:
+            return False
+        self.event("land")
+        try:
+            await self._wait(lambda: v.telemetry.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+                             or not v.telemetry.armed, timeout, "land")
+        except VehicleError:
+            return False
+        if v.telemetry.armed:
+            try:
+                await v.disarm()
+            except VehicleError:
+                pass
+        self.event("landed")
+        return True
+
+    async def _wait(self, cond, timeout: float, what: str) -> None:
+        deadline = time.perf_counter() + timeout
+        while not cond():
+            if self.lost():
+                raise VehicleError(f"drone {self.id}: telemetry lost while waiting to {what}")
+            if time.perf_counter() > deadline:
+                raise VehicleError(f"drone {self.id}: did not {what} within {timeout:g} s")
+            await asyncio.sleep(0.02)
+
+    def close(self) -> None:
+        self.vehicle.close()
+        if self.log is not None:
+            self.log.close()

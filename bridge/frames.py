@@ -1,0 +1,73 @@
+"""ENU ↔ NED and geodetic ↔ ENU at the bridge's MAVLink boundary: the only place it converts frames.
+
+Every drone's LOCAL_POSITION_NED is relative to its *own* home, so drones cannot compare them.
+The bridge therefore places every drone in one shared ENU frame (x east, y north, z up, metres)
+from GLOBAL_POSITION_INT against one common geodetic origin, with the flat-earth
+(equirectangular) approximation, exact to millimetres over a few km::
+
+    east  = (lon - lon0) · R · cos(lat0) · π/180
+    north = (lat - lat0) · R · π/180
+    up    = alt - alt0                      (AMSL, metres)      R = 6378137 m (WGS-84 a)
+
+The default origin is PX4 SITL's default home (Zürich), which is also where ``sitl_sim`` puts
+ENU (0, 0, 0); pass another one (``--origin lat,lon,alt``) for other vehicles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+EARTH_RADIUS = 6378137.0
+PX4_DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)  # PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT
+
+
+def enu_to_ned(v) -> np.ndarray:
+    """``(..., 3)`` ENU vector(s) → NED (swap x/y, negate z)."""
+    v = np.asarray(v, float)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+ned_to_enu = enu_to_ned  # the swap is its own inverse
+
+
+@dataclass(frozen=True)
+class GeodeticOrigin:
+    """The common origin ``(lat°, lon°, alt m AMSL)`` of the shared ENU frame."""
+
+    lat: float
+    lon: float
+    alt: float
+
+    @classmethod
+    def parse(cls, text: str) -> "GeodeticOrigin":
+        parts = [float(v) for v in text.split(",")]
+        if len(parts) != 3 or not all(math.isfinite(p) for p in parts) or abs(parts[0]) > 90:
+            raise ValueError(f"origin must be 'lat,lon,alt' (degrees, degrees, metres AMSL), got {text!r}")
+        return cls(*parts)
+
+    @property
+    def _m_per_deg(self) -> tuple[float, float]:
+        lat = math.radians(1.0) * EARTH_RADIUS
+        return lat, lat * math.cos(math.radians(self.lat))
+
+    def to_enu(self, lat, lon, alt) -> np.ndarray:
+        """Geodetic (degrees, degrees, metres AMSL) → ENU metres ``(..., 3)``."""
+        m_lat, m_lon = self._m_per_deg
+        return np.stack([(np.asarray(lon, float) - self.lon) * m_lon,
+                         (np.asarray(lat, float) - self.lat) * m_lat,
+                         np.asarray(alt, float) - self.alt], axis=-1)
+
+    def to_geodetic(self, enu) -> tuple:
+        enu = np.asarray(enu, float)
+        m_lat, m_lon = self._m_per_deg
+        return self.lat + enu[..., 1] / m_lat, self.lon + enu[..., 0] / m_lon, self.alt + enu[..., 2]
+
+
+def global_position_int_to_enu(msg, origin: GeodeticOrigin) -> tuple[np.ndarray, np.ndarray, float]:
+    """GLOBAL_POSITION_INT → (position ENU (3,), velocity ENU (3,), altitude above home m)."""
+    pos = origin.to_enu(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+    vel = ned_to_enu(np.array([msg.vx, msg.vy, msg.vz], float) * 0.01)
+    return pos, vel, msg.relative_alt * 1e-3

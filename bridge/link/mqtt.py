@@ -1,0 +1,176 @@
+"""``mqtt`` link: each drone is an aiomqtt client of an MQTT broker; a relay applies the range.
+
+Topics (``PREFIX`` defaults to ``consdecaf``; all QoS 0 — a radio does not retransmit, and a
+late formation packet is worth less than the next one; nothing is retained)::
+
+    PREFIX/tx/<id>   drone <id> publishes its packet here (10 Hz vehicle time)
+    PREFIX/rx/<id>   drone <id> subscribes; the relay forwards only senders within range
+
+Payload: :mod:`bridge.link.packet` (binary, 44 + 4·M bytes). The relay
+(:mod:`bridge.link.relay`, ``consdecaf link-relay``) subscribes ``PREFIX/tx/+``, learns every
+drone's position from its own packets and applies the :class:`ChannelModel`.
+
+URL: ``mqtt://[USER[:PASSWORD]@]HOST[:PORT][/PREFIX]``; ``mqtts://`` uses TLS (port 8883 by
+default) with the system CAs unless ``tls_ca`` names a CA file. If the broker goes away the
+endpoint reports ``connected = False`` (the agent then holds its vehicle in place) and keeps
+reconnecting.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import ssl
+import uuid
+from dataclasses import dataclass
+from urllib.parse import unquote, urlsplit
+
+from . import Endpoint, Link, LinkError
+from .packet import Packet, PacketError
+
+
+@dataclass
+class BrokerConfig:
+    host: str
+    port: int
+    prefix: str = "consdecaf"
+    username: str | None = None
+    password: str | None = None
+    tls: bool = False
+    tls_ca: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    tls_insecure: bool = False
+
+    @classmethod
+    def from_url(cls, url: str, username=None, password=None, tls_ca=None, tls_cert=None, tls_key=None,
+                 tls_insecure=False) -> "BrokerConfig":
+        parts = urlsplit(url)
+        if parts.scheme not in ("mqtt", "mqtts") or not parts.hostname:
+            raise LinkError(f"bad broker URL {url!r}: expected mqtt://[USER:PASS@]HOST[:PORT][/PREFIX]")
+        tls = parts.scheme == "mqtts" or bool(tls_ca)
+        try:
+            port = parts.port or (8883 if tls else 1883)
+        except ValueError:
+            raise LinkError(f"bad port in broker URL {url!r}") from None
+        prefix = parts.path.strip("/") or "consdecaf"
+        if any(c in prefix for c in "+#"):
+            raise LinkError(f"topic prefix {prefix!r} must not contain MQTT wildcards")
+        return cls(parts.hostname, port, prefix,
+                   username if username is not None else (unquote(parts.username) if parts.username else None),
+                   password if password is not None else (unquote(parts.password) if parts.password else None),
+                   tls, tls_ca, tls_cert, tls_key, tls_insecure)
+
+    def describe(self) -> str:
+        return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
+
+    def client(self, name: str):
+        import aiomqtt
+
+        tls_context = None
+        if self.tls:
+            tls_context = ssl.create_default_context(cafile=self.tls_ca)
+            if self.tls_cert:
+                tls_context.load_cert_chain(self.tls_cert, self.tls_key)
+            if self.tls_insecure:
+                tls_context.check_hostname = False
+                tls_context.verify_mode = ssl.CERT_NONE
+        return aiomqtt.Client(self.host, self.port, username=self.username, password=self.password,
+                              identifier=f"{name}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
+                              tls_context=tls_context, tls_insecure=self.tls_insecure if self.tls else None,
+                              keepalive=10, timeout=5, max_queued_outgoing_messages=1000)
+
+
+def refused(config: BrokerConfig, exc: Exception) -> LinkError:
+    text = str(exc) or type(exc).__name__
+    hint = ""
+    low = text.lower()
+    if "authori" in low or "password" in low or "user name" in low:
+        hint = "; check the username/password (--mqtt-username, --mqtt-password)"
+    elif "refused" in low or "errno" in low or "timed out" in low:
+        hint = "; is the broker running there?"
+    return LinkError(f"MQTT broker {config.describe()} refused the connection ({text}){hint}")
+
+
+class MqttEndpoint(Endpoint):
+    def __init__(self, config: BrokerConfig, drone_id: int):
+        super().__init__(drone_id)
+        self.config = config
+        self.connected = False
+        self.bad_packets = 0
+        self.reconnects = 0
+        self._outbox: asyncio.Queue | None = None
+        self._task: asyncio.Task | None = None
+        self._first: asyncio.Future | None = None
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._outbox = asyncio.Queue(maxsize=64)
+        self._first = loop.create_future()
+        self._task = asyncio.create_task(self._session_loop())
+        error = await self._first
+        if error is not None:
+            await self.close()
+            raise refused(self.config, error)
+
+    async def _session_loop(self) -> None:
+        import aiomqtt
+
+        prefix, backoff = self.config.prefix, 0.2
+        while True:
+            writer = None
+            try:
+                async with self.config.client(f"consdecaf-drone{self.id}") as client:
+                    await client.subscribe(f"{prefix}/rx/{self.id}", qos=0)
+                    self.connected, backoff = True, 0.2
+                    if not self._first.done():
+                        self._first.set_result(None)
+                    writer = asyncio.create_task(self._write(client))
+                    async for msg in client.messages:
+                        try:
+                            self.deliver(Packet.decode(bytes(msg.payload)))
+                        except PacketError:
+                            self.bad_packets += 1
+            except aiomqtt.MqttError as exc:
+                if not self._first.done():
+                    self._first.set_result(exc)
+                    return
+            finally:
+                self.connected = False
+                if writer is not None:
+                    writer.cancel()
+            self.reconnects += 1
+            await asyncio.sleep(backoff)
+            backoff = min(2.0, backoff * 2)
+
+    async def _write(self, client) -> None:
+        topic = f"{self.config.prefix}/tx/{self.id}"
+        while True:
+            data = await self._outbox.get()
+            await client.publish(topic, data, qos=0)
+
+    def publish(self, packet: Packet) -> None:
+        if not self.connected:
+            return
+        if self._outbox.full():   # the broker is slow: drop the oldest, keep the newest
+            self._outbox.get_nowait()
+        self._outbox.put_nowait(packet.encode())
+        self.sent += 1
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._task = None
+        self.connected = False
+
+
+class MqttLink(Link):
+    def __init__(self, url: str, **options):
+        self.config = BrokerConfig.from_url(url, **options)
+
+    def endpoint(self, drone_id: int) -> MqttEndpoint:
+        return MqttEndpoint(self.config, drone_id)

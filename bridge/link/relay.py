@@ -1,0 +1,81 @@
+"""The MQTT link's relay: forwards each drone's packet only to drones within range.
+
+It subscribes ``PREFIX/tx/+``, learns each drone's position from that drone's own packets, and
+for every other drone strictly within ``range_m`` (and heard from in the last ``stale_s`` wall
+seconds) applies the channel's loss and latency draw, then publishes to ``PREFIX/rx/<id>``.
+It holds no other state: restart it (or the broker) and drones re-appear as they publish.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from .channel import ChannelModel
+from .mqtt import BrokerConfig, refused
+from .packet import Packet, PacketError
+
+
+class Relay:
+    def __init__(self, config: BrokerConfig, channel: ChannelModel, stale_s: float = 2.0):
+        self.config, self.channel, self.stale_s = config, channel, stale_s
+        self.positions: dict[int, tuple] = {}
+        self.forwarded = self.dropped = self.bad = 0
+        self.ready = asyncio.Event()
+
+    async def run(self, once_error=True) -> None:
+        """Serve until cancelled; reconnects when the broker goes away (the first failure raises
+        :class:`LinkError` when ``once_error``)."""
+        import aiomqtt
+
+        first, backoff = True, 0.2
+        while True:
+            try:
+                async with self.config.client("consdecaf-relay") as client:
+                    await client.subscribe(f"{self.config.prefix}/tx/+", qos=0)
+                    first, backoff = False, 0.2
+                    self.ready.set()
+                    async for msg in client.messages:
+                        self._on_packet(client, bytes(msg.payload))
+            except aiomqtt.MqttError as exc:
+                self.ready.clear()
+                if first and once_error:
+                    raise refused(self.config, exc) from None
+            await asyncio.sleep(backoff)
+            backoff = min(2.0, backoff * 2)
+
+    def _on_packet(self, client, data: bytes) -> None:
+        try:
+            pkt = Packet.decode(data)
+        except PacketError:
+            self.bad += 1
+            return
+        now = time.monotonic()
+        self.positions[pkt.sender] = (pkt.position, now)
+        loop = asyncio.get_running_loop()
+        for rid, (pos, seen) in list(self.positions.items()):
+            if rid == pkt.sender:
+                continue
+            if now - seen > self.stale_s:
+                del self.positions[rid]
+                continue
+            if not self.channel.in_range(pkt.position, pos):
+                continue
+            delay = self.channel.delay()
+            if delay is None:
+                self.dropped += 1
+                continue
+            self.forwarded += 1
+            topic = f"{self.config.prefix}/rx/{rid}"
+            loop.call_later(delay, lambda t=topic: asyncio.ensure_future(self._send(client, t, data)))
+
+    @staticmethod
+    async def _send(client, topic: str, data: bytes) -> None:
+        try:
+            await client.publish(topic, data, qos=0)
+        except Exception:
+            pass   # the broker went away meanwhile: the packet is lost, as on a radio
+
+
+async def run_relay(url: str, channel: ChannelModel, **broker_options) -> None:
+    await Relay(BrokerConfig.from_url(url, **broker_options), channel).run()

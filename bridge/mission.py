@@ -1,0 +1,99 @@
+"""The whole mission from Python: N controllers, one link, one fleet, logs in one folder.
+
+    from bridge.mission import fly
+    summary = asyncio.run(fly(policy, ["udpin:0.0.0.0:14540", ...], out="runs/x", speedup=5))
+
+``consdecaf fly`` and ``examples/fly_formation.py`` are thin wrappers around :func:`fly`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+from .agent import Agent, AgentConfig
+from .fleet import Fleet, MissionConfig
+from .flightlog import FlightLog
+from .frames import PX4_DEFAULT_ORIGIN, GeodeticOrigin
+from .link import ChannelModel, LinkError, make_link
+
+
+def make_vehicle(backend: str, url: str, origin, signing_key=None, tlog_path=None, link_id: int = 0):
+    if backend == "pymavlink":
+        from .vehicle import MavlinkVehicle
+        return MavlinkVehicle(url, origin, signing_key=signing_key, tlog_path=tlog_path, link_id=link_id)
+    if backend == "mavsdk":
+        from .mavsdk_vehicle import MavsdkVehicle
+        return MavsdkVehicle(url, origin, tlog_path=tlog_path)
+    raise ValueError(f"unknown backend {backend!r}: use 'pymavlink' or 'mavsdk'")
+
+
+def agent_config_from_policy(policy, speedup: float, altitude: float = 2.0, destination=None) -> AgentConfig:
+    env = policy.env_config
+    return AgentConfig(altitude=altitude, destination=tuple(destination or env.get("destination", (0.0, 10.0))),
+                       dt=float(env.get("dt", 0.1)), speedup=speedup,
+                       accel_limit=float(env.get("accel_limit", 0.5)))
+
+
+async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, link_url: str | None = None,
+              channel: ChannelModel | None = None, mqtt_options: dict | None = None, relay: bool = True,
+              mission: MissionConfig | None = None, backend: str = "pymavlink", origin=None,
+              signing_key: bytes | None = None, altitude: float = 2.0, progress=None,
+              ids: list[int] | None = None) -> tuple[dict, "Fleet"]:
+    """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
+
+    ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state)."""
+    out = Path(out) if out is not None else None
+    policies = [policy_factory() for _ in urls]
+    cfg = agent_config_from_policy(policies[0], speedup, altitude)
+    env = policies[0].env_config
+    channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
+    mission = mission or MissionConfig()
+    mission.formed_tol = float(env.get("formed_tol", mission.formed_tol))
+    mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
+    mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
+    mission.spacing = float(env.get("spacing", mission.spacing))
+    origin = origin or GeodeticOrigin(*PX4_DEFAULT_ORIGIN)
+    link = make_link(link_url, channel, **(mqtt_options or {}))
+    ids = ids or list(range(len(urls)))
+    relay_task = None
+    if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
+        from .link.relay import Relay
+        r = Relay(link.config, channel)
+        relay_task = asyncio.create_task(r.run())
+        waiter = asyncio.create_task(r.ready.wait())
+        await asyncio.wait([relay_task, waiter], return_when=asyncio.FIRST_COMPLETED)
+        if relay_task.done():
+            waiter.cancel()
+            relay_task.result()   # raises the LinkError
+    agents, endpoints = [], []
+    try:
+        for k, (i, url) in enumerate(zip(ids, urls)):
+            ep = link.endpoint(i)
+            endpoints.append(ep)
+            await ep.start()
+            log = FlightLog(out / f"drone{i}.jsonl") if out else None
+            vehicle = make_vehicle(backend, url, origin, signing_key, out / f"drone{i}.tlog" if out else None,
+                                   link_id=k)
+            agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
+        fleet = Fleet(agents, mission, progress)
+        summary = await fleet.run()
+    finally:
+        for ep in endpoints:
+            await ep.close()
+        if relay_task is not None:
+            relay_task.cancel()
+            await asyncio.gather(relay_task, return_exceptions=True)
+    lat = sorted(x for a in agents for x in a.latencies)
+    summary["decisions"] = len(lat)
+    summary["latency_p50_ms"] = round(1e3 * lat[len(lat) // 2], 3) if lat else None
+    summary["latency_p99_ms"] = round(1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))], 3) if lat else None
+    summary["missed_deadlines"] = sum(a.missed for a in agents)
+    summary["flavour"] = getattr(fleet, "flavour", None)
+    if out:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary, fleet
+
+
+__all__ = ["fly", "MissionConfig", "ChannelModel", "LinkError"]

@@ -1,0 +1,111 @@
+"""What the fleet observes of a flight (for logs and the summary, never for control).
+
+The fleet samples every drone's telemetry once per control period; :class:`FlightRecord`
+turns those samples into the summary: formed, time to form, final HD, collisions, minimum
+separation, distance to the destination and the recovery time after each drop-out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from consdecaf.formations import formation
+from consdecaf.metrics import hausdorff
+
+
+def formation_error(xy: np.ndarray, spacing: float = 1.0) -> float:
+    """Hausdorff distance (m) between centroid-relative positions ``(n, 2)`` and ``formation(n)``."""
+    n = len(xy)
+    if n < 2:
+        return math.nan
+    rel = torch.as_tensor(xy - xy.mean(axis=0), dtype=torch.float32)
+    return float(hausdorff(rel, formation(n, spacing)))
+
+
+class FlightRecord:
+    def __init__(self, n: int, destination, formed_tol: float, arrive_tol: float, delta_safe: float,
+                 spacing: float = 1.0):
+        self.n = n
+        self.destination = np.asarray(destination, float)
+        self.formed_tol, self.arrive_tol, self.delta_safe, self.spacing = formed_tol, arrive_tol, delta_safe, spacing
+        self.t: list[float] = []
+        self.positions: list[np.ndarray] = []   # (n, 3), NaN where not in the swarm
+        self.hd: list[float] = []
+        self.dist: list[float] = []
+        self.alive: list[int] = []
+        self.drops: list[dict] = []            # {"t", "drone", "reason"}
+        self.collisions = 0
+        self.min_separation = math.inf
+        self._close_pairs: set = set()
+        self.start_positions: np.ndarray | None = None
+
+    def sample(self, t: float, positions: np.ndarray, in_swarm: np.ndarray) -> dict:
+        pos = np.where(in_swarm[:, None], positions, np.nan)
+        live = positions[in_swarm]
+        if self.start_positions is None:
+            self.start_positions = live[:, :2].copy()
+        hd = formation_error(live[:, :2], self.spacing)
+        dist = float(np.linalg.norm(live[:, :2].mean(axis=0) - self.destination)) if len(live) else math.nan
+        idx = np.nonzero(in_swarm)[0]
+        close = set()
+        if len(live) >= 2:
+            d = np.linalg.norm(live[:, None, :] - live[None, :, :], axis=-1)
+            iu = np.triu_indices(len(live), 1)
+            self.min_separation = min(self.min_separation, float(d[iu].min()))
+            for a, b in zip(*iu):
+                if d[a, b] < self.delta_safe:
+                    close.add((int(idx[a]), int(idx[b])))
+        self.collisions += len(close - self._close_pairs)   # count each approach once
+        self._close_pairs = close
+        self.t.append(t)
+        self.positions.append(pos)
+        self.hd.append(hd)
+        self.dist.append(dist)
+        self.alive.append(int(in_swarm.sum()))
+        return {"t": t, "alive": int(in_swarm.sum()), "hd": hd, "distance": dist}
+
+    def drop(self, t: float, drone: int, reason: str) -> None:
+        self.drops.append({"t": t, "drone": drone, "reason": reason})
+
+    def _first_formed(self, start: float, end: float = math.inf):
+        for t, hd in zip(self.t, self.hd):
+            if start <= t < end and hd < self.formed_tol:
+                return t
+        return None
+
+    def summary(self) -> dict:
+        hd = np.array(self.hd)
+        t0 = self.t[0] if self.t else 0.0
+        first = None
+        formed_t = self._first_formed(t0, self.drops[0]["t"] if self.drops else math.inf)
+        if formed_t is not None:
+            first = formed_t - t0
+        recovery = []
+        for k, d in enumerate(self.drops):
+            end = self.drops[k + 1]["t"] if k + 1 < len(self.drops) else math.inf
+            back = self._first_formed(d["t"], end)
+            recovery.append({"t": round(d["t"] - t0, 2), "drone": d["drone"], "reason": d["reason"],
+                             "alive_after": self.n - k - 1,
+                             "recovery_s": None if back is None else round(back - d["t"], 2)})
+        final_hd = float(hd[-1]) if len(hd) else math.nan
+        final_dist = self.dist[-1] if self.dist else math.nan
+        return {
+            "formed": bool(len(hd) and final_hd < self.formed_tol),
+            "time_to_form_s": None if first is None else round(first, 2),
+            "final_hd_m": round(final_hd, 3),
+            "collisions": int(self.collisions),
+            "min_separation_m": round(self.min_separation, 3) if math.isfinite(self.min_separation) else None,
+            "distance_to_destination_m": round(final_dist, 3),
+            "arrived": bool(final_dist < self.arrive_tol),
+            "drones_start": self.n,
+            "drones_end": self.alive[-1] if self.alive else 0,
+            "flight_time_s": round(self.t[-1] - t0, 2) if self.t else 0.0,
+            "dropouts": recovery,
+        }
+
+    def arrays(self) -> dict:
+        return {"t": np.array(self.t), "positions": np.array(self.positions).reshape(-1, self.n, 3),
+                "hd": np.array(self.hd), "distance": np.array(self.dist), "alive": np.array(self.alive)}

@@ -1,0 +1,75 @@
+"""Start ``python -m sitl_sim`` as a child process (``consdecaf fly`` without ``--connect``).
+
+The bridge never imports the simulator: it launches it like any other SITL binary and reads its
+JSON ready line (ports, origin, homes).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+
+
+class SimProcessError(Exception):
+    pass
+
+
+class SimProcess:
+    def __init__(self, drones: int, speedup: float, autopilot: str = "px4", base_port: int = 14580,
+                 client_port: int = 14540, homes=None, signing_key: str | None = None, kills=(),
+                 seed: int = 0, extra=()):
+        self.cmd = [sys.executable, "-m", "sitl_sim", "--drones", str(drones), "--speedup", f"{speedup:g}",
+                    "--autopilot", autopilot, "--base-port", str(base_port), "--client-port", str(client_port),
+                    "--status-period", "0", "--json", "--seed", str(seed), *extra]
+        if homes is not None:
+            self.cmd += ["--homes", ";".join(f"{x:.3f},{y:.3f}" for x, y in homes)]
+        if signing_key:
+            self.cmd += ["--signing-key", signing_key]
+        for drone, at in kills:
+            self.cmd += ["--kill", f"{drone}@{at:g}"]
+        self.proc: subprocess.Popen | None = None
+        self.ready: dict | None = None
+
+    def start(self, timeout: float = 60.0) -> dict:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                err = self.proc.stderr.read().strip().splitlines()
+                raise SimProcessError(err[-1] if err else f"simulator exited with code {self.proc.returncode}")
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if r:
+                line = self.proc.stdout.readline()
+                if line.startswith("{"):
+                    data = json.loads(line)
+                    if "ready" in data:
+                        self.ready = data["ready"]
+                        return self.ready
+        self.stop()
+        raise SimProcessError(f"simulator did not become ready within {timeout:g} s")
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for f in (self.proc.stdout, self.proc.stderr):
+            f.close()
+        self.proc = None
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()

@@ -1,0 +1,221 @@
+"""``consdecaf fly``: the main job — a simulated swarm flies the learned formation over MAVLink.
+
+With no arguments: start ``python -m sitl_sim`` with 8 drones in a child process, fly the bundled
+policy over the local link, drop one drone every 100 control periods down to 5, print a live
+progress line and a summary, and write logs to ``runs/fly-<timestamp>/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def add_link_arguments(p) -> None:
+    g = p.add_argument_group("link")
+    g.add_argument("--link", default="local", metavar="URL",
+                   help="'local' (in-process, default) or mqtt://[USER:PASS@]HOST[:PORT][/PREFIX] (mqtts:// for TLS)")
+    g.add_argument("--mqtt-username", default=None, help="broker username (overrides the URL's)")
+    g.add_argument("--mqtt-password", default=None, help="broker password (overrides the URL's)")
+    g.add_argument("--mqtt-tls-ca", default=None, metavar="FILE", help="CA certificate file (enables TLS)")
+    g.add_argument("--mqtt-tls-cert", default=None, metavar="FILE", help="client certificate for TLS")
+    g.add_argument("--mqtt-tls-key", default=None, metavar="FILE", help="client key for TLS")
+    g.add_argument("--mqtt-tls-insecure", action="store_true", help="do not verify the broker's certificate")
+    g.add_argument("--link-range", type=float, default=None, metavar="M",
+                   help="radio range (default: the policy's delta_obs)")
+    g.add_argument("--link-loss", type=float, default=0.0, metavar="P", help="packet loss probability (default 0)")
+    g.add_argument("--link-latency", type=float, default=0.0, metavar="S", help="one-way latency, vehicle s (default 0)")
+    g.add_argument("--link-jitter", type=float, default=0.0, metavar="S", help="latency std-dev, vehicle s (default 0)")
+
+
+def add_vehicle_arguments(p) -> None:
+    p.add_argument("--policy", default=None, metavar="PATH", help="policy file (default: the bundled one)")
+    p.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink",
+                   help="MAVLink client library (default pymavlink)")
+    p.add_argument("--speedup", type=float, default=1.0,
+                   help="vehicle seconds per wall second (the simulator's speedup; default 1)")
+    p.add_argument("--altitude", type=float, default=2.0, help="formation altitude above home, m (default 2)")
+    p.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
+                   help="geodetic origin of the shared ENU frame (default PX4 SITL's home, as sitl_sim)")
+    p.add_argument("--signing-key", default=None, metavar="HEX", help="MAVLink 2 signing secret, 64 hex digits")
+    p.add_argument("--connect-timeout", type=float, default=10.0, help="wall s to wait for each vehicle")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fly", help="fly the learned formation with simulated (or real) MAVLink drones",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--drones", type=int, default=8, help="simulated drones (default 8; ignored with --connect)")
+    p.add_argument("--connect", default=None, metavar="URL,...",
+                   help="fly these MAVLink endpoints instead of starting the simulator "
+                        "(e.g. udpin:0.0.0.0:14540,udpin:0.0.0.0:14541)")
+    p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="simulator flavour (default px4)")
+    p.add_argument("--base-port", type=int, default=14580, help="simulator: drone i binds BASE+i (default 14580)")
+    p.add_argument("--client-port", type=int, default=14540, help="drone i talks to CLIENT+i (default 14540)")
+    add_vehicle_arguments(p)
+    add_link_arguments(p)
+    p.add_argument("--drop-every", type=int, default=100, help="control periods between drop-outs (0 = none; default 100)")
+    p.add_argument("--drop-floor", type=int, default=5, help="drop down to this many drones (default 5)")
+    p.add_argument("--kill", action="append", default=[], metavar="DRONE@SECONDS",
+                   help="simulator fault: kill a drone at a simulated time (repeatable)")
+    p.add_argument("--max-time", type=float, default=0.0, help="formation flight limit, vehicle s (default: drops + 30 s)")
+    p.add_argument("--seed", type=int, default=0, help="start positions and drop order (default 0)")
+    p.add_argument("--out", default=None, help="output folder (default runs/fly-<timestamp>/)")
+    p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
+    p.add_argument("--quiet", action="store_true", help="no live progress line")
+    p.set_defaults(func=run)
+
+
+def channel_from_args(args, policy, speedup):
+    from consdecaf.cli import CliError
+    from bridge.link import ChannelModel
+
+    try:
+        return ChannelModel(range_m=args.link_range or policy.delta_obs, loss=args.link_loss,
+                            latency_s=args.link_latency, jitter_s=args.link_jitter, time_scale=speedup,
+                            seed=args.seed)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def mqtt_options(args) -> dict:
+    return dict(username=args.mqtt_username, password=args.mqtt_password, tls_ca=args.mqtt_tls_ca,
+                tls_cert=args.mqtt_tls_cert, tls_key=args.mqtt_tls_key, tls_insecure=args.mqtt_tls_insecure)
+
+
+def signing_key(args):
+    from consdecaf.cli import CliError
+
+    if args.signing_key is None:
+        return None
+    try:
+        key = bytes.fromhex(args.signing_key)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise CliError("--signing-key must be 64 hex digits (a 32-byte secret)")
+    return key
+
+
+def origin(args):
+    from consdecaf.cli import CliError
+    from bridge.frames import GeodeticOrigin
+
+    if args.origin is None:
+        return None
+    try:
+        return GeodeticOrigin.parse(args.origin)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def bundled_policy() -> Path | None:
+    folder = Path(__file__).resolve().parent.parent / "policies"
+    files = sorted(folder.glob("*.pt")) if folder.is_dir() else []
+    for key in ("student", "distill", "consmac"):
+        for f in files:
+            if key in f.name:
+                return f
+    return files[0] if files else None
+
+
+def load(args):
+    """``(policy_factory, path)``; CliError for a missing or bad file."""
+    from consdecaf.cli import CliError
+    from consdecaf.policy import PolicyError, load_policy
+
+    path = Path(args.policy) if args.policy else bundled_policy()
+    if path is None:
+        raise CliError("no bundled policy in consdecaf/policies/; pass --policy PATH "
+                       "(a file written by `consdecaf train` or `consdecaf distill`)")
+    try:
+        load_policy(path)
+    except PolicyError as exc:
+        raise CliError(str(exc)) from None
+    return (lambda: load_policy(path)), path
+
+
+def start_positions(n: int, seed: int, half_width: float = 2.0, min_sep: float = 0.6):
+    """Homes uniform in [-w, w]² (the training spawn), at least ``min_sep`` apart."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform(-half_width, half_width, 2)
+        if all(np.hypot(*(p - q)) >= min_sep for q in pts):
+            pts.append(p)
+    return [tuple(p) for p in pts]
+
+
+def run(args) -> int:
+    import asyncio
+    import sys
+
+    import torch
+
+    from consdecaf.cli import CliError
+    from bridge.fleet import MissionConfig
+    from bridge.link import LinkError
+    from bridge.mission import fly
+    from bridge.report import print_summary, progress_printer, write_plot
+    from bridge.sim_process import SimProcess, SimProcessError
+    from bridge.vehicle import VehicleError
+
+    torch.set_num_threads(1)
+    if args.speedup <= 0:
+        raise CliError("--speedup must be > 0 (the bridge paces itself on vehicle time)")
+    factory, path = load(args)
+    policy = factory()
+    key = signing_key(args)
+    out = Path(args.out or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    sim = None
+    if args.connect:
+        urls = [u.strip() for u in args.connect.split(",") if u.strip()]
+    else:
+        if not 2 <= args.drones <= policy.n_max:
+            raise CliError(f"--drones must be between 2 and the policy's n_max ({policy.n_max})")
+        kills = []
+        for k in args.kill:
+            try:
+                d, at = k.split("@")
+                kills.append((int(d), float(at)))
+            except ValueError:
+                raise CliError(f"--kill expects DRONE@SECONDS, got {k!r}") from None
+        sim = SimProcess(args.drones, args.speedup, args.autopilot, args.base_port, args.client_port,
+                         homes=start_positions(args.drones, args.seed), signing_key=args.signing_key,
+                         kills=kills, seed=args.seed)
+        try:
+            sim.start()
+        except SimProcessError as exc:
+            raise CliError(f"simulator: {exc}") from None
+        urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
+    mission = MissionConfig(drop_every=args.drop_every, drop_floor=args.drop_floor, max_time_s=args.max_time,
+                            seed=args.seed, connect_timeout=args.connect_timeout,
+                            takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
+    print(f"fly: {len(urls)} drones, policy {path}, link {args.link}, backend {args.backend}, "
+          f"speedup {args.speedup:g}, logs in {out}/", flush=True)
+    progress = None if args.quiet else progress_printer(sys.stdout)
+    try:
+        summary, fleet = asyncio.run(fly(
+            factory, urls, out=out, speedup=args.speedup, link_url=args.link,
+            channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
+            mission=mission, backend=args.backend, origin=origin(args), signing_key=key,
+            altitude=args.altitude, progress=progress))
+    except (VehicleError, LinkError) as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        if progress is not None:
+            progress.end()
+        if sim is not None:
+            sim.stop()
+    summary["policy"] = str(path)
+    summary["link"] = args.link
+    (out / "summary.json").write_text(__import__("json").dumps(summary, indent=2) + "\n")
+    np_path = out / "trajectory.npz"
+    __import__("numpy").savez(np_path, **fleet.record.arrays())
+    if not args.no_plot:
+        write_plot(fleet.record, out / "trajectories.png")
+    print_summary(summary, sys.stdout)
+    return 0
