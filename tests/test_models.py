@@ -1,0 +1,136 @@
+"""Every registered model: shapes, masking, save/load, and the CE / PPO gradient separation."""
+
+import pytest
+import torch
+
+from consdecaf.models import MODELS, ModelConfig, build_model, consensus_loss
+from consdecaf.observation import Observation
+from consdecaf.policy import load_policy, save_policy
+from training.env import FormationEnv
+
+N_MAX = 6
+SMALL = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2)
+
+
+def swarm_obs(model, n_agents=4, num_envs=3, seed=0, delta_obs=2.5):
+    """An observation after one step, so that messages have been exchanged."""
+    env = FormationEnv(num_envs=num_envs, seed=seed, n_max=N_MAX, agents=(n_agents, n_agents), delta_obs=delta_obs)
+    obs = env.reset()
+    with torch.no_grad():
+        mean, message, _, _ = model(obs)
+        obs, *_ = env.step(mean, message)
+    return obs
+
+
+def _fresh(name, **kw):
+    torch.manual_seed(0)
+    return build_model(name, N_MAX, ModelConfig(**{**SMALL.__dict__, **kw}))
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_output_shapes(name):
+    model = _fresh(name)
+    obs = swarm_obs(model)
+    mean, message, h, estimate = model(obs)
+    assert mean.shape == (3, N_MAX, 2)
+    if model.message_size:
+        assert message.shape == (3, N_MAX, SMALL.message_size)
+        assert h.shape[:2] == (3, N_MAX)
+    else:
+        assert message is None
+    if estimate is not None:
+        assert estimate.shape == (3, N_MAX, N_MAX * 4)
+    assert torch.all(mean[~obs.active] == 0)  # inactive slots are all-zero
+
+
+def _perturb(obs: Observation) -> Observation:
+    """Garbage everywhere an agent must not look: inactive agents and invisible neighbour rows."""
+    g = torch.Generator().manual_seed(1)
+    noise = lambda t: torch.randn(t.shape, generator=g) * 3  # noqa: E731
+    inactive = ~obs.active
+    hidden_rows = ~obs.visible
+    own = torch.where(inactive.unsqueeze(-1), noise(obs.own), obs.own)
+    nbr = torch.where(hidden_rows.unsqueeze(-1), noise(obs.neighbours), obs.neighbours)
+    dist = torch.where(hidden_rows, noise(obs.distance).abs(), obs.distance)
+    out = Observation(own=own, neighbours=nbr, visible=obs.visible, distance=dist,
+                      neighbour_index=obs.neighbour_index, active=obs.active, global_obs=obs.global_obs)
+    if obs.messages is not None:
+        out.messages = torch.where(hidden_rows.unsqueeze(-1), noise(obs.messages), obs.messages)
+        out.own_message = torch.where(inactive.unsqueeze(-1), noise(obs.own_message), obs.own_message)
+    return out
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_inactive_and_invisible_agents_do_not_change_outputs(name):
+    model = _fresh(name)
+    obs = swarm_obs(model, n_agents=4, delta_obs=1.5)  # n_max 6: two inactive slots, short range
+    assert (~obs.visible & obs.active.unsqueeze(-1)).any()  # some active agents miss some neighbours
+    with torch.no_grad():
+        clean = model(obs)
+        dirty = model(_perturb(obs))
+    act = obs.active
+    for a, b in zip(clean, dirty):
+        if a is not None:
+            torch.testing.assert_close(a[act], b[act])
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_single_drone_forward_matches_the_swarm_batch(name):
+    """Flight runs one drone at a time (batch of one, received messages as copies)."""
+    model = _fresh(name)
+    obs = swarm_obs(model)
+    with torch.no_grad():
+        batched = model(obs)
+        for i in range(2):
+            single = model(obs.select((slice(1, 2), slice(i, i + 1))))
+            for a, b in zip(batched, single):
+                if a is not None:
+                    torch.testing.assert_close(a[1, i], b[0, 0], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_save_load_gives_identical_outputs(name, tmp_path):
+    model = _fresh(name, agent_id=(name == "mappo"))
+    obs = swarm_obs(model)
+    save_policy(tmp_path / "p.pt", model, name, {"delta_obs": 2.5, "accel_limit": 2.0, "n_max": N_MAX}, 2.0)
+    policy = load_policy(tmp_path / "p.pt")
+    with torch.no_grad():
+        for a, b in zip(model(obs), policy.model(obs)):
+            if a is not None:
+                torch.testing.assert_close(a, b, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("name", [n for n in MODELS if _fresh(n).auxiliary_parameters()])
+def test_ce_gradient_reaches_ce_module_and_ppo_gradient_does_not(name):
+    model = _fresh(name)
+    obs = swarm_obs(model)
+    aux_params = set(model.auxiliary_parameters())
+    mean, message, h, estimate = model(obs)
+    mean.square().sum().backward()  # stands in for the PPO loss: it acts through the action mean only
+    for p in aux_params:
+        assert p.grad is None or torch.all(p.grad == 0), f"PPO gradient leaked into {name}'s CE module"
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in model.named_parameters() if p not in aux_params)
+    model.zero_grad(set_to_none=True)
+    model.auxiliary_loss(model(obs)[3], obs).backward()
+    for p in aux_params:
+        assert p.grad is not None and p.grad.abs().sum() > 0
+
+
+def test_consmac_ce_module_is_every_ce_part():
+    model = _fresh("consmac")
+    names = {n.split(".")[0] for n, p in model.named_parameters() if p in set(model.auxiliary_parameters())}
+    assert names == {"distance_encoder", "memory_updater", "attention", "global_estimator"}
+
+
+def test_consensus_loss_is_kl_to_softmax_of_global_observation():
+    model = _fresh("consmac")
+    obs = swarm_obs(model)
+    exact = torch.log_softmax(obs.global_obs.flatten(1), -1).unsqueeze(1).expand(-1, N_MAX, -1)
+    assert float(consensus_loss(exact, obs)) == pytest.approx(0.0, abs=1e-6)
+    uniform = torch.full_like(exact, -torch.log(torch.tensor(N_MAX * 4.0)))
+    assert float(consensus_loss(uniform, obs)) > 0.1
+
+
+def test_unknown_model_name():
+    with pytest.raises(ValueError, match="unknown model"):
+        build_model("qmix", 4)

@@ -1,0 +1,113 @@
+"""The real CLI: train → eval → --resume → plot, and bad input giving one clear line each."""
+
+import json
+
+import pytest
+import torch
+
+from consdecaf.cli import main
+from consdecaf.policy import load_policy
+
+TINY = ["--n-max", "4", "--agents", "3", "--num-envs", "4", "--episode-length", "6", "--hidden", "8",
+        "--message-size", "8", "--distance-code", "4", "--heads", "2", "--eval-every", "1",
+        "--eval-episodes", "3", "--checkpoint-every", "1", "--no-progress"]
+
+
+def one_error_line(capsys, code):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "error" in err[0], err
+    return err[0]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "consmac"
+    assert main(["train", "--algo", "consmac", "--updates", "2", "--out", str(out), *TINY]) == 0
+    return out
+
+
+def test_train_writes_policy_checkpoint_metrics_and_events(run_dir):
+    for name in ("policy.pt", "best.pt", "final.pt", "checkpoint.pt", "metrics.csv", "config.toml"):
+        assert (run_dir / name).is_file(), name
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    assert len((run_dir / "metrics.csv").read_text().strip().splitlines()) == 3  # header + 2 updates
+    data = torch.load(run_dir / "policy.pt", weights_only=True)
+    assert data["format"] == "consdecaf-policy" and data["algo"] == "consmac"
+    policy = load_policy(run_dir / "policy.pt")
+    assert policy.n_max == 4 and policy.message_size == 8
+
+
+def test_eval_json_reports_the_protocol_metrics(run_dir, capsys):
+    capsys.readouterr()
+    assert main(["eval", str(run_dir / "policy.pt"), "--episodes", "3", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in ("return", "success_rate", "time_to_form_s", "distance_per_agent_m", "collisions"):
+        assert key in result
+    assert main(["eval", str(run_dir), "--episodes", "2", "--agents", "2"]) == 0
+    assert "success rate" in capsys.readouterr().out
+
+
+def test_resume_continues_from_the_checkpoint(run_dir):
+    assert main(["train", "--resume", "--updates", "3", "--out", str(run_dir), "--no-progress"]) == 0
+    rows = (run_dir / "metrics.csv").read_text().strip().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["update"] == 3
+
+
+def test_plot_curves_writes_png(run_dir, tmp_path):
+    out = tmp_path / "curves.png"
+    assert main(["plot", "curves", str(run_dir), "--metric", "return", "--out", str(out)]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_policy_step_for_a_single_drone(run_dir):
+    policy = load_policy(run_dir / "policy.pt")
+    policy.reset()
+    accel, message = policy.step([0.0, 0.0], [0.0, 0.0], [[0.5, 0.2]], [[0.0, 0.0]], [[0.1] * 8], [0.0, 10.0])
+    assert accel.shape == (2,) and abs(accel).max() <= policy.accel_limit
+    assert message.shape == (8,)
+    accel2, _ = policy.step([0.0, 0.0], [0.0, 0.0], [], [], None, [0.0, 10.0])  # nobody in range
+    assert accel2.shape == (2,)
+
+
+def test_unknown_algo_is_one_line(tmp_path, capsys):
+    code = main(["train", "--algo", "qmix", "--out", str(tmp_path / "x"), *TINY])
+    assert "unknown algo 'qmix'" in one_error_line(capsys, code)
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("text, message", [("gravity = 9.8\n", "unknown config field 'gravity'"),
+                                           ("[env]\ndelta_obs = 'far'\n", "delta_obs must be float"),
+                                           ("updates = 2.5\n", "updates must be int"),
+                                           ("updates = [\n", "not valid TOML")])
+def test_bad_config_file_is_one_line(tmp_path, capsys, text, message):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(text)
+    code = main(["train", "--config", str(cfg), "--out", str(tmp_path / "x"), *TINY])
+    assert message in one_error_line(capsys, code)
+    assert not (tmp_path / "x").exists()
+
+
+def test_corrupt_and_truncated_checkpoints_are_one_line_and_untouched(run_dir, tmp_path, capsys):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"this is not a policy")
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes((run_dir / "policy.pt").read_bytes()[:300])
+    not_policy = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, not_policy)
+    for path in (garbage, truncated, not_policy, tmp_path / "missing.pt"):
+        before = path.read_bytes() if path.exists() else None
+        line = one_error_line(capsys, main(["eval", str(path), "--episodes", "2"]))
+        assert str(path) in line
+        assert (path.read_bytes() if path.exists() else None) == before
+
+
+def test_resume_from_corrupt_checkpoint_is_one_line(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(b"\x00" * 64)
+    code = main(["train", "--resume", "--out", str(out), "--no-progress"])
+    assert "not a readable training checkpoint" in one_error_line(capsys, code)
+    assert (out / "checkpoint.pt").read_bytes() == b"\x00" * 64
+    code = main(["train", "--resume", "--out", str(tmp_path / "none"), "--no-progress"])
+    assert "nothing to resume" in one_error_line(capsys, code)
