@@ -44,7 +44,8 @@ class AgentConfig:
     dt: float = 0.1                     #: control period, vehicle seconds (training dt)
     speedup: float = 1.0                #: vehicle seconds per wall second (for the deadline)
     neighbour_timeout_s: float = 0.5    #: forget a sender not heard for this long (vehicle s)
-    telemetry_timeout_s: float = 1.5    #: no telemetry for this long (wall s) → drone lost
+    telemetry_timeout_s: float = 1.5    #: no telemetry for this long (vehicle s) → drone lost
+    min_timeout_wall_s: float = 0.5     #: ... but never less than this many wall seconds
     alt_kp: float = 2.0                 #: altitude PD, (m/s²)/m
     alt_kd: float = 2.5                 #: altitude PD, (m/s²)/(m/s)
     alt_acc_limit: float = 1.5          #: |z acceleration| limit (m/s²)
@@ -131,7 +132,9 @@ class Agent:
     # -- phases ---------------------------------------------------------------------------------------
     def lost(self) -> bool:
         tel = self.vehicle.telemetry
-        return time.perf_counter() - tel.last_wall > self.config.telemetry_timeout_s
+        cfg = self.config
+        timeout = max(cfg.min_timeout_wall_s, cfg.telemetry_timeout_s / cfg.speedup)
+        return time.perf_counter() - tel.last_wall > timeout
 
     def event(self, name: str, **fields) -> None:
         if self.log is not None:

@@ -39,6 +39,16 @@ def register(sub) -> None:
     sim.add_argument("--json", action="store_true", help="print JSON instead of a table")
     sim.set_defaults(func=_run_sim)
 
+    fly = bench.add_parser("fly", help="bridge decision latency (telemetry in -> setpoint out) and missed deadlines")
+    fly.add_argument("--drones", type=_int_list, default=[8, 32], help="comma-separated fleet sizes (default 8,32)")
+    fly.add_argument("--speedup", type=float, default=5.0, help="simulator speedup (default 5)")
+    fly.add_argument("--seconds", type=float, default=10.0, help="vehicle seconds of formation flight per size")
+    fly.add_argument("--policy", default=None, help="policy file (default: bundled, else an untrained ConsMAC)")
+    fly.add_argument("--base-port", type=int, default=16580, help="simulator base port (default 16580)")
+    fly.add_argument("--client-port", type=int, default=16540, help="bridge base port (default 16540)")
+    fly.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    fly.set_defaults(func=_run_fly)
+
     train = bench.add_parser("train", help="training agent-samples/s (rollout + update) vs plain MAPPO")
     train.add_argument("--algo", type=lambda t: [a for a in t.split(",") if a], default=["consmac"],
                        help="comma-separated algorithms (default consmac; mappo is always the baseline)")
@@ -69,3 +79,9 @@ def _run_sim(args) -> int:
     from sitl_sim.bench import bench_sim
 
     return bench_sim(args)
+
+
+def _run_fly(args) -> int:
+    from bridge.bench import bench_fly
+
+    return bench_fly(args)

@@ -1,0 +1,97 @@
+"""``consdecaf bench fly``: per-decision latency of the bridge and missed control deadlines.
+
+For each fleet size N the simulator runs N drones in a child process at ``--speedup`` and the
+fleet flies the formation (no drop-outs) for ``--seconds`` of vehicle time. Latency is measured
+per decision from the arrival of the telemetry datagram to the setpoint leaving the socket; a
+deadline is missed when a decision takes longer than one control period in wall time
+(``dt / speedup``) or a whole period is skipped. The baseline, measured in the same run, is the
+policy's bare ``step`` (observation build + forward) for one drone: the ratio says how much the
+bridge adds around the network.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _policy_path(args, tmp: Path) -> Path:
+    if args.policy:
+        return Path(args.policy)
+    from consdecaf.commands.fly import bundled_policy
+
+    found = bundled_policy()
+    if found is not None:
+        return found
+    from consdecaf.models import ModelConfig, build_model
+    from consdecaf.policy import save_policy
+
+    path = tmp / "untrained_consmac.pt"
+    save_policy(path, build_model("consmac", 8, ModelConfig()), "consmac",
+                {"dt": 0.1, "delta_obs": 3.0, "accel_limit": 0.5, "destination": [0.0, 10.0]}, 0.5)
+    return path
+
+
+def _bare_step_ms(policy, repeats: int = 300) -> float:
+    rng = np.random.default_rng(0)
+    nbr = rng.uniform(-1, 1, (4, 2))
+    msgs = np.zeros((4, policy.message_size), np.float32) if policy.message_size else None
+    for _ in range(20):
+        policy.step(np.zeros(2), np.zeros(2), nbr, np.zeros((4, 2)), msgs, (0.0, 10.0))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        policy.step(np.zeros(2), np.zeros(2), nbr, np.zeros((4, 2)), msgs, (0.0, 10.0))
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+def bench_fly(args) -> int:
+    import torch
+
+    from consdecaf.policy import load_policy
+    from .fleet import MissionConfig
+    from .mission import fly
+    from .sim_process import SimProcess
+
+    torch.set_num_threads(1)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = _policy_path(args, Path(tmp))
+        bare = _bare_step_ms(load_policy(path))
+        for n in args.drones:
+            sim = SimProcess(n, args.speedup, base_port=args.base_port, client_port=args.client_port)
+            sim.start()
+            try:
+                urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
+                mission = MissionConfig(drop_every=0, max_time_s=args.seconds, connect_timeout=20,
+                                        takeoff_timeout=60, land_timeout=60)
+                summary, fleet = asyncio.run(fly(lambda: load_policy(path), urls, speedup=args.speedup,
+                                                 mission=mission))
+            finally:
+                sim.stop()
+            lat = np.array([x for a in fleet.agents for x in a.latencies]) * 1e3
+            rows.append({"drones": n, "speedup": args.speedup, "decisions": int(lat.size),
+                         "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
+                         "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
+                         "missed_deadlines": int(sum(a.missed for a in fleet.agents)),
+                         "deadline_ms": round(1e3 * fleet.dt / args.speedup, 1),
+                         "bare_step_ms": round(bare, 3),
+                         "p50_over_bare": round(float(np.percentile(lat, 50)) / bare, 2) if lat.size else None})
+    if args.json:
+        print(json.dumps({"policy": str(path), "results": rows}, indent=2))
+        return 0
+    print(f"bench fly: policy {path.name}, sim speedup {args.speedup:g}, {args.seconds:g} s of formation flight")
+    print(f"{'drones':>6} {'decisions':>9} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'deadline ms':>11} "
+          f"{'bare step ms':>12} {'p50/bare':>8}")
+    for r in rows:
+        print(f"{r['drones']:>6} {r['decisions']:>9} {r['p50_ms']!s:>8} {r['p99_ms']!s:>8} {r['missed_deadlines']:>7} "
+              f"{r['deadline_ms']:>11} {r['bare_step_ms']:>12} {r['p50_over_bare']!s:>8}")
+    sys.stdout.flush()
+    return 0
