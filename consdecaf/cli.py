@@ -1,8 +1,9 @@
 """The ``consdecaf`` command: one face for every room of the project.
 
 Each subcommand group lives in its own thin module under ``consdecaf/commands/`` and exposes
-``register(subparsers)``. Heavy imports (torch, pybullet, the bridge) happen inside the
-subcommand's handler, so ``consdecaf --help`` stays instant.
+``register(subparsers)``; ``COMMANDS`` below lists them. Only the module of the subcommand being
+run is imported, and heavy imports (torch, pybullet, the bridge) happen inside handlers, so
+``consdecaf --help`` stays instant.
 """
 
 from __future__ import annotations
@@ -11,45 +12,53 @@ import argparse
 import importlib
 import sys
 
-# Module names under consdecaf.commands, in the order they appear in --help.
-COMMAND_MODULES = (
-    "formations",
-    "bench",
-    "train",
-    "eval",
-    "plot",
-    "experiment",
-    "distill",
-    "sim",
-    "fly",
-    "agent",
-    "link_relay",
-)
+# Subcommand -> (module under consdecaf.commands, one-line help), in --help order. Only the module
+# of the subcommand being run is imported (some build their flags from config dataclasses that
+# import torch); the others appear in --help by this line alone.
+COMMANDS = {
+    "fly": ("fly", "fly the learned formation with simulated (or real) MAVLink drones"),
+    "agent": ("agent", "run one drone's controller as its own process"),
+    "link-relay": ("link_relay", "forward MQTT link packets only to drones within range"),
+    "sim": ("sim", "PyBullet quadcopters that speak MAVLink like PX4 SITL"),
+    "train": ("train", "train a ConsMAC / baseline policy with MAPPO"),
+    "eval": ("eval", "evaluate a policy file (mean return, success, time to form, ...)"),
+    "distill": ("distill", "distil teachers for n = 5..8 into one student policy"),
+    "experiment": ("experiment", "reproduce the paper's experiments into docs/results/"),
+    "plot": ("plot", "plots of training runs"),
+    "formations": ("formations", "show the target formation shapes (and plot them)"),
+    "bench": ("bench", "benchmarks (printed as ratios against a baseline run alongside)"),
+}
 
 
 class CliError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The CLI parser; only ``command``'s module is imported and registers its full flags."""
     parser = argparse.ArgumentParser(
         prog="consdecaf",
         description="Cons-DecAF: decentralized adaptive formation control for quadcopter swarms.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"consdecaf.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"consdecaf.commands.{name}":
-                continue  # subcommand not built yet
-            raise
-        module.register(sub)
+    for name, (module_name, help_text) in COMMANDS.items():
+        if name == command:
+            module = importlib.import_module(f"consdecaf.commands.{module_name}")
+            module.register(sub)
+        else:
+            sub.add_parser(name, help=help_text)
     return parser
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The subcommand named on the command line (its first word), if it is one."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in COMMANDS else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -10,8 +10,23 @@ def test_help_is_instant_and_lists_commands():
                          check=True).stdout
     assert "formations" in out and "bench" in out
     # --help must not import torch or the simulator
-    code = "import sys; from consdecaf.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    code = ("import sys; from consdecaf.cli import build_parser; build_parser(); "
+            "print(any(m in sys.modules for m in ('torch', 'pybullet', 'sitl_sim.sim')))")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_command_table_matches_modules():
+    import argparse
+    import importlib
+
+    from consdecaf.cli import COMMANDS
+
+    for name, (module, help_text) in COMMANDS.items():
+        parser = argparse.ArgumentParser()
+        sub = parser.add_subparsers()
+        importlib.import_module(f"consdecaf.commands.{module}").register(sub)
+        assert list(sub.choices) == [name]
+        assert sub._choices_actions[0].help == help_text, name
 
 
 def test_formations_plot(tmp_path, capsys):
