@@ -1,0 +1,65 @@
+"""``consdecaf agent``: ONE drone's controller as its own process (its companion computer).
+
+    consdecaf agent --id 3 --connect udpin:0.0.0.0:14543 --link mqtt://broker.local
+
+It connects to its own vehicle only, takes off, flies the policy with what the link delivers
+for ``--duration`` vehicle seconds (or until Ctrl-C), then lands. Several agents on different
+machines form one swarm through the broker and a ``consdecaf link-relay``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from .fly import add_link_arguments, add_vehicle_arguments
+
+
+def register(sub) -> None:
+    p = sub.add_parser("agent", help="run one drone's controller as its own process",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--id", type=int, required=True, help="this drone's index in the swarm (0-based)")
+    p.add_argument("--connect", required=True, metavar="URL", help="its MAVLink endpoint, e.g. udpin:0.0.0.0:14540")
+    add_vehicle_arguments(p)
+    add_link_arguments(p)
+    p.add_argument("--relay", action="store_true", help="also run the MQTT range relay in this process")
+    p.add_argument("--duration", type=float, default=60.0, help="formation flight, vehicle s (default 60)")
+    p.add_argument("--out", default=None, help="folder for this drone's JSONL log and .tlog (default none)")
+    p.add_argument("--seed", type=int, default=0, help="link loss/jitter draws")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import asyncio
+
+    import torch
+
+    from consdecaf.cli import CliError
+    from bridge.fleet import MissionConfig
+    from bridge.link import LinkError
+    from bridge.mission import fly
+    from bridge.vehicle import VehicleError
+    from .fly import channel_from_args, load, mqtt_options, origin, signing_key
+
+    torch.set_num_threads(1)
+    if args.id < 0:
+        raise CliError("--id must be >= 0")
+    if args.speedup <= 0:
+        raise CliError("--speedup must be > 0")
+    factory, path = load(args)
+    policy = factory()
+    mission = MissionConfig(drop_every=0, max_time_s=args.duration, hold_s=float("inf"),
+                            connect_timeout=args.connect_timeout,
+                            takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
+    print(f"agent {args.id}: {args.connect}, policy {path}, link {args.link}", flush=True)
+    try:
+        summary, fleet = asyncio.run(fly(
+            factory, [args.connect], out=args.out, speedup=args.speedup, link_url=args.link,
+            channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
+            relay=args.relay, mission=mission, backend=args.backend, origin=origin(args),
+            signing_key=signing_key(args), altitude=args.altitude, ids=[args.id]))
+    except (VehicleError, LinkError) as exc:
+        raise CliError(str(exc)) from None
+    a = fleet.agents[0]
+    print(f"agent {args.id}: {a.decisions} decisions, heard {a.link.received} packets, "
+          f"latency p50 {summary['latency_p50_ms']} ms, missed deadlines {summary['missed_deadlines']}", flush=True)
+    return 0

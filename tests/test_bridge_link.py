@@ -1,0 +1,141 @@
+"""The limited-range link: packet codec, channel model, local hub and the MQTT path (real mosquitto)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import numpy as np
+import pytest
+
+from bridge.link import ChannelModel, LinkError, Packet, PacketError, make_link
+from bridge.link.mqtt import BrokerConfig
+from bridge.link.relay import Relay
+
+from bridge_helpers import Broker
+
+
+def packet(sender, x, y, t=0.0, msg_size=4):
+    return Packet(sender, 0, t, np.array([x, y, 2.0]), np.array([0.1, 0.2, 0.0]),
+                  np.arange(msg_size, dtype=np.float32) + sender)
+
+
+def test_packet_round_trip_and_garbage():
+    p = packet(3, 1.5, -2.0, t=12.25)
+    q = Packet.decode(p.encode())
+    assert q.sender == 3 and q.time_s == 12.25
+    np.testing.assert_allclose(q.position, p.position, atol=1e-6)
+    np.testing.assert_array_equal(q.message, p.message)
+    assert Packet.decode(Packet(1, 0, 0.0, np.zeros(3), np.zeros(3), None).encode()).message is None
+    for bad in (b"", b"hello world, not a packet at all!!!!!!!!!!!!!!", p.encode()[:-3]):
+        with pytest.raises(PacketError):
+            Packet.decode(bad)
+
+
+def test_channel_loss_and_latency_statistics():
+    ch = ChannelModel(range_m=3.0, loss=0.3, latency_s=0.2, jitter_s=0.05, time_scale=4.0, seed=1)
+    draws = [ch.delay() for _ in range(20000)]
+    kept = np.array([d for d in draws if d is not None])
+    assert abs(1 - len(kept) / len(draws) - 0.3) < 0.02
+    assert abs(kept.mean() - 0.2 / 4) < 0.002        # vehicle seconds → wall at speedup 4
+    assert abs(kept.std() - 0.05 / 4) < 0.002
+    assert (kept >= 0).all()
+    assert ch.in_range((0, 0), (2.99, 0)) and not ch.in_range((0, 0), (3.0, 0))
+    with pytest.raises(ValueError):
+        ChannelModel(loss=1.5)
+
+
+async def _exchange(link, positions, rounds=3, wait=0.05):
+    eps = [link.endpoint(i) for i in range(len(positions))]
+    for ep in eps:
+        await ep.start()
+    for _ in range(rounds):
+        for i, ep in enumerate(eps):
+            ep.publish(packet(i, *positions[i]))
+        await asyncio.sleep(wait)
+    heard = [{p.sender for p, _ in ep.neighbours(1e9)} for ep in eps]
+    for ep in eps:
+        await ep.close()
+    return heard, eps
+
+
+def test_local_link_range_filter():
+    # 0 and 1 are 2.5 m apart (in range), 2 is 3.5 m from 1 and 6 m from 0 (out of range).
+    link = make_link("local", ChannelModel(range_m=3.0))
+    heard, _ = asyncio.run(_exchange(link, [(0, 0), (2.5, 0), (6.0, 0)]))
+    assert heard == [{1}, {0}, set()]
+
+
+def test_local_link_latency_and_loss():
+    async def main():
+        link = make_link("local", ChannelModel(range_m=10, latency_s=0.2, time_scale=1.0))
+        a, b = link.endpoint(0), link.endpoint(1)
+        b.publish(packet(1, 1, 0))          # b announces its position
+        a.publish(packet(0, 0, 0))
+        assert b.neighbours(1e9) == []      # not yet: 0.2 s latency
+        await asyncio.sleep(0.3)
+        assert [p.sender for p, _ in b.neighbours(1e9)] == [0]
+        lossy = make_link("local", ChannelModel(range_m=10, loss=1.0))
+        c, d = lossy.endpoint(0), lossy.endpoint(1)
+        d.publish(packet(1, 1, 0))
+        c.publish(packet(0, 0, 0))
+        await asyncio.sleep(0.01)
+        assert d.neighbours(1e9) == []
+    asyncio.run(main())
+
+
+def test_broker_url_parsing():
+    c = BrokerConfig.from_url("mqtts://alice:s%40cret@broker.example:8884/swarm1")
+    assert (c.host, c.port, c.prefix, c.username, c.password, c.tls) == \
+        ("broker.example", 8884, "swarm1", "alice", "s@cret", True)
+    assert BrokerConfig.from_url("mqtt://localhost").port == 1883
+    with pytest.raises(LinkError):
+        make_link("carrier-pigeon://x", ChannelModel())
+
+
+def test_mqtt_link_range_filter_through_relay(tmp_path):
+    broker = Broker(tmp_path).start()
+
+    async def main():
+        link = make_link(broker.url, ChannelModel())
+        relay = Relay(link.config, ChannelModel(range_m=3.0))
+        task = asyncio.create_task(relay.run())
+        await asyncio.wait_for(relay.ready.wait(), 10)
+        try:
+            return await _exchange(link, [(0, 0), (2.5, 0), (6.0, 0)], rounds=4, wait=0.15)
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+
+    try:
+        heard, eps = asyncio.run(main())
+    finally:
+        broker.stop()
+    assert heard == [{1}, {0}, set()]
+    assert eps[2].received == 0   # beyond delta_obs: never received, not even once
+
+
+def test_mqtt_wrong_password_is_one_clear_line(tmp_path):
+    broker = Broker(tmp_path, user="drone", password="right").start()
+
+    async def main():
+        link = make_link(broker.url, ChannelModel(), username="drone", password="wrong")
+        await link.endpoint(0).start()
+
+    try:
+        with pytest.raises(LinkError) as err:
+            asyncio.run(main())
+    finally:
+        broker.stop()
+    text = str(err.value)
+    assert "refused" in text and "password" in text and "\n" not in text
+
+
+def test_mqtt_no_broker_is_one_clear_line():
+    from bridge_helpers import free_port
+
+    async def main():
+        await make_link(f"mqtt://127.0.0.1:{free_port()}", ChannelModel()).endpoint(0).start()
+
+    with pytest.raises(LinkError, match="refused the connection"):
+        asyncio.run(main())
