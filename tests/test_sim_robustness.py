@@ -103,7 +103,8 @@ def test_signing_rejects_unsigned_and_wrong_key_accepts_right_key():
     try:
         plain = client(sim)                           # telemetry readable without the key
         hb = plain.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
-        assert hb is not None and hb._signed is False or hb is not None
+        assert hb is not None and not hb._signed  # readable without the key (signature unverified) ...
+        assert hb._header.incompat_flags & mav.MAVLINK_IFLAG_SIGNED  # ... but the frame is signed
         plain.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
         assert ack_for(plain, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) is None
         plain.close()
