@@ -1,0 +1,58 @@
+"""Bad input to ``consdecaf fly`` / ``agent`` / ``link-relay``: one clear line each, exit code 2."""
+
+from __future__ import annotations
+
+import socket
+
+from bridge_helpers import Broker, consdecaf, free_port, free_udp_block, tiny_policy
+
+
+def _one_line_error(r, *words):
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def test_fly_non_policy_file(tmp_path):
+    bad = tmp_path / "notes.pt"
+    bad.write_text("not a policy")
+    _one_line_error(consdecaf("fly", "--policy", bad, "--connect", "udpin:0.0.0.0:1"), "not a", "policy")
+
+
+def test_fly_unreachable_endpoint(tmp_path):
+    port = free_udp_block(1)
+    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:127.0.0.1:{port}",
+                  "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "no MAVLink heartbeat", str(port))
+
+
+def test_fly_port_in_use(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("0.0.0.0", 0))
+        port = s.getsockname()[1]
+        r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:0.0.0.0:{port}",
+                      "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "cannot listen", str(port))
+
+
+def test_fly_bad_url(tmp_path):
+    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "tcp:nowhere",
+                  "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "bad connection URL")
+
+
+def test_agent_broker_refuses_password(tmp_path):
+    broker = Broker(tmp_path, user="drone", password="right").start()
+    try:
+        r = consdecaf("agent", "--id", 0, "--connect", f"udpin:0.0.0.0:{free_udp_block(1)}",
+                      "--policy", tiny_policy(tmp_path / "p.pt"), "--link", broker.url,
+                      "--mqtt-username", "drone", "--mqtt-password", "wrong")
+    finally:
+        broker.stop()
+    _one_line_error(r, "refused", "password")
+
+
+def test_link_relay_no_broker():
+    _one_line_error(consdecaf("link-relay", "--link", f"mqtt://127.0.0.1:{free_port()}"), "refused the connection")

@@ -1,0 +1,89 @@
+"""``consdecaf fly`` end to end: the real simulator process, real MAVLink, real mosquitto.
+
+Policies here are untrained (tests must not depend on a trained file), so these tests check the
+machinery — takeoff, OFFBOARD/GUIDED, streaming, drop-outs, logs, landing — not formation quality.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bridge.flightlog import read_log
+
+from bridge_helpers import Broker, consdecaf, free_udp_block, tiny_policy
+
+
+def _fly(tmp_path, *extra, drones=5, timeout=240):
+    policy = tiny_policy(tmp_path / "tiny.pt")
+    base, client = free_udp_block(drones), free_udp_block(drones)
+    out = tmp_path / "run"
+    r = consdecaf("fly", "--policy", policy, "--drones", drones, "--speedup", 8, "--out", out,
+                  "--base-port", base, "--client-port", client, "--quiet", "--no-plot", *extra, timeout=timeout)
+    assert r.returncode == 0, r.stderr + r.stdout
+    return json.loads((out / "summary.json").read_text()), out, r
+
+
+def _events(path):
+    return [e["event"] for e in read_log(path) if e["kind"] == "event"]
+
+
+@pytest.mark.slow
+def test_fly_five_drones_px4(tmp_path):
+    summary, out, r = _fly(tmp_path, "--drop-every", 30, "--drop-floor", 4, "--max-time", 6)
+    for key in ("formed", "time_to_form_s", "final_hd_m", "collisions", "min_separation_m",
+                "distance_to_destination_m", "dropouts"):
+        assert key in summary
+    assert summary["drones_start"] == 5 and summary["drones_end"] == 4
+    assert summary["dropouts"][0]["reason"] == "dropped"
+    assert summary["collisions"] == 0 and summary["min_separation_m"] > 0.3
+    assert summary["decisions"] > 5 * 40
+    assert "summary" in r.stdout
+    dropped = summary["dropouts"][0]["drone"]
+    for i in range(5):
+        ev = _events(out / f"drone{i}.jsonl")
+        assert ev[:5] == ["connected", "armed", "takeoff", "offboard", "policy"]
+        assert "landed" in ev
+        assert (out / f"drone{i}.tlog").stat().st_size > 1000
+    assert "stopped" in _events(out / f"drone{dropped}.jsonl")
+    from pymavlink import mavutil
+    tlog = mavutil.mavlink_connection(str(out / "drone0.tlog"))
+    kinds = set()
+    while (m := tlog.recv_match()) is not None:
+        kinds.add(m.get_type())
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "SET_POSITION_TARGET_LOCAL_NED"} <= kinds
+
+
+@pytest.mark.slow
+def test_fly_ardupilot_guided(tmp_path):
+    summary, out, _ = _fly(tmp_path, "--autopilot", "ardupilot", "--drop-every", 0, "--max-time", 4, drones=3)
+    assert summary["flavour"] == "ardupilot"
+    log = read_log(out / "drone0.jsonl")
+    offboard = [e for e in log if e.get("event") == "offboard"]
+    assert offboard and offboard[0]["mode"] == "GUIDED"
+    alt = [e["pos"][2] for e in log if e["kind"] == "decision" and e["state"] == "policy"]
+    assert min(alt) > 1.5   # held the formation altitude in GUIDED with acceleration setpoints
+
+
+@pytest.mark.slow
+def test_fly_drone_killed_mid_flight(tmp_path):
+    # takeoff and OFFBOARD take ~3.7 s of vehicle time; kill drone 1 at 6 s.
+    summary, out, _ = _fly(tmp_path, "--kill", "1@6", "--drop-every", 0, "--max-time", 8, drones=4)
+    assert [(d["drone"], d["reason"]) for d in summary["dropouts"]] == [(1, "lost")]
+    assert summary["drones_end"] == 3
+    assert "stopped" in _events(out / "drone1.jsonl")
+    for i in (0, 2, 3):   # the others kept flying and landed
+        assert _events(out / f"drone{i}.jsonl")[-1] == "landed"
+
+
+@pytest.mark.slow
+def test_fly_over_mqtt(tmp_path):
+    broker = Broker(tmp_path).start()
+    try:
+        summary, out, _ = _fly(tmp_path, "--link", broker.url, "--drop-every", 0, "--max-time", 4, drones=3)
+    finally:
+        broker.stop()
+    heard = [e["neighbours"] for e in read_log(out / "drone0.jsonl")
+             if e["kind"] == "decision" and e["state"] == "policy"]
+    assert max(heard) == 2   # homes are within 3 m: both others were heard through the broker
