@@ -87,3 +87,28 @@ def test_fly_over_mqtt(tmp_path):
     heard = [e["neighbours"] for e in read_log(out / "drone0.jsonl")
              if e["kind"] == "decision" and e["state"] == "policy"]
     assert max(heard) == 2   # homes are within 3 m: both others were heard through the broker
+
+
+@pytest.mark.slow
+def test_fly_mavsdk_backend(tmp_path):
+    summary, out, _ = _fly(tmp_path, "--backend", "mavsdk", "--drop-every", 0, "--max-time", 3, drones=2)
+    ev = read_log(out / "drone0.jsonl")
+    assert ev[0]["backend"] == "mavsdk"
+    assert summary["decisions"] > 2 * 20
+    assert _events(out / "drone1.jsonl")[-1] == "landed"
+
+
+@pytest.mark.slow
+def test_example_fly_formation(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    r = subprocess.run([sys.executable, str(root / "examples" / "fly_formation.py"), "--policy",
+                        str(tiny_policy(tmp_path / "p.pt")), "--drones", "2", "--speedup", "8", "--seconds", "2",
+                        "--base-port", str(free_udp_block(2)), "--client-port", str(free_udp_block(2)),
+                        "--out", str(tmp_path / "ex")], capture_output=True, text=True, timeout=180, cwd=root,
+                       env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    assert r.returncode == 0, r.stderr
+    assert "final_hd_m" in r.stdout

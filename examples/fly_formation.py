@@ -1,0 +1,38 @@
+"""Fly the learned formation from Python: start the simulator, one controller per drone, land.
+
+    python examples/fly_formation.py --policy consdecaf/policies/<file>.pt --drones 5 --speedup 5
+
+The same mission as ``consdecaf fly`` in a page: the simulator is a child process (any MAVLink
+vehicles work: pass their URLs to ``fly`` instead), the link is in-process, logs go to --out.
+"""
+
+import argparse
+import asyncio
+
+from bridge.fleet import MissionConfig
+from bridge.mission import fly
+from bridge.sim_process import SimProcess
+from consdecaf.policy import load_policy
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", required=True, help="policy file")
+    parser.add_argument("--drones", type=int, default=5)
+    parser.add_argument("--speedup", type=float, default=5.0)
+    parser.add_argument("--seconds", type=float, default=20.0, help="formation flight, vehicle seconds")
+    parser.add_argument("--base-port", type=int, default=14580)
+    parser.add_argument("--client-port", type=int, default=14540)
+    parser.add_argument("--out", default="runs/example-fly")
+    args = parser.parse_args()
+
+    with SimProcess(args.drones, args.speedup, base_port=args.base_port, client_port=args.client_port) as sim:
+        urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
+        summary, _ = asyncio.run(fly(lambda: load_policy(args.policy), urls, out=args.out, speedup=args.speedup,
+                                     mission=MissionConfig(drop_every=0, max_time_s=args.seconds)))
+    print({k: summary[k] for k in ("formed", "final_hd_m", "collisions", "min_separation_m",
+                                   "distance_to_destination_m")})
+
+
+if __name__ == "__main__":
+    main()
