@@ -52,6 +52,7 @@ class AgentConfig:
     hold_kp: float = 1.0                #: position hold, (m/s²)/m
     hold_kd: float = 1.5
     accel_limit: float = 0.5            #: horizontal limit of every command (training: 0.5)
+    speed_limit: float = 2.0            #: no acceleration along v beyond this speed (training: 2)
 
 
 class Agent:
@@ -107,8 +108,12 @@ class Agent:
                 size = self.policy.message_size
                 msgs = np.stack([pk.message if pk.message is not None and len(pk.message) == size
                                  else np.zeros(size, np.float32) for pk, _ in heard])
-            accel, message = self.policy.step(p[:2], v[:2], nbr_p, nbr_v, msgs, cfg.destination)
+            slot = self.id if self.id < getattr(self.policy, "n_max", 0) else None  # agent_id policies
+            accel, message = self.policy.step(p[:2], v[:2], nbr_p, nbr_v, msgs, cfg.destination, agent_index=slot)
             axy = np.clip(np.asarray(accel, float), -cfg.accel_limit, cfg.accel_limit)
+            speed = float(np.hypot(v[0], v[1]))
+            if speed >= cfg.speed_limit and axy @ v[:2] > 0:   # the training env's speed clip
+                axy = axy - (axy @ v[:2]) / speed ** 2 * v[:2]
             self.hold_xy = None
         else:
             if self.hold_xy is None:

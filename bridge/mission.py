@@ -33,7 +33,8 @@ def agent_config_from_policy(policy, speedup: float, altitude: float = 2.0, dest
     env = policy.env_config
     return AgentConfig(altitude=altitude, destination=tuple(destination or env.get("destination", (0.0, 10.0))),
                        dt=float(env.get("dt", 0.1)), speedup=speedup,
-                       accel_limit=float(env.get("accel_limit", 0.5)))
+                       accel_limit=float(env.get("accel_limit", 0.5)),
+                       speed_limit=float(env.get("speed_limit", 2.0)))
 
 
 async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, link_url: str | None = None,

@@ -103,9 +103,14 @@ class MavlinkVehicle:
         self.remote: tuple | None = None if self.kind == "in" else (self.host, self.port)
         self.mav = mavlink.MAVLink(_Sink(self), srcSystem=GCS_SYSTEM, srcComponent=GCS_COMPONENT)
         self.mav.robust_parsing = True
-        if signing_key is not None:
-            self.mav.setup_signing(signing_key, sign_outgoing=True, link_id=link_id,
-                                   allow_unsigned_callback=lambda m, msgid: False)
+        if signing_key is not None:   # the raw MAVLink object has no setup_signing(): set its fields
+            sig = self.mav.signing
+            sig.secret_key = bytes(signing_key)
+            sig.sign_outgoing = True
+            sig.link_id = link_id & 0xFF
+            sig.allow_unsigned_callback = lambda m, msgid: False
+            # 10 µs units since 2015-01-01 (MAVLink 2 signing), rising per link.
+            sig.timestamp = int((time.time() - 1420070400) * 1e5)
         self.transport = None
         self.bad_frames = 0
         self.position_listeners: list = []   # f(telemetry) on every GLOBAL_POSITION_INT

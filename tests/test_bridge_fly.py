@@ -112,3 +112,10 @@ def test_example_fly_formation(tmp_path):
                        env={**__import__("os").environ, "PYTHONPATH": str(root)})
     assert r.returncode == 0, r.stderr
     assert "final_hd_m" in r.stdout
+
+
+@pytest.mark.slow
+def test_fly_with_mavlink2_signing(tmp_path):
+    # The simulator rejects unsigned commands, so arming and landing prove the signatures.
+    summary, out, _ = _fly(tmp_path, "--signing-key", "ab" * 32, "--drop-every", 0, "--max-time", 2, drones=2)
+    assert _events(out / "drone0.jsonl")[-1] == "landed"
