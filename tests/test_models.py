@@ -134,3 +134,13 @@ def test_consensus_loss_is_kl_to_softmax_of_global_observation():
 def test_unknown_model_name():
     with pytest.raises(ValueError, match="unknown model"):
         build_model("qmix", 4)
+
+
+def test_float16_policy_file_loads_close(tmp_path):
+    model = _fresh("consmac")
+    obs = swarm_obs(model)
+    save_policy(tmp_path / "p16.pt", model, "consmac", {"delta_obs": 2.5, "accel_limit": 2.0, "n_max": N_MAX}, 2.0,
+                half=True)
+    policy = load_policy(tmp_path / "p16.pt")
+    with torch.no_grad():
+        torch.testing.assert_close(model(obs)[0], policy.model(obs)[0], atol=2e-3, rtol=1e-2)
