@@ -163,3 +163,14 @@ def load_policy(path) -> Policy:
         raise PolicyError(f"{path}: incomplete policy file ({type(exc).__name__}: {exc})") from None
     return Policy(model, data["algo"], data["env_config"], data["action_scale"], data.get("metrics"),
                   data.get("provenance"))
+
+
+def export_policy(src, dst, half: bool = True, **provenance) -> dict:
+    """Copy the policy in ``src`` (policy file or training checkpoint) to ``dst``, float16 weights
+    by default, adding ``provenance`` entries (e.g. the command that trained it). Returns the dict."""
+    data = read_policy_file(src)
+    model = model_from_dict(data, src)
+    out = policy_dict(model, data["algo"], data["env_config"], data["action_scale"], data.get("metrics"),
+                      {**data.get("provenance", {}), **provenance}, half=half)
+    atomic_save(out, dst)
+    return out

@@ -77,8 +77,9 @@ def evaluate(model, env_config: EnvConfig | dict, action_scale: float, episodes:
 
 
 def better(new: dict, best: dict | None) -> bool:
-    """Best-evaluation order: success rate, then fewer collisions, then return."""
+    """Best-evaluation order: success rate, then return (which already charges collisions, eq. 4).
+    (Fewer collisions as the second key picked motionless early policies while success was 0.)"""
     if best is None:
         return True
-    key = lambda m: (m["success_rate"], -m["collisions"], m["return"])  # noqa: E731
+    key = lambda m: (m["success_rate"], m["return"])  # noqa: E731
     return key(new) > key(best)
