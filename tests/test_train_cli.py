@@ -54,6 +54,17 @@ def test_resume_continues_from_the_checkpoint(run_dir):
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["update"] == 3
 
 
+def test_resume_redoes_rows_logged_after_the_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", "--algo", "mappo", "--out", str(out), *TINY]
+    assert main([*args, "--updates", "2", "--checkpoint-every", "5"]) == 0  # final checkpoint at 2
+    with open(out / "metrics.csv", "a") as fh:
+        fh.write("3,0,0\n")  # a row written after the checkpoint, then the process was killed
+    assert main(["train", "--resume", "--updates", "3", "--out", str(out), "--no-progress"]) == 0
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"] and rows[-1] != "3,0,0"
+
+
 def test_plot_curves_writes_png(run_dir, tmp_path):
     out = tmp_path / "curves.png"
     assert main(["plot", "curves", str(run_dir), "--metric", "return", "--out", str(out)]) == 0

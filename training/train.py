@@ -51,6 +51,14 @@ def _write_toml(cfg: TrainConfig, path: Path) -> None:
     path.write_text(tomli_w.dumps(data))
 
 
+def _truncate_csv(path: Path, last_update: int) -> None:
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    keep = lines[:1] + [ln for ln in lines[1:] if ln.split(",", 1)[0].isdigit() and int(ln.split(",", 1)[0]) <= last_update]
+    path.write_text("".join(keep))
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, command: str = "") -> dict:
     """Train; returns the best evaluation metrics (or the last training stats)."""
     torch.set_num_threads(cfg.threads)
@@ -90,6 +98,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
         torch.set_rng_state(saved["rng"]["torch"])
         env.generator.set_state(saved["rng"]["env"])
         start, elapsed_before, best = saved["update"], saved["wall_s"], saved.get("best")
+        _truncate_csv(out / "metrics.csv", start)  # rows logged after the checkpoint are redone
     else:
         for name in ("metrics.csv",):
             if (out / name).exists():
