@@ -40,6 +40,11 @@ def test_fly_five_drones_px4(tmp_path):
     assert summary["collisions"] == 0 and summary["min_separation_m"] > 0.3
     assert summary["decisions"] > 5 * 40
     assert "summary" in r.stdout
+    gap = summary["sim2sim"]  # the same policy from the same start in FormationEnv
+    assert set(gap) >= {"env_time_to_form_s", "mean_abs_hd_gap_m", "mean_env_hd_m", "mean_flight_hd_m"}
+    import numpy as np
+    arrays = np.load(out / "trajectory.npz")
+    assert arrays["env_hd"].shape == arrays["hd"].shape and np.isfinite(arrays["env_hd"]).all()
     dropped = summary["dropouts"][0]["drone"]
     for i in range(5):
         ev = _events(out / f"drone{i}.jsonl")

@@ -212,10 +212,56 @@ def run(args) -> int:
             sim.stop()
     summary["policy"] = str(path)
     summary["link"] = args.link
-    (out / "summary.json").write_text(__import__("json").dumps(summary, indent=2) + "\n")
-    np_path = out / "trajectory.npz"
-    __import__("numpy").savez(np_path, **fleet.record.arrays())
+    arrays = fleet.record.arrays()
+    summary["sim2sim"], arrays["env_hd"] = sim_to_sim(policy, fleet.record)
+    _write_atomic(out / "summary.json", (__import__("json").dumps(summary, indent=2) + "\n").encode())
+    import io
+
+    import numpy as np
+
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    _write_atomic(out / "trajectory.npz", buffer.getvalue())
     if not args.no_plot:
         write_plot(fleet.record, out / "trajectories.png")
     print_summary(summary, sys.stdout)
     return 0
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    import os
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def sim_to_sim(policy, record):
+    """The same policy from the flight's start in ``FormationEnv``: HD trace and the gap to flight."""
+    import math
+
+    import numpy as np
+
+    from training.sim2sim import env_trace
+
+    flight = np.asarray(record.hd, dtype=float)
+    if record.start_positions is None or not len(flight):
+        return {}, np.zeros(0)
+    dt = float(policy.env_config.get("dt", 0.1))
+    t0 = record.t[0]
+    drops = [(int(round((d["t"] - t0) / dt)), int(d["drone"])) for d in record.drops]
+    env = env_trace(policy, record.start_positions, len(flight), drops, destination=record.destination)
+    tol = record.formed_tol
+    end = drops[0][0] if drops else len(flight)
+
+    def first_formed(trace):
+        hits = np.nonzero(trace[:end] < tol)[0]
+        return None if not len(hits) else round(float(hits[0] + 1) * dt, 2)
+
+    both = np.isfinite(flight) & np.isfinite(env)
+    return ({"env_time_to_form_s": first_formed(env), "flight_time_to_form_s": first_formed(flight),
+             "env_final_hd_m": round(float(env[-1]), 3),
+             "mean_abs_hd_gap_m": round(float(np.abs(flight[both] - env[both]).mean()), 3) if both.any() else math.nan,
+             "mean_flight_hd_m": round(float(flight[both].mean()), 3) if both.any() else math.nan,
+             "mean_env_hd_m": round(float(env[both].mean()), 3) if both.any() else math.nan},
+            env)
