@@ -11,7 +11,6 @@ Real-time factor = simulated seconds / wall seconds, the median over ``repeats``
 from __future__ import annotations
 
 import json
-import socket
 import statistics
 import subprocess
 import sys
@@ -19,6 +18,8 @@ import time
 
 import numpy as np
 import pybullet as p
+
+from .testing import free_port_bases, ports_free
 
 READER = r"""
 import select, socket, sys
@@ -44,28 +45,11 @@ print(count, nbytes, flush=True)
 """
 
 
-def _ports_free(base: int, n: int) -> bool:
-    socks = []
-    try:
-        for i in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            socks.append(s)
-            s.bind(("0.0.0.0", base + i))
-        return True
-    except OSError:
-        return False
-    finally:
-        for s in socks:
-            s.close()
-
-
 def _free_bases(n: int) -> tuple[int, int]:
-    if _ports_free(14540, n) and _ports_free(14580, n):
+    """PX4's default ports when free, else any free pair of ranges."""
+    if ports_free(14540, n) and ports_free(14580, n):
         return 14580, 14540
-    for base in range(30000, 60000, 200):
-        if _ports_free(base, n) and _ports_free(base + 100, n):
-            return base + 100, base
-    raise RuntimeError("no free UDP port range for the benchmark")
+    return free_port_bases(n)
 
 
 def _hovering(n: int, vehicle_base: int, client_base: int):

@@ -24,22 +24,12 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
 
 def free_udp_block(n: int) -> int:
     """A base port with ``n`` consecutive free UDP ports."""
+    from sitl_sim.testing import ports_free
+
     for _ in range(200):
         base = free_port(socket.SOCK_DGRAM)
-        if base + n >= 65000:
-            continue
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("0.0.0.0", base + i))
+        if base + n < 65000 and ports_free(base, n):
             return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
     raise RuntimeError("no free UDP port block")
 
 
