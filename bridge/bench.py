@@ -24,13 +24,13 @@ import numpy as np
 def _policy_path(args, tmp: Path) -> Path:
     if args.policy:
         return Path(args.policy)
-    from consdecaf.commands.fly import bundled_policy
-
-    found = bundled_policy()
-    if found is not None:
-        return found
     from consdecaf.models import ModelConfig, build_model
-    from consdecaf.policy import save_policy
+    from consdecaf.policy import PolicyError, bundled_policy_path, save_policy
+
+    try:
+        return bundled_policy_path()
+    except PolicyError:
+        pass  # nothing bundled yet: time an untrained full-size ConsMAC
 
     path = tmp / "untrained_consmac.pt"
     save_policy(path, build_model("consmac", 8, ModelConfig()), "consmac",

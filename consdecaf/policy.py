@@ -152,8 +152,30 @@ class Policy:
         return self.act(obs, agent_index)
 
 
+BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
+BUNDLED_NAME = "consdecaf_student.pt"  #: the distilled Cons-DecAF student shipped with the package
+
+
+def bundled_policy_path(name: str = "bundled") -> Path:
+    """Path of a policy shipped in ``consdecaf/policies/``: ``"bundled"`` is the distilled student
+    (or, until one ships, the newest ConsMAC policy there); any other name is a file in that folder."""
+    if name != "bundled":
+        return BUNDLED_DIR / name
+    preferred = BUNDLED_DIR / BUNDLED_NAME
+    if preferred.is_file():
+        return preferred
+    files = sorted(BUNDLED_DIR.glob("*.pt"), key=lambda f: f.stat().st_mtime, reverse=True)
+    files.sort(key=lambda f: "consmac" not in f.name)  # stable: ConsMAC files first, newest first
+    if not files:
+        raise PolicyError(f"no policy is bundled in {BUNDLED_DIR}; pass a policy file (--policy PATH)")
+    return files[0]
+
+
 def load_policy(path) -> Policy:
-    """Load a policy (or the policy inside a training checkpoint); ``PolicyError`` if it is not one."""
+    """Load a policy (or the policy inside a training checkpoint); ``PolicyError`` if it is not one.
+    ``"bundled"`` loads the policy shipped with the package (``bundled_policy_path``)."""
+    if str(path) == "bundled":
+        path = bundled_policy_path()
     data = read_policy_file(path)
     try:
         model = model_from_dict(data, path)

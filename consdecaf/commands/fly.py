@@ -109,26 +109,13 @@ def origin(args):
         raise CliError(str(exc)) from None
 
 
-def bundled_policy() -> Path | None:
-    folder = Path(__file__).resolve().parent.parent / "policies"
-    files = sorted(folder.glob("*.pt")) if folder.is_dir() else []
-    for key in ("student", "distill", "consmac"):
-        for f in files:
-            if key in f.name:
-                return f
-    return files[0] if files else None
-
-
 def load(args):
     """``(policy_factory, path)``; CliError for a missing or bad file."""
     from consdecaf.cli import CliError
-    from consdecaf.policy import PolicyError, load_policy
+    from consdecaf.policy import PolicyError, bundled_policy_path, load_policy
 
-    path = Path(args.policy) if args.policy else bundled_policy()
-    if path is None:
-        raise CliError("no bundled policy in consdecaf/policies/; pass --policy PATH "
-                       "(a file written by `consdecaf train` or `consdecaf distill`)")
     try:
+        path = Path(args.policy) if args.policy and args.policy != "bundled" else bundled_policy_path()
         load_policy(path)
     except PolicyError as exc:
         raise CliError(str(exc)) from None
