@@ -53,6 +53,27 @@ def hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = No
     return torch.maximum(h_ab.max(dim=-1).values, h_ba.max(dim=-1).values)
 
 
+def average_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
+                      b_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean instead of max in both directions: ``(mean_x min_y d + mean_y min_x d) / 2``; ``(...)``.
+
+    Zero exactly when the Hausdorff distance is, still assignment-free, but every point counts,
+    not only the worst one (a smoother formation reward; not the paper's eq. 1)."""
+    dist = _pairwise(a, b)
+    big = torch.tensor(math.inf, dtype=dist.dtype, device=dist.device)
+    d_ab = dist if b_mask is None else torch.where(b_mask.unsqueeze(-2), dist, big)
+    d_ba = dist if a_mask is None else torch.where(a_mask.unsqueeze(-1), dist, big)
+    near_a, near_b = d_ab.min(dim=-1).values, d_ba.min(dim=-2).values
+
+    def mean(x, mask):
+        if mask is None:
+            return x.mean(dim=-1)
+        m = mask.to(x.dtype)
+        return (x.masked_fill(~mask, 0.0) * m).sum(-1) / m.sum(-1).clamp_min(1.0)
+
+    return 0.5 * (mean(near_a, a_mask) + mean(near_b, b_mask))
+
+
 def ptp_distance(positions: torch.Tensor, targets: torch.Tensor, assignment: torch.Tensor,
                  mask: torch.Tensor | None = None) -> torch.Tensor:
     """Point-to-point distance under a fixed assignment (the paper's PTP baseline).

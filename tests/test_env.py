@@ -188,3 +188,21 @@ def test_compiled_step_equals_eager():
         outs.append((torch.stack(rewards), env.obs.flat()))
     assert torch.allclose(outs[0][0], outs[1][0], atol=1e-4)
     assert torch.allclose(outs[0][1], outs[1][1], atol=1e-5)
+
+
+def test_hd_reduce_mean_changes_only_the_reward():
+    from consdecaf.metrics import average_hausdorff
+
+    pos = torch.zeros(1, 8, 2)
+    shape = formation(5)
+    pos[0, :5] = shape + torch.tensor([[0.0, 0.0], [0.3, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    out = {}
+    for reduce in ("max", "mean"):
+        env = FormationEnv(num_envs=1, seed=0, agents=5, hd_reduce=reduce)
+        env.reset(positions=pos)
+        _, reward, _, info = env.step(torch.zeros(1, 8, 2))
+        out[reduce] = (reward.item(), info["hd"].item(), info["metric"].item(), info["r_f"].item())
+    assert out["max"][1:3] == out["mean"][1:3]  # HD and the formed criterion are unchanged
+    rel = pos[0, :5] - pos[0, :5].mean(0)
+    assert out["mean"][3] == pytest.approx(-average_hausdorff(rel, shape).item(), rel=1e-5)
+    assert out["max"][3] == pytest.approx(-out["max"][1], rel=1e-5)

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from consdecaf.formations import formation_table
-from consdecaf.metrics import hausdorff, ptp_distance
+from consdecaf.metrics import average_hausdorff, hausdorff, ptp_distance
 from consdecaf.observation import Observation, build_observation
 
 
@@ -52,6 +52,7 @@ class EnvConfig:
     omega_v: float = 5.0  #: navigation weight ω_v, eq. (4)
     omega_c: float = 6.0  #: collision weight ω_c, eq. (4)
     metric: str = "hd"  #: formation metric: "hd" (Hausdorff) or "ptp" (point-to-point)
+    hd_reduce: str = "max"  #: HD reward: "max" (paper eq. 1) or "mean" (average Hausdorff; formed/success still use the max)
     formed_tol: float = 0.15  #: formation counts as formed when its metric is under this (m)
     arrive_tol: float = 0.5  #: centroid within this of the destination counts as arrived (m)
     dropout_interval: int = 0  #: deactivate a random active agent every this many steps (0 = off)
@@ -72,6 +73,8 @@ class EnvConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if self.hd_reduce not in ("max", "mean"):
+            raise ValueError(f"hd_reduce must be 'max' or 'mean', got {self.hd_reduce!r}")
         if self.metric not in ("hd", "ptp"):
             raise ValueError(f"metric must be 'hd' or 'ptp', got {self.metric!r}")
         if self.episode_length < 1 or self.dropout_interval < 0 or self.drag < 0:
@@ -203,8 +206,8 @@ class FormationEnv:
             new_pos, new_vel = new_pos * keep, new_vel * keep
         obs = build_observation(new_pos, new_vel, active, self.destination, c.delta_obs, self.n_max,
                                 messages=messages)
-        metric, hd, centroid_dist, collisions = self._metrics(new_pos, active, obs)
-        r_f = -metric - c.omega_1 * r_f  # eq. (1)
+        metric, hd, centroid_dist, collisions, shaped = self._metrics(new_pos, active, obs)
+        r_f = -shaped - c.omega_1 * r_f  # eq. (1)
         r_v = -centroid_dist - c.omega_2 * r_v  # eq. (2)
         reward = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * collisions  # eq. (4)
         formed = metric < c.formed_tol
@@ -234,7 +237,7 @@ class FormationEnv:
     def formation_metrics(self, obs: Observation | None = None):
         """``(metric, hd, centroid distance to destination, collisions)`` now, each ``(B,)``."""
         s = self.state
-        return self._metrics(s.pos, s.active, self._observe() if obs is None else obs)
+        return self._metrics(s.pos, s.active, self._observe() if obs is None else obs)[:4]
 
     def _metrics(self, pos, active, obs: Observation):
         # Collisions come from the observation's neighbour distances: delta_safe < delta_obs, so
@@ -251,9 +254,12 @@ class FormationEnv:
         else:  # PTP: active agents in slot order fly to the slots of the same rank
             rank = (active.long().cumsum(-1) - 1).clamp(min=0)
             metric = ptp_distance(rel, targets, rank, active)
+        shaped = metric  # what the formation reward uses
+        if c.metric == "hd" and c.hd_reduce == "mean":
+            shaped = average_hausdorff(rel, targets, active, valid)
         centroid_dist = (centroid - self.destination).norm(dim=-1)
         collisions = ((obs.distance < c.delta_safe) & obs.visible).sum((-1, -2)).to(pos.dtype)
-        return metric, hd, centroid_dist, collisions
+        return metric, hd, centroid_dist, collisions, shaped
 
     def _observe(self, messages: torch.Tensor | None = None) -> Observation:
         s = self.state
