@@ -187,12 +187,13 @@ def load_policy(path) -> Policy:
                   data.get("provenance"))
 
 
-def export_policy(src, dst, half: bool = True, **provenance) -> dict:
+def export_policy(src, dst, half: bool = True, metrics: dict | None = None, **provenance) -> dict:
     """Copy the policy in ``src`` (policy file or training checkpoint) to ``dst``, float16 weights
-    by default, adding ``provenance`` entries (e.g. the command that trained it). Returns the dict."""
+    by default, adding ``provenance`` entries (e.g. the command that trained it) and replacing the
+    recorded metrics when ``metrics`` is given (e.g. a ``consdecaf eval --json`` result)."""
     data = read_policy_file(src)
     model = model_from_dict(data, src)
-    out = policy_dict(model, data["algo"], data["env_config"], data["action_scale"], data.get("metrics"),
+    out = policy_dict(model, data["algo"], data["env_config"], data["action_scale"], metrics or data.get("metrics"),
                       {**data.get("provenance", {}), **provenance}, half=half)
     atomic_save(out, dst)
     return out
