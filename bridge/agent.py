@@ -73,6 +73,7 @@ class Agent:
         self.last_accel = np.zeros(2)
         self.stop_reason: str | None = None
         self.errors = 0
+        self.link_up: bool | None = None   # link state at the last decision (events on change)
         endpoint.clock = lambda: self.vehicle.telemetry.time_s
         vehicle.position_listeners.append(self._on_position)
 
@@ -100,7 +101,13 @@ class Agent:
                            -cfg.alt_acc_limit, cfg.alt_acc_limit))
         heard = self.link.neighbours(cfg.neighbour_timeout_s)
         message = None
-        if self.state == POLICY and self.link.connected:
+        up = bool(self.link.connected)
+        if up != self.link_up:
+            if self.link_up is not None:   # a broker restart: hold while down, fly again when up
+                self.event("link_up" if up else "link_down")
+            self.link_up = up
+        flying = self.state == POLICY and up
+        if flying:
             nbr_p = np.array([pk.position[:2] + pk.velocity[:2] * age for pk, age in heard]).reshape(-1, 2)
             nbr_v = np.array([pk.velocity[:2] for pk, _ in heard]).reshape(-1, 2)
             msgs = None
@@ -132,7 +139,8 @@ class Agent:
         self.link.publish(Packet(self.id, self.seq, tel.time_s, p.copy(), v.copy(), msg_np))
         self.seq += 1
         if self.log is not None:
-            self.log.decision(tel.time_s, self.state, p, v, axy, az, len(heard), latency)
+            self.log.decision(tel.time_s, self.state if flying or self.state != POLICY else HOLD,
+                              p, v, axy, az, len(heard), latency)
 
     # -- phases ---------------------------------------------------------------------------------------
     def lost(self) -> bool:

@@ -109,8 +109,8 @@ class Fleet:
         self.record.drop(t, k, reason)
         if reason == "dropped":
             self._landing[k] = asyncio.ensure_future(self._land_one(agent))
-        else:
-            self.airborne.discard(k)
+        # A lost drone stays in ``airborne``: if its telemetry comes back (a reboot, a radio
+        # outage), it is landed then (see ``_land_returned``) instead of being left hovering.
 
     async def _fly(self) -> None:
         m = self.mission
@@ -128,6 +128,7 @@ class Fleet:
             for k, a in enumerate(self.agents):
                 if self.in_swarm[k] and a.lost():
                     self._remove(k, self._now() if self.in_swarm.sum() > 1 else last_t, "lost")
+            self._land_returned()
             if self.in_swarm.sum() == 0:
                 raise VehicleError("every drone was lost")
             t = self._now()
@@ -152,6 +153,15 @@ class Fleet:
                 return
             if t - t0 >= max_time:
                 return
+
+    def _land_returned(self) -> None:
+        """Land every lost drone whose telemetry is back: it is out of the swarm (no one flies it,
+        its autopilot holds after the setpoints stopped), so it must not stay up among the others."""
+        for k, a in enumerate(self.agents):
+            if (not self.in_swarm[k] and k in self.airborne and k not in self._landing
+                    and a.stop_reason == "lost" and not a.lost()):
+                a.event("telemetry_back")
+                self._landing[k] = asyncio.ensure_future(self._land_one(a))
 
     async def _land_one(self, agent: Agent) -> None:
         try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -16,6 +17,24 @@ import time
 
 class SimProcessError(Exception):
     pass
+
+
+def _child_setup():
+    """``preexec_fn``, in the child: a process group of its own, so a terminal's Ctrl-C reaches only
+    ``fly`` — which lands the drones and then stops the simulator — instead of killing the
+    simulator under drones still in the air; and (Linux) SIGTERM when ``fly`` dies, so a hard-killed
+    ``fly`` never leaves the simulator behind."""
+    os.setpgid(0, 0)
+    if _PRCTL is not None:
+        _PRCTL(1, int(signal.SIGTERM))   # PR_SET_PDEATHSIG
+
+
+try:   # resolved here, not in the forked child
+    import ctypes
+
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+except (OSError, AttributeError):
+    _PRCTL = None
 
 
 class SimProcess:
@@ -36,7 +55,8 @@ class SimProcess:
 
     def start(self, timeout: float = 60.0) -> dict:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                     preexec_fn=_child_setup if os.name == "posix" else None)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -98,3 +98,161 @@ def consdecaf(*args, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", "import sys; from consdecaf.cli import main; sys.exit(main())",
                            *map(str, args)], capture_output=True, text=True, timeout=timeout,
                           cwd=Path(__file__).resolve().parent.parent)
+
+
+class FlyRun:
+    """``consdecaf fly`` as a child process whose progress lines are read as they come.
+
+    Without ``--quiet`` and without a terminal, ``fly`` prints one progress line per vehicle second
+    (``t=   3.0s  drones 3  HD ...``), flushed: :meth:`wait_t` uses it to cue a fault during the
+    formation flight. ``start_new_session`` puts it in its own process group, so a test can send
+    SIGINT to the whole group, as a terminal's Ctrl-C does."""
+
+    def __init__(self, *args):
+        import threading
+
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "import sys; from consdecaf.cli import main; sys.exit(main())", *map(str, args)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+            cwd=Path(__file__).resolve().parent.parent, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.lines: list[str] = []
+        self.err: list[str] = []
+        self._cond = threading.Condition()
+        self._readers = [threading.Thread(target=self._read, args=(self.proc.stdout, self.lines), daemon=True),
+                         threading.Thread(target=self._read, args=(self.proc.stderr, self.err), daemon=True)]
+        for t in self._readers:
+            t.start()
+
+    def _read(self, stream, into) -> None:
+        for line in stream:
+            with self._cond:
+                into.append(line)
+                self._cond.notify_all()
+        with self._cond:
+            self._cond.notify_all()
+
+    @property
+    def t(self) -> float:
+        """The latest progress time (vehicle s since the policy took over), -1 before any."""
+        import re
+
+        for line in reversed(self.lines):
+            m = re.match(r"t=\s*(-?[\d.]+)s", line)
+            if m:
+                return float(m.group(1))
+        return -1.0
+
+    def wait_t(self, t: float, timeout: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self.t < t:
+                left = deadline - time.monotonic()
+                if self.proc.poll() is not None or left <= 0:
+                    self.kill()
+                    raise AssertionError(f"fly did not reach t={t:g} s (rc {self.proc.returncode}):\n"
+                                         + "".join(self.lines[-5:]) + "".join(self.err[-20:]))
+                self._cond.wait(min(left, 0.2))
+
+    def finish(self, timeout: float = 120.0) -> tuple[int, str, str]:
+        try:
+            rc = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+        for t in self._readers:
+            t.join(5)
+        return rc, "".join(self.lines), "".join(self.err)
+
+    def signal(self, sig) -> None:
+        os.killpg(self.proc.pid, sig)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, 9)
+            except ProcessLookupError:
+                pass
+            self.proc.wait(10)
+
+
+class UdpProxy:
+    """A man in the middle between one simulated drone and its bridge client, in a thread.
+
+    The drone sends telemetry to ``listen_port`` (the simulator's client port for it); the proxy
+    forwards it to the bridge at ``bridge_port`` and the bridge's replies back to the drone. Its
+    ``mode`` changes on cue:
+
+    * ``"forward"`` — pass everything through;
+    * ``"mixed"`` — pass everything through, and after every telemetry datagram inject garbage
+      (random bytes, a truncated copy of the frame, the frame with flipped bytes, a frame with
+      trailing junk);
+    * ``"garbage"`` — replace every telemetry datagram by garbage (the drone "answers garbage");
+    * ``"silent"`` — forward nothing either way (a reboot, a dead radio).
+    """
+
+    def __init__(self, listen_port: int, bridge_port: int, seed: int = 0):
+        import random
+        import threading
+
+        self.mode = "forward"
+        self.rng = random.Random(seed)
+        self.injected = self.forwarded = 0
+        self.outside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.outside.bind(("127.0.0.1", listen_port))
+        self.inside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.inside.bind(("127.0.0.1", 0))
+        self.bridge = ("127.0.0.1", bridge_port)
+        self.drone = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _garbage(self, frame: bytes) -> list[bytes]:
+        r = self.rng
+        flipped = bytearray(frame)
+        for _ in range(3):
+            if flipped:
+                flipped[r.randrange(len(flipped))] ^= 0xFF
+        return [bytes(r.getrandbits(8) for _ in range(r.randrange(1, 300))),
+                frame[:r.randrange(1, max(2, len(frame)))],
+                bytes(flipped),
+                frame + bytes(r.getrandbits(8) for _ in range(r.randrange(1, 40))),
+                b"\xfd" + bytes(r.getrandbits(8) for _ in range(r.randrange(0, 20)))]   # a v2 start byte, then junk
+
+    def _run(self) -> None:
+        import selectors
+
+        sel = selectors.DefaultSelector()
+        sel.register(self.outside, selectors.EVENT_READ)
+        sel.register(self.inside, selectors.EVENT_READ)
+        while not self._stop.is_set():
+            for key, _ in sel.select(0.1):
+                try:
+                    data, addr = key.fileobj.recvfrom(65535)
+                except OSError:   # ICMP port unreachable from an earlier send
+                    continue
+                mode = self.mode
+                if mode == "silent":
+                    continue
+                try:
+                    if key.fileobj is self.outside:   # drone → bridge
+                        self.drone = addr
+                        if mode == "garbage":
+                            out = self._garbage(data)
+                        else:
+                            out = [data] + (self._garbage(data) if mode == "mixed" else [])
+                        for d in out:
+                            self.inside.sendto(d, self.bridge)
+                        self.injected += len(out) - (mode != "garbage")
+                        self.forwarded += mode != "garbage"
+                    elif self.drone is not None:      # bridge → drone
+                        self.outside.sendto(data, self.drone)
+                except OSError:
+                    pass
+        sel.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.outside.close()
+        self.inside.close()

@@ -19,6 +19,7 @@ reconnecting.
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import ssl
 import uuid
@@ -27,6 +28,43 @@ from urllib.parse import unquote, urlsplit
 
 from . import Endpoint, Link, LinkError
 from .packet import Packet, PacketError
+
+#: paho's own messages ("failed to receive on socket: Broken pipe" when the broker goes away) go
+#: here, not to stderr through logging's last resort: a broker restart is an event in the flight
+#: log (link_down / link_up), not a traceback on the console. Configure logging to see them.
+LOGGER = logging.getLogger(__name__)
+LOGGER.addHandler(logging.NullHandler())
+
+
+def quiet_socket_race(loop: asyncio.AbstractEventLoop) -> None:
+    """Filter one known aiomqtt 2.x race out of ``loop``'s exception handler (once per loop).
+
+    When the broker drops the connection, paho may ask aiomqtt to watch the socket for writing
+    just before closing it; aiomqtt schedules ``loop.add_writer(fd, ...)`` with
+    ``call_soon_threadsafe`` and it runs on the closed fd: "Exception in callback
+    BaseSelectorEventLoop.add_writer(...)" with a traceback on stderr. The connection is already
+    gone and the session loop reconnects, so only that callback's error is dropped; every
+    other error goes to the previous handler."""
+    if getattr(loop, "_consdecaf_quiet_race", False):
+        return
+    previous = loop.get_exception_handler()
+
+    def handler(lp, context):
+        handle, exc = context.get("handle"), context.get("exception")
+        args = getattr(handle, "_args", None) or ()
+        cb = args[1] if len(args) > 1 else None
+        if (isinstance(exc, (OSError, ValueError, KeyError)) and cb is not None
+                and getattr(cb, "__module__", "").startswith("aiomqtt")
+                and "_on_socket_" in getattr(cb, "__qualname__", "")):
+            LOGGER.debug("aiomqtt socket race after a disconnect: %r", exc)
+            return
+        if previous is not None:
+            previous(lp, context)
+        else:
+            lp.default_exception_handler(context)
+
+    loop.set_exception_handler(handler)
+    loop._consdecaf_quiet_race = True
 
 
 @dataclass
@@ -78,7 +116,7 @@ class BrokerConfig:
         return aiomqtt.Client(self.host, self.port, username=self.username, password=self.password,
                               identifier=f"{name}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                               tls_context=tls_context, tls_insecure=self.tls_insecure if self.tls else None,
-                              keepalive=10, timeout=5, max_queued_outgoing_messages=1000)
+                              keepalive=10, timeout=5, max_queued_outgoing_messages=1000, logger=LOGGER)
 
 
 def refused(config: BrokerConfig, exc: Exception) -> LinkError:
@@ -105,6 +143,7 @@ class MqttEndpoint(Endpoint):
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
+        quiet_socket_race(loop)
         self._outbox = asyncio.Queue(maxsize=64)
         self._first = loop.create_future()
         self._task = asyncio.create_task(self._session_loop())
@@ -144,10 +183,18 @@ class MqttEndpoint(Endpoint):
             backoff = min(2.0, backoff * 2)
 
     async def _write(self, client) -> None:
+        import aiomqtt
+
         topic = f"{self.config.prefix}/tx/{self.id}"
         while True:
             data = await self._outbox.get()
-            await client.publish(topic, data, qos=0)
+            try:
+                await client.publish(topic, data, qos=0)
+            except aiomqtt.MqttError:
+                # The broker went away between two packets: this one is lost (as on a radio); the
+                # session loop sees the disconnect and reconnects. Ending here with the exception
+                # would leave a "Task exception was never retrieved" on stderr.
+                return
 
     def publish(self, packet: Packet) -> None:
         if not self.connected:

@@ -12,7 +12,7 @@ import asyncio
 import time
 
 from .channel import ChannelModel
-from .mqtt import BrokerConfig, refused
+from .mqtt import BrokerConfig, quiet_socket_race, refused
 from .packet import Packet, PacketError
 
 
@@ -28,6 +28,7 @@ class Relay:
         :class:`LinkError` when ``once_error``)."""
         import aiomqtt
 
+        quiet_socket_race(asyncio.get_running_loop())
         first, backoff = True, 0.2
         while True:
             try:
