@@ -148,7 +148,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
         losses = mappo.update(model, critic, optimizer, steps, cfg, sigma_fn, value_norm)
         row = {"update": update + 1, "agent_steps": int((update + 1) * cfg.env.episode_length * agents_per_step),
                "wall_s": round(wall(), 2), "sigma": float(sigma_fn().mean()), **stats, **losses}
-        if cfg.eval_every and ((update + 1) % cfg.eval_every == 0 or update + 1 == cfg.updates):
+        out_of_time = bool(cfg.time_budget_s) and wall() >= cfg.time_budget_s
+        last = out_of_time or update + 1 == cfg.updates
+        if cfg.eval_every and ((update + 1) % cfg.eval_every == 0 or last):
             ev = evaluate(model, cfg.env, cfg.action_scale, cfg.eval_episodes, seed=cfg.seed + 10_000, device=cfg.device)
             row.update(eval_success=ev["success_rate"], eval_return=ev["return"], eval_collisions=ev["collisions"],
                        eval_hd=ev["final_hd"])
@@ -167,7 +169,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
                             best=f"{best['success_rate']:.2f}" if best else "-")
         if (update + 1) % max(cfg.checkpoint_every, 1) == 0:
             checkpoint()
-        if cfg.time_budget_s and wall() >= cfg.time_budget_s:
+        if out_of_time:
             break
     if bar is not None:
         bar.close()

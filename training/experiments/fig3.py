@@ -61,7 +61,7 @@ def write_results(rows: list[dict], args) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from training.plots import plot_curves
+    from training.plots import PlotError, plot_curves
 
     results = Path(args.results)
     results.mkdir(parents=True, exist_ok=True)
@@ -73,8 +73,11 @@ def write_results(rows: list[dict], args) -> None:
     for col, delta in enumerate(args.deltas):
         runs = sorted(str(p) for p in (Path(args.runs) / f"d{delta:g}").iterdir() if (p / "metrics.csv").exists())
         for row, metric in enumerate(("eval_return", "eval_success")):
-            plot_curves(runs, "", metric=metric, x="wall_s", ax=axes[row][col],
-                        title=f"n = 7, delta_obs = {delta:g} m ({args.budget_s:g} s per run)")
+            try:
+                plot_curves(runs, "", metric=metric, x="wall_s", ax=axes[row][col],
+                            title=f"n = 7, delta_obs = {delta:g} m ({args.budget_s:g} s per run)")
+            except PlotError as exc:
+                axes[row][col].set_title(str(exc), fontsize=8)
     fig.tight_layout()
     fig.savefig(results / "fig3.png", dpi=110)
     plt.close(fig)
