@@ -4,7 +4,7 @@ Every run is ``consdecaf train`` (in-process, one thread) with the n = 7 CPU pre
 (``presets/n7_cpu.toml``) and a wall-clock budget per run; the runs go one after another, so
 the machine is never oversubscribed. Writes ``runs/fig3/d<delta>/<algo>_s<seed>/`` and, in
 ``--results`` (default ``docs/results``): ``fig3.csv`` (best evaluation of every run) and
-``fig3.png`` (evaluation success and return against wall clock, mean and min–max over seeds).
+``fig3.png`` (evaluation return, final Hausdorff distance and success against wall clock, mean and min–max over seeds).
 
     python -m training.experiments.fig3 --budget-s 90 --seeds 0          # ~18 min
     python -m training.experiments.fig3 --budget-s 600 --seeds 0,1,2     # closer to the paper
@@ -69,10 +69,10 @@ def write_results(rows: list[dict], args) -> None:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    fig, axes = plt.subplots(2, len(args.deltas), figsize=(6 * len(args.deltas), 8), squeeze=False)
+    fig, axes = plt.subplots(3, len(args.deltas), figsize=(6 * len(args.deltas), 11), squeeze=False)
     for col, delta in enumerate(args.deltas):
         runs = sorted(str(p) for p in (Path(args.runs) / f"d{delta:g}").iterdir() if (p / "metrics.csv").exists())
-        for row, metric in enumerate(("eval_return", "eval_success")):
+        for row, metric in enumerate(("eval_return", "eval_hd", "eval_success")):
             try:
                 plot_curves(runs, "", metric=metric, x="wall_s", ax=axes[row][col],
                             title=f"n = 7, delta_obs = {delta:g} m ({args.budget_s:g} s per run)")
