@@ -30,6 +30,7 @@ class ModelConfig:
     distance_code: int = 32  #: distance-encoder output size (eq. 8, Φ_d)
     heads: int = 4  #: attention heads (paper: 4)
     agent_id: bool = False  #: append a one-hot agent slot index to o_i (symmetry breaker, see docs/training.md)
+    rank_feature: bool = False  #: append a one-hot of the own rank by x + 0.3 y among the visible neighbours (a local symmetry breaker)
 
 
 def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -67,7 +68,8 @@ class FormationModel(nn.Module):
         super().__init__()
         self.n_max, self.config = n_max, config or ModelConfig()
         self.message_size = self.config.message_size if self.uses_messages else 0
-        self.obs_size = observation_size(n_max) + (n_max if self.config.agent_id else 0)
+        self.obs_size = (observation_size(n_max) + (n_max if self.config.agent_id else 0)
+                         + (n_max if self.config.rank_feature else 0))
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
         self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
@@ -84,6 +86,8 @@ class FormationModel(nn.Module):
             if agent_index is None:
                 agent_index = torch.arange(A, device=own.device).expand(B, A)
             parts.append(nn.functional.one_hot(agent_index.long(), self.n_max).to(own.dtype) * act)
+        if self.config.rank_feature:
+            parts.append(nn.functional.one_hot(local_rank(obs), self.n_max).to(own.dtype) * act)
         return torch.cat(parts, dim=-1)
 
     def received_messages(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
@@ -165,6 +169,19 @@ class MaskedAttention(nn.Module):
     def forward(self, query: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Plain form: ``query (N, Dq)``, ``tokens (N, T, D)``."""
         return self.attend(self.w_q(query), self.w_k(tokens), self.w_v(tokens), mask)
+
+
+RANK_KEY_Y = 0.3  # sort key x + 0.3 y: separates every slot of the shapes, ties included (hexagon)
+
+
+def local_rank(obs: Observation) -> torch.Tensor:
+    """``(B, A)`` long: how many visible neighbours lie before the agent in the order x + 0.3 y.
+
+    Computed from the agent's own observation only (neighbour offsets), so it is available in
+    flight; it equals the swarm-wide rank whenever the agent sees the whole swarm. Agents of one
+    swarm that agree on ranks can agree on slots (slot k = k-th formation point in that order)."""
+    rel = obs.neighbours[..., 0] + RANK_KEY_Y * obs.neighbours[..., 1]  # neighbour key - own key
+    return ((rel < 0) & obs.visible).sum(-1)
 
 
 def gather_senders(sent: torch.Tensor, neighbour_index: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
