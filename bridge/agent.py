@@ -9,9 +9,10 @@ inside the telemetry callback — telemetry in → setpoint out without a schedu
    extrapolated by the packet's age (``p + v·age``);
 3. the policy's ``step`` — which builds the local state with ``consdecaf.observation``
    (CPU, batch of one, no gradients) — gives the horizontal acceleration and the next message;
-4. SET_POSITION_TARGET_LOCAL_NED, acceleration only (type_mask 3135): x/y from the policy, z from
-   a small altitude PD holding the formation altitude (acceleration-only is what both PX4
-   OFFBOARD and ArduCopter GUIDED follow);
+4. SET_POSITION_TARGET_LOCAL_NED: x/y acceleration from the policy; on PX4 with a z position
+   setpoint at the formation altitude (type_mask 3387: the autopilot holds the height, robust to
+   late decisions), elsewhere acceleration only (3135, what ArduCopter GUIDED follows) with z from
+   a small altitude PD;
 5. publish ``(id, position, velocity, message)`` on the link.
 
 Before the policy takes over (and whenever the link is down) the same callback streams a
@@ -127,7 +128,7 @@ class Agent:
                 self.hold_xy = p[:2].copy()
             axy = np.clip(cfg.hold_kp * (self.hold_xy - p[:2]) - cfg.hold_kd * v[:2],
                           -cfg.accel_limit, cfg.accel_limit)
-        self.vehicle.send_acceleration((axy[0], axy[1], az))
+        self.vehicle.send_acceleration((axy[0], axy[1], az), altitude=cfg.altitude)
         latency = time.perf_counter() - tel.rx_wall
         self.last_accel = axy
         if self.state == POLICY:

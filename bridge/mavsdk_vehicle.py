@@ -90,7 +90,8 @@ class MavsdkVehicle:
             else:
                 tel.landed_state = int(f.landed_state)
 
-    def send_acceleration(self, accel_enu) -> None:
+    def send_acceleration(self, accel_enu, altitude: float | None = None) -> None:
+        """Acceleration only (MAVSDK has no per-axis mixed setpoint); the altitude PD's z term holds height."""
         from mavsdk.asyncio.plugins.offboard import AccelerationNed
 
         a = enu_to_ned(accel_enu)

@@ -30,6 +30,9 @@ ACCELERATION_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITIO
                      | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
                      | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
                      | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)  # = 3135 (MAVLINK.md)
+# x/y acceleration with z position (altitude held by the autopilot's own loop) = 3387.
+ACCELERATION_XY_POSITION_Z = (ACCELERATION_ONLY & ~mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+                              | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
 GCS_SYSTEM, GCS_COMPONENT = 255, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
 
@@ -235,13 +238,19 @@ class MavlinkVehicle:
         if self._tlog is not None:
             self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
 
-    def send_acceleration(self, accel_enu) -> None:
-        """SET_POSITION_TARGET_LOCAL_NED, acceleration only (type_mask 3135), ENU → NED."""
+    def send_acceleration(self, accel_enu, altitude: float | None = None) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, ENU → NED: acceleration only (type_mask 3135), or, on PX4
+        with ``altitude`` (m above home) given, x/y acceleration with a z position (3387), so the
+        autopilot's own loop holds the altitude however late the next decision comes (PX4 takes
+        per-axis position/acceleration setpoints; ArduCopter GUIDED does not, so it gets 3135)."""
         a = enu_to_ned(accel_enu)
         t_ms = int(self.telemetry.time_s * 1000) if math.isfinite(self.telemetry.time_s) else 0
+        mask, z = ACCELERATION_ONLY, 0.0
+        if altitude is not None and self.flavour is not None and self.flavour.name == "px4":
+            mask, z = ACCELERATION_XY_POSITION_Z, -float(altitude)  # local NED: origin at home
         self.mav.send(mavlink.MAVLink_set_position_target_local_ned_message(
-            t_ms & 0xFFFFFFFF, self.sysid or 0, self.compid, mavlink.MAV_FRAME_LOCAL_NED, ACCELERATION_ONLY,
-            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(a[0]), float(a[1]), float(a[2]), 0.0, 0.0))
+            t_ms & 0xFFFFFFFF, self.sysid or 0, self.compid, mavlink.MAV_FRAME_LOCAL_NED, mask,
+            0.0, 0.0, z, 0.0, 0.0, 0.0, float(a[0]), float(a[1]), float(a[2]), 0.0, 0.0))
 
     async def command(self, command: int, params=(0, 0, 0, 0, 0, 0, 0), retries: int = 4,
                       timeout: float = 0.5) -> int:

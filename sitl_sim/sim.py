@@ -83,6 +83,7 @@ class Simulator:
             raise ValueError("speedup must be a finite number >= 0 (0 = as fast as possible)")
         self.n = num_drones
         self.speedup = float(speedup)
+        self.max_lag_s = 0.05  # wall seconds the paced loop may fall behind before it slows down
         self.flavour = autopilot
         self.params = (ardupilot_defaults() if autopilot == "ardupilot" else px4_defaults()) \
             if autopilot in ("px4", "ardupilot") else None
@@ -265,8 +266,11 @@ class Simulator:
                         with self.lock:
                             self.receive()
                     now = time.monotonic()
-                if now - target > 1.0:   # cannot keep up: do not try to catch up forever
-                    wall0 += now - target - 1.0
+                if now - target > self.max_lag_s:
+                    # Cannot keep up (a loaded machine): slow down instead of catching up in a
+                    # burst. A burst would run seconds of vehicle time between two decisions of
+                    # an external controller, with its last setpoint held all along.
+                    wall0 += now - target - self.max_lag_s
             if on_status is not None and now >= next_status:
                 next_status = now + status_period
                 on_status(self)
