@@ -11,8 +11,11 @@ acceleration limit — so each learned number has a "how far from perfect" ratio
 Scenario choices (ours, documented in docs/results/table2.md):
 * The table measures forming, not travelling: the destination is the spawn centre (0, 0), so the
   distance flown is formation cost only and comparable with the oracle's pure formation move.
-* Every agent gets its one-hot slot index (``ModelConfig.agent_id``), for both metrics: under PTP
-  an agent must know which slot is its own, and HD gets the same input so only the reward differs.
+* Each metric gets the symmetry breaker it needs. Under PTP an agent must know which slot is its
+  own, so it gets its one-hot slot index (``ModelConfig.agent_id``; slot k of the shape is drone
+  k's). Under HD no slot is assigned; agents only need to agree, and they get the one-hot of their
+  local rank (``ModelConfig.rank_feature``). With the slot index instead, HD policies did not
+  form within the same budget (final HD 0.84 / 0.91 / 1.38 m for n = 5 / 6 / 7 after 5 minutes).
 * Distance and time are averaged over the episodes that formed (HD or PTP under ``formed_tol``);
   the share that formed is reported beside them, and each ratio to the oracle uses the oracle on
   those same episodes.
@@ -43,7 +46,9 @@ def train_config(n: int, metric: str, run_dir: Path, updates: int, time_budget_s
     data = {"algo": "mappo", "seed": seed, "updates": updates, "time_budget_s": time_budget_s,
             "out": str(run_dir), "eval_every": 10, "eval_episodes": 50,
             "env": {"agents": [n, n], "metric": metric, "delta_obs": 3.0, "destination": [0.0, 0.0]},
-            "model": {"agent_id": True}}
+            # each metric's symmetry breaker: PTP needs the drone's slot index (its assignment);
+            # HD needs only agreement on who goes where: the local rank (no index, no assignment)
+            "model": {"agent_id": metric == "ptp", "rank_feature": metric == "hd"}}
     for key, value in (overrides or {}).items():
         section, _, name = key.rpartition(".")
         (data.setdefault(section, {}) if section else data)[name] = value

@@ -1,0 +1,6 @@
+#!/usr/bin/env bash
+# Table II as recorded in docs/results/table2.md (one core, ~45 min).
+cd /work/main
+consdecaf experiment table2 --runs-dir runs/table2 --out docs/results --time-budget 300 --updates 100000 \
+  --set env.accel_limit=2.0 --set model.hidden=128 --set lr=3e-4 --set epochs=5 --set minibatches=4 \
+  --set sigma_mode='"learned"' --set sigma_start=0.5 --set num_envs=64
