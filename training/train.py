@@ -147,7 +147,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
         steps, stats = collect(env, model, critic, sigma_fn().detach(), cfg.action_scale, cfg.reward_scale, value_norm)
         losses = mappo.update(model, critic, optimizer, steps, cfg, sigma_fn, value_norm)
         row = {"update": update + 1, "agent_steps": int((update + 1) * cfg.env.episode_length * agents_per_step),
-               "wall_s": round(wall(), 2), "sigma": float(sigma_fn().mean()), **stats, **losses}
+               "wall_s": round(wall(), 2), "sigma": float(sigma_fn().detach().mean()), **stats, **losses}
         out_of_time = bool(cfg.time_budget_s) and wall() >= cfg.time_budget_s
         last = out_of_time or update + 1 == cfg.updates
         if cfg.eval_every and ((update + 1) % cfg.eval_every == 0 or last):
