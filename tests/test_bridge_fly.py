@@ -74,8 +74,9 @@ def test_fly_ardupilot_guided(tmp_path):
 @pytest.mark.slow
 def test_fly_drone_killed_mid_flight(tmp_path):
     # takeoff and OFFBOARD take ~4 s of vehicle time (more when a loaded machine slows the
-    # command handshakes, during which vehicle time runs on); kill drone 1 at 12 s.
-    summary, out, _ = _fly(tmp_path, "--kill", "1@12", "--drop-every", 0, "--max-time", 12, drones=4)
+    # command handshakes, during which vehicle time runs on); kill drone 1 at 10 s and fly long
+    # enough after it (16 s from the start of formation flight) for the loss to be noticed.
+    summary, out, _ = _fly(tmp_path, "--kill", "1@10", "--drop-every", 0, "--max-time", 16, drones=4)
     assert [(d["drone"], d["reason"]) for d in summary["dropouts"]] == [(1, "lost")]
     assert summary["drones_end"] == 3
     assert "stopped" in _events(out / "drone1.jsonl")
