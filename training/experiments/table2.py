@@ -114,10 +114,14 @@ def markdown(rows: list[dict], metrics=("hd", "ptp")) -> str:
     sizes = [r["n"] for r in rows]
     head = "| | " + " | ".join(f"n = {n}" for n in sizes) + " |\n|---|" + "---:|" * len(sizes) + "\n"
 
+    def num(x: float, fmt: str) -> str:
+        return "–" if math.isnan(x) else f"{x:{fmt}}"
+
     def block(title: str, what: str, fmt: str) -> list[str]:
         lines = [f"\n**{title}** — ours, over episodes that formed (ratio to the oracle)\n\n", head]
         for metric in metrics:
-            cells = [f"{r[f'{metric}_{what}']:{fmt}} ({r[f'{metric}_{what}_vs_oracle']:.2f}×)" for r in rows]
+            cells = [num(r[f"{metric}_{what}"], fmt) if math.isnan(r[f"{metric}_{what}"]) else
+                     f"{r[f'{metric}_{what}']:{fmt}} ({r[f'{metric}_{what}_vs_oracle']:.2f}×)" for r in rows]
             lines.append(f"| {metric.upper()} | " + " | ".join(cells) + " |\n")
         lines.append("| oracle | " + " | ".join(f"{r[f'oracle_{what}']:{fmt}}" for r in rows) + " |\n")
         for metric in metrics:
