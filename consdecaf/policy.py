@@ -153,7 +153,10 @@ class Policy:
 
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
-BUNDLED_NAME = "consdecaf_student.pt"  #: the distilled Cons-DecAF student shipped with the package
+# The policy `load_policy("bundled")` and `consdecaf fly` use. Meant to be the distilled Cons-DecAF
+# student; until its teachers form (docs/results/distill.md) it is the 7-drone ConsMAC policy with
+# the rank feature, which holds up best when drones drop out (docs/results/adaptive_bundled.md).
+BUNDLED_NAME = "consmac_n7_rank.pt"
 
 
 def bundled_policy_path(name: str = "bundled") -> Path:

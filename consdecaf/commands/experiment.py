@@ -23,6 +23,8 @@ def register(sub) -> None:
     ad = exp.add_parser("adaptive", help="Fig. 5: drop-outs 8 -> 5, Cons-DecAF vs MAPPO-AF")
     ad.add_argument("--consdecaf", default="bundled", help="Cons-DecAF student policy (default: the bundled one)")
     ad.add_argument("--mappo-af", required=False, help="MAPPO-AF student policy")
+    ad.add_argument("--policy", action="append", default=[], metavar="NAME=PATH",
+                    help="fly this policy too, under this name (repeatable; instead of or beside the two above)")
     ad.add_argument("--episodes", type=int, default=100)
     ad.add_argument("--interval", type=int, default=100, help="steps between drop-outs (paper: 100)")
     ad.add_argument("--seed", type=int, default=2024)
@@ -71,9 +73,14 @@ def _adaptive(args) -> int:
     from consdecaf.policy import PolicyError
     from training.experiments.adaptive import run_adaptive
 
-    policies = {"Cons-DecAF": args.consdecaf}
+    policies = {} if args.policy and args.consdecaf == "bundled" else {"Cons-DecAF": args.consdecaf}
     if args.mappo_af:
         policies["MAPPO-AF"] = args.mappo_af
+    for item in args.policy:
+        name, sep, path = item.partition("=")
+        if not sep or not name.strip():
+            raise CliError(f"--policy must look like NAME=PATH, got {item!r}")
+        policies[name.strip()] = path
     try:
         run_adaptive(policies, args.out, args.episodes, args.interval, args.seed)
     except PolicyError as exc:
