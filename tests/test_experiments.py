@@ -1,5 +1,6 @@
 from dataclasses import asdict
 
+import pytest
 import torch
 
 from consdecaf.cli import main
@@ -59,3 +60,28 @@ def test_table2_missing_runs_is_one_line(tmp_path, capsys):
     assert main(["experiment", "table2", "--sizes", "5", "--runs-dir", str(tmp_path), "--no-train",
                  "--out", str(tmp_path)]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_adaptive_named_policies(tmp_path):
+    a, b = _policy(tmp_path, "consmac", "a.pt"), _policy(tmp_path, "mappo", "b.pt")
+    out = tmp_path / "results"
+    assert main(["experiment", "adaptive", "--policy", f"first={a}", "--policy", f"second={b}",
+                 "--episodes", "2", "--interval", "5", "--out", str(out)]) == 0
+    text = (out / "adaptive_summary.md").read_text()
+    assert "first" in text and "second" in text and "Cons-DecAF" not in text
+
+
+@pytest.mark.slow
+def test_bundled_policy_reproduces_its_recorded_evaluation():
+    import math
+
+    from consdecaf.policy import bundled_policy_path
+    from training.evaluate import evaluate
+
+    policy = load_policy("bundled")
+    assert bundled_policy_path().stat().st_size < 5_000_000
+    recorded = policy.metrics
+    env = EnvConfig(**policy.env_config)
+    now = evaluate(policy.model, env, policy.action_scale, episodes=recorded["episodes"])
+    for key in ("success_rate", "final_hd", "collisions", "return"):
+        assert math.isclose(now[key], recorded[key], rel_tol=1e-3, abs_tol=1e-3), key
