@@ -1,7 +1,7 @@
 """Paper Fig. 3, sized for a 2-core CPU: learning curves of the six methods at delta_obs 3 m and 2 m.
 
 Every run is ``consdecaf train`` (in-process, one thread) with the n = 7 CPU preset
-(``presets/n7_cpu.toml``) and a wall-clock budget per run; the runs go one after another, so
+(``--preset``, default ``presets/n7_rank.toml``) and a wall-clock budget per run; the runs go one after another, so
 the machine is never oversubscribed. Writes ``runs/fig3/d<delta>/<algo>_s<seed>/`` and, in
 ``--results`` (default ``docs/results``): ``fig3.csv`` (best evaluation of every run) and
 ``fig3.png`` (evaluation return, final Hausdorff distance and success against wall clock, mean and min–max over seeds).
@@ -17,7 +17,7 @@ import csv
 import time
 from pathlib import Path
 
-PRESET = Path(__file__).with_name("presets") / "n7_cpu.toml"
+PRESETS = Path(__file__).with_name("presets")
 ALGOS = ("consmac", "consmac_no_ce", "tarmac", "tarmac_ce", "masia", "mappo")
 
 
@@ -33,7 +33,7 @@ def run_all(args) -> list[dict]:
                 if (out / "policy.pt").exists() and not args.rerun:
                     print(f"skip {out} (done; --rerun to redo)", flush=True)
                 else:
-                    data = load_toml(PRESET)
+                    data = load_toml(PRESETS / f"{args.preset}.toml")
                     data.update(algo=algo, seed=seed, out=str(out), time_budget_s=args.budget_s)
                     data["env"]["delta_obs"] = delta
                     t0 = time.time()
@@ -87,6 +87,7 @@ def write_results(rows: list[dict], args) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--budget-s", type=float, default=90.0, help="wall-clock seconds per run (default 90)")
+    parser.add_argument("--preset", default="n7_rank", help="preset under training/experiments/presets (default n7_rank)")
     parser.add_argument("--seeds", type=lambda t: [int(s) for s in t.split(",")], default=[0], help="e.g. 0,1,2")
     parser.add_argument("--deltas", type=lambda t: [float(s) for s in t.split(",")], default=[3.0, 2.0])
     parser.add_argument("--algos", type=lambda t: t.split(","), default=list(ALGOS))
