@@ -9,6 +9,8 @@ line (one per vehicle second since the policy took over).
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import signal
 import time
@@ -91,8 +93,10 @@ def test_broker_restart_mid_flight_holds_then_reconnects(tmp_path):
         assert max(e["neighbours"] for e in after) >= 1
 
 
+@contextlib.contextmanager
 def _proxied_fly(tmp_path, out, proxied: int, extra=()):
-    """The simulator started here; drone ``proxied`` talks to the bridge through a :class:`UdpProxy`."""
+    """The simulator started here; drone ``proxied`` talks to the bridge through a :class:`UdpProxy`.
+    Yields ``(sim, proxy, run)`` and stops all three on the way out."""
     from bridge.sim_process import SimProcess
     from consdecaf.commands.fly import start_positions
 
@@ -104,21 +108,21 @@ def _proxied_fly(tmp_path, out, proxied: int, extra=()):
     urls = [f"udpin:0.0.0.0:{bridge_port if i == proxied else client + i}" for i in range(DRONES)]
     run = FlyRun("fly", "--policy", tiny_policy(tmp_path / "tiny.pt"), "--connect", ",".join(urls),
                  "--speedup", SPEEDUP, "--out", out, "--no-plot", "--drop-every", 0, *extra)
-    return sim, proxy, run
+    try:
+        yield sim, proxy, run
+    finally:
+        run.kill()
+        proxy.close()
+        sim.stop()
 
 
 @pytest.mark.slow
 def test_drone_answering_garbage_keeps_flying_and_so_do_the_others(tmp_path):
     out = tmp_path / "run"
-    sim, proxy, run = _proxied_fly(tmp_path, out, 1, ("--max-time", 12))
-    try:
+    with _proxied_fly(tmp_path, out, 1, ("--max-time", 12)) as (sim, proxy, run):
         run.wait_t(2)
         proxy.mode = "mixed"              # real frames with random bytes, truncated and corrupt frames
         rc, stdout, stderr = run.finish(120)
-    finally:
-        run.kill()
-        proxy.close()
-        sim.stop()
     assert rc == 0, stderr + stdout
     assert proxy.injected > 500
     summary = json.loads((out / "summary.json").read_text())
@@ -139,8 +143,7 @@ def test_drone_answering_garbage_keeps_flying_and_so_do_the_others(tmp_path):
 @pytest.mark.slow
 def test_drone_garbage_then_silent_then_back_is_landed_others_fly_on(tmp_path):
     out = tmp_path / "run"
-    sim, proxy, run = _proxied_fly(tmp_path, out, 1, ("--max-time", 20))
-    try:
+    with _proxied_fly(tmp_path, out, 1, ("--max-time", 20)) as (sim, proxy, run):
         run.wait_t(2)
         proxy.mode = "garbage"            # nothing but garbage: no valid telemetry from drone 1
         time.sleep(0.4)
@@ -148,10 +151,6 @@ def test_drone_garbage_then_silent_then_back_is_landed_others_fly_on(tmp_path):
         time.sleep(0.8)
         proxy.mode = "forward"            # and it answers again
         rc, stdout, stderr = run.finish(120)
-    finally:
-        run.kill()
-        proxy.close()
-        sim.stop()
     assert rc == 0, stderr + stdout
     summary = json.loads((out / "summary.json").read_text())
     assert [(d["drone"], d["reason"]) for d in summary["dropouts"]] == [(1, "lost")]

@@ -103,28 +103,26 @@ def test_mavproxy_detects_vehicle_mode_and_arming(tmp_path):
     assert "ARMED" in out
 
 
-def _run_example(name, url, *extra, timeout=90):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "examples", name), "--connect", url, *extra],
-                          capture_output=True, text=True, timeout=timeout)
+def _run_example(name, url_format, *extra, speedup, timeout=90):
+    """Run ``examples/name`` against a one-drone simulator; ``url_format`` gets its client port."""
+    sim = start_sim(1, speedup=speedup)
+    try:
+        return subprocess.run([sys.executable, os.path.join(ROOT, "examples", name),
+                               "--connect", url_format.format(sim.client_base), *extra],
+                              capture_output=True, text=True, timeout=timeout)
+    finally:
+        sim.stop()
 
 
 def test_example_takeoff_land_pymavlink():
-    sim = start_sim(1, speedup=10)
-    try:
-        r = _run_example("takeoff_land_pymavlink.py", f"udpin:127.0.0.1:{sim.client_base}", "--hold", "0.2")
-    finally:
-        sim.stop()
+    r = _run_example("takeoff_land_pymavlink.py", "udpin:127.0.0.1:{}", "--hold", "0.2", speedup=10)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "landed and disarmed" in r.stdout
 
 
 @pytest.mark.slow
 def test_example_offboard_mavsdk():
-    sim = start_sim(1, speedup=4)
-    try:
-        r = _run_example("offboard_mavsdk.py", f"udpin://0.0.0.0:{sim.client_base}", "--seconds", "1")
-    finally:
-        sim.stop()
+    r = _run_example("offboard_mavsdk.py", "udpin://0.0.0.0:{}", "--seconds", "1", speedup=4)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "landed and disarmed" in r.stdout
 

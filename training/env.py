@@ -219,13 +219,15 @@ class FormationEnv:
                 "r_f": r_f, "r_v": r_v}
         return new_pos, new_vel, active, t, r_f, r_v, travelled, formed_at, obs, reward, info
 
-    def deactivate(self, drop: torch.Tensor) -> None:
-        """Remove the agents marked in ``drop (B, N)`` bool now (a drop-out chosen by the caller)."""
+    def deactivate(self, drop: torch.Tensor, messages: torch.Tensor | None = None) -> Observation:
+        """Remove the agents marked in ``drop (B, N)`` bool now (a drop-out chosen by the caller);
+        returns the observation rebuilt with ``messages`` (the last ones sent)."""
         s = self.state
         s.active = s.active & ~drop.to(self.device)
         keep = s.active.unsqueeze(-1).to(s.pos.dtype)
         s.pos, s.vel = s.pos * keep, s.vel * keep
-        self.obs = self._observe()
+        self.obs = self._observe(messages)
+        return self.obs
 
     def _reset_where(self, done: torch.Tensor) -> None:
         idx = done.nonzero().squeeze(-1)

@@ -40,8 +40,7 @@ def env_trace(policy, start_xy, steps: int, drops: list[tuple[int, int]] = (), d
         if t in by_step:
             drop = torch.zeros(1, env.n_max, dtype=torch.bool)
             drop[0, by_step[t]] = True
-            env.deactivate(drop)
-            obs = env._observe(message) if message is not None else env.obs
+            obs = env.deactivate(drop, message)
         accel, message, _, _ = policy.forward(obs)
         obs, _, _, info = env.step(accel, message)
         hd[t] = float(info["hd"][0])
