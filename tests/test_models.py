@@ -34,8 +34,8 @@ def test_output_shapes(name):
     mean, message, h, estimate = model(obs)
     assert mean.shape == (3, N_MAX, 2)
     if model.message_size:
-        assert message.shape == (3, N_MAX, SMALL.message_size)
-        assert h.shape[:2] == (3, N_MAX)
+        assert message.shape == (3, N_MAX, model.learned_size + (2 if model.relay else 0))
+        assert model.relay_only or h.shape[:2] == (3, N_MAX)
     else:
         assert message is None
     if estimate is not None:
@@ -112,7 +112,8 @@ def test_ce_gradient_reaches_ce_module_and_ppo_gradient_does_not(name):
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in model.named_parameters() if p not in aux_params)
     model.zero_grad(set_to_none=True)
     model.auxiliary_loss(model(obs)[3], obs).backward()
-    for p in aux_params:
+    key_bias = {p for n, p in model.named_parameters() if n == "attention.w_k.bias"}  # the softmax cancels it
+    for p in aux_params - key_bias:
         assert p.grad is not None and p.grad.abs().sum() > 0
 
 

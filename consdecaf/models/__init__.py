@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from .base import Critic, FormationModel, ModelConfig, consensus_loss, layer_init, mlp
 from .consmac import ConsMAC, ConsMACNoCE
-from .mappo import MAPPOActor
+from .mappo import MAPPOActor, MAPPORelayActor
 from .masia import MASIA
 from .tarmac import TarMAC, TarMACCE
 
@@ -19,6 +19,7 @@ MODELS: dict[str, type[FormationModel]] = {
     "tarmac_ce": TarMACCE,
     "masia": MASIA,
     "mappo": MAPPOActor,
+    "mappo_relay": MAPPORelayActor,
 }
 
 

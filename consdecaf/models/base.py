@@ -31,6 +31,7 @@ class ModelConfig:
     heads: int = 4  #: attention heads (paper: 4)
     agent_id: bool = False  #: append a one-hot agent slot index to o_i (symmetry breaker, see docs/training.md)
     rank_feature: bool = False  #: append a one-hot of the own rank by x + 0.3 y among the visible neighbours (a local symmetry breaker)
+    relay_rank: bool = False  #: messages also carry a rank and swarm-size consensus (``relay_consensus``); o_i gets their one-hots. Models without messages use the local rank instead
 
 
 def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -63,13 +64,19 @@ class FormationModel(nn.Module):
     """Base class: observation encoding shared by all models. Subclasses implement ``forward``."""
 
     uses_messages = True
+    relay_only = False  #: messages are only the relayed consensus (no learned part)
 
     def __init__(self, n_max: int, config: ModelConfig | None = None):
         super().__init__()
         self.n_max, self.config = n_max, config or ModelConfig()
-        self.message_size = self.config.message_size if self.uses_messages else 0
+        self.relay = self.uses_messages and (bool(self.config.relay_rank) or self.relay_only)
+        #: size of the learned part of a message; ``message_size`` is what is sent (learned part,
+        #: then the ``RELAY_CHANNELS`` relayed numbers when ``relay``)
+        self.learned_size = self.config.message_size if self.uses_messages and not self.relay_only else 0
+        self.message_size = self.learned_size + (RELAY_CHANNELS if self.relay else 0)
+        local = self.config.rank_feature or (bool(self.config.relay_rank) and not self.relay)
         self.obs_size = (observation_size(n_max) + (n_max if self.config.agent_id else 0)
-                         + (n_max if self.config.rank_feature else 0))
+                         + (n_max if local else 0) + (2 * n_max if self.relay else 0))
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
         self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
@@ -86,19 +93,24 @@ class FormationModel(nn.Module):
             if agent_index is None:
                 agent_index = torch.arange(A, device=own.device).expand(B, A)
             parts.append(nn.functional.one_hot(agent_index.long(), self.n_max).to(own.dtype) * act)
-        if self.config.rank_feature:
+        if self.config.rank_feature or (self.config.relay_rank and not self.relay):
             parts.append(nn.functional.one_hot(local_rank(obs), self.n_max).to(own.dtype) * act)
+        if self.relay:
+            rank, size = relay_consensus(obs, self.learned_size, self.n_max)
+            parts += [nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act,
+                      nn.functional.one_hot(size - 1, self.n_max).to(own.dtype) * act]
         return torch.cat(parts, dim=-1)
 
     def received_messages(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         """``(own_message (B, A, M), neighbour messages (B, A, K, M))``, invisible rows zeroed."""
         B, A = obs.active.shape
-        K, M = self.n_max - 1, self.message_size
+        K, M = self.n_max - 1, self.learned_size
         if obs.messages is None:  # first step, or a caller that sends none: silence
             zeros = obs.own.new_zeros(B, A, M)
             return zeros, obs.own.new_zeros(B, A, K, M)
         vis = obs.visible.unsqueeze(-1).to(obs.messages.dtype)
-        return obs.own_message * obs.active.unsqueeze(-1).to(obs.own.dtype), obs.messages * vis
+        own = obs.own_message[..., :M] if obs.own_message is not None else obs.own.new_zeros(B, A, M)
+        return own * obs.active.unsqueeze(-1).to(obs.own.dtype), obs.messages[..., :M] * vis
 
     def project_received(self, obs: Observation, weight: torch.Tensor) -> torch.Tensor:
         """``F.linear(received neighbour messages, weight)`` ``(B, A, K, out)``.
@@ -111,7 +123,7 @@ class FormationModel(nn.Module):
             return obs.own.new_zeros(B, A, self.n_max - 1, weight.shape[0])
         if obs.own_message is not None and A > 1 and int(obs.neighbour_index.max()) < A:
             # no visibility multiply: the attention mask gives invisible keys exactly zero weight
-            sent = nn.functional.linear(obs.own_message, weight)
+            sent = nn.functional.linear(obs.own_message[..., :self.learned_size], weight)
             batch = torch.arange(B, device=sent.device).view(B, 1, 1)
             return sent[batch, obs.neighbour_index.clamp(min=0)]
         return nn.functional.linear(self.received_messages(obs)[1], weight)
@@ -121,11 +133,15 @@ class FormationModel(nn.Module):
         own = torch.ones_like(obs.visible[..., :1])
         return torch.cat([own, obs.visible], dim=-1)
 
-    @staticmethod
-    def finish(obs: Observation, *outputs):
-        """Zero every per-agent output in inactive slots (paper: inactive drones are all-zero)."""
+    def finish(self, obs: Observation, action_mean, next_message, *outputs):
+        """Zero every per-agent output in inactive slots (paper: inactive drones are all-zero), and
+        append the relayed rank and swarm size to the message when ``relay``."""
+        if self.relay and next_message is not None:
+            rank, size = relay_consensus(obs, self.learned_size, self.n_max)
+            relayed = torch.stack([rank, size], dim=-1).to(next_message.dtype)
+            next_message = torch.cat([next_message, relayed], dim=-1)
         act = obs.active.unsqueeze(-1)
-        return tuple(None if o is None else o * act.to(o.dtype) for o in outputs)
+        return tuple(None if o is None else o * act.to(o.dtype) for o in (action_mean, next_message, *outputs))
 
     def auxiliary_loss(self, global_estimate: torch.Tensor | None, obs: Observation) -> torch.Tensor | None:
         """The model's own supervised loss (CE, reconstruction), or None."""
@@ -182,6 +198,39 @@ def local_rank(obs: Observation) -> torch.Tensor:
     swarm that agree on ranks can agree on slots (slot k = k-th formation point in that order)."""
     rel = obs.neighbours[..., 0] + RANK_KEY_Y * obs.neighbours[..., 1]  # neighbour key - own key
     return ((rel < 0) & obs.visible).sum(-1)
+
+
+RELAY_CHANNELS = 2  # relayed numbers at the end of a message: rank estimate, swarm-size estimate
+
+
+def relay_consensus(obs: Observation, offset: int, n_max: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(rank (B, A), size (B, A))`` long: a rank and swarm-size consensus over the message link.
+
+    Each drone relays its estimates (message channels ``offset`` and ``offset + 1``; silence reads
+    as 0) and updates them from what its visible neighbours sent one step earlier, in the order
+    x + 0.3 y of ``local_rank``:
+
+        rank_i = max over visible predecessors j of (rank_j + 1 + #visible drones between j and i), else 0
+        size_i = max(rank_i + 1, max over visible successors j of size_j)
+
+    Information flows one hop per step along the order, so there are no loops and stale values
+    wash out within one pass over the swarm. Every rank estimate is then at most the swarm-wide
+    rank, and equals it once each drone sees its predecessor in that order — true of every formed
+    shape here even at delta_obs 2 m, where ``local_rank`` is swarm-consistent in at most 18 % of
+    formed states (docs/training.md)."""
+    rel = obs.neighbours[..., 0] + RANK_KEY_Y * obs.neighbours[..., 1]  # (B, A, K), neighbour key - own key
+    pred, succ = (rel < 0) & obs.visible, (rel > 0) & obs.visible
+    if obs.messages is None or obs.messages.shape[-1] < offset + RELAY_CHANNELS:
+        got_rank = got_size = torch.zeros_like(rel)
+    else:
+        got_rank, got_size = obs.messages[..., offset].round(), obs.messages[..., offset + 1].round()
+    # between[b, a, j]: visible predecessors k of the agent that come after j
+    between = (pred.unsqueeze(-2) & (rel.unsqueeze(-2) > rel.unsqueeze(-1))).sum(-1)
+    cand = torch.where(pred, got_rank + 1 + between, torch.full_like(rel, -1.0))
+    rank = cand.max(-1).values.clamp(0, n_max - 1)
+    heard = torch.where(succ, got_size, torch.zeros_like(rel)).max(-1).values
+    size = torch.maximum(rank + 1, heard).clamp(1, n_max)
+    return rank.long(), size.long()
 
 
 def gather_senders(sent: torch.Tensor, neighbour_index: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:

@@ -33,7 +33,7 @@ class ConsMAC(FormationModel):
 
     def __init__(self, n_max: int, config: ModelConfig | None = None):
         super().__init__(n_max, config)
-        c, M, O = self.config, self.message_size, self.obs_size
+        c, M, O = self.config, self.learned_size, self.obs_size
         # --- Consensus Establishment module
         self.distance_encoder = layer_init(nn.Linear(1, c.distance_code), 1.0)
         self.memory_updater = mlp(M + O, c.hidden, M)
@@ -49,13 +49,12 @@ class ConsMAC(FormationModel):
 
     def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
         B, A = obs.active.shape
-        K, M = self.n_max - 1, self.message_size
+        K, M = self.n_max - 1, self.learned_size
         o = self.encode_observation(obs, agent_index)  # (B, A, O)
         own_msg, nbr_msgs = self.received_messages(obs)
         # CE: eqs. (7)-(11)
         mem = self.memory_updater(torch.cat([own_msg, o], dim=-1))  # eq. (7)
-        h = self.attention.attend(*self._project_tokens(obs, mem), self.token_mask(obs).view(B * A, 1 + K))
-        h = h.view(B, A, M)
+        h = self._attend(obs, mem).view(B, A, M)
         estimate = None
         if self.global_estimator is not None:
             estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
@@ -66,28 +65,34 @@ class ConsMAC(FormationModel):
         action_mean = self.executor(next_message)  # eq. (15)
         return self.finish(obs, action_mean, next_message, h, estimate)
 
-    def _project_tokens(self, obs: Observation, mem: torch.Tensor):
-        """q, k, v of the eq. (8) tokens ``[m'_i0 || Φ_0], [m_ij || Φ_dj]`` without building them.
+    def _attend(self, obs: Observation, mem: torch.Tensor) -> torch.Tensor:
+        """Eqs. (8)-(10) over the tokens ``[m'_i0 || Φ_0], [m_ij || Φ_dj]`` without building them.
 
-        The projections are linear in the token, so ``W [m || Φ] = W_m m + W_Φ Φ``; and the distance
-        encoder is one linear layer, ``Φ(d) = W_d d + b_d``, so ``W_Φ Φ(d) = d (W_Φ W_d) + W_Φ b_d``.
-        Neighbour messages are projected once per sender (``project_received``)."""
+        Every projection is linear in the token, so ``W [m || Φ] = W_m m + W_Φ Φ``, and the distance
+        encoder is one linear layer, so ``W_Φ Φ(d) = d s + c`` with ``s = W_Φ W_d``, ``c = W_Φ b_d``.
+        Then per head the score is ``q·(W_m m) + d (q·s_k)`` plus a term equal for every token
+        (which the softmax cancels), and the output is ``Σ_t a_t W_m m_t + (Σ_t a_t d_t) s_v + c_v``
+        (weights sum to one). Neighbour messages are projected once per sender (``project_received``)."""
         B, A, M = mem.shape
-        K = self.n_max - 1
+        K, N = self.n_max - 1, B * A
         de, att = self.distance_encoder, self.attention
-        d = torch.cat([torch.zeros_like(obs.distance[..., :1]), obs.distance], dim=-1).unsqueeze(-1)  # (B, A, 1+K, 1)
+        H, dh = att.heads, att.head_dim
 
-        def project(layer, neighbours: bool):
+        def split(layer):
             w_m, w_phi = layer.weight[:, :M], layer.weight[:, M:]
-            slope = (w_phi @ de.weight).squeeze(-1)  # (inner,)
-            offset = w_phi @ de.bias + layer.bias
-            own = nn.functional.linear(mem, w_m).unsqueeze(2)
-            if not neighbours:
-                return (own.squeeze(2) + offset).view(B * A, -1)  # query: own token, d = 0
-            msgs = torch.cat([own, self.project_received(obs, w_m)], dim=2)  # (B, A, 1+K, inner)
-            return (msgs + d * slope + offset).view(B * A, 1 + K, -1)
+            return w_m, (w_phi @ de.weight).squeeze(-1), w_phi @ de.bias + layer.bias  # W_m, s, c
 
-        return project(att.w_q, False), project(att.w_k, True), project(att.w_v, True)
+        (qm, _, qc), (km, ks, _), (vm, vs, vc) = split(att.w_q), split(att.w_k), split(att.w_v)
+        q = (nn.functional.linear(mem, qm) + qc).view(N, 1, H, dh)  # own token, d = 0
+        k = torch.cat([nn.functional.linear(mem, km).unsqueeze(2), self.project_received(obs, km)], dim=2)
+        v = torch.cat([nn.functional.linear(mem, vm).unsqueeze(2), self.project_received(obs, vm)], dim=2)
+        d = torch.cat([torch.zeros_like(obs.distance[..., :1]), obs.distance], dim=-1).view(N, 1 + K, 1)
+        scores = (q * k.view(N, 1 + K, H, dh)).sum(-1) + d * (q.view(N, H, dh) * ks.view(H, dh)).sum(-1).unsqueeze(1)
+        mask = self.token_mask(obs).view(N, 1 + K, 1)
+        weights = torch.softmax((scores / dh ** 0.5).masked_fill(~mask, float("-inf")), dim=1)  # (N, 1+K, H)
+        out = (weights.unsqueeze(-1) * v.view(N, 1 + K, H, dh)).sum(1)  # (N, H, dh)
+        out = out + (weights * d).sum(1).unsqueeze(-1) * vs.view(H, dh) + vc.view(H, dh)
+        return att.w_o(out.reshape(N, H * dh))
 
     def auxiliary_loss(self, global_estimate, obs):
         return None if global_estimate is None else consensus_loss(global_estimate, obs)

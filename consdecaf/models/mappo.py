@@ -1,4 +1,5 @@
-"""Plain MAPPO actor: a 2-layer MLP on the local observation o_i, no communication."""
+"""Plain MAPPO actor: a 2-layer MLP on the local observation o_i, no communication; and the
+``mappo_relay`` ablation, the same actor whose only messages are the relayed rank consensus."""
 
 from __future__ import annotations
 
@@ -17,3 +18,17 @@ class MAPPOActor(FormationModel):
     def forward(self, obs: Observation, agent_index=None):
         action_mean = self.actor(self.encode_observation(obs, agent_index))
         return self.finish(obs, action_mean, None, None, None)
+
+
+class MAPPORelayActor(MAPPOActor):
+    """Ablation: the MAPPO actor plus the relayed rank and swarm-size consensus
+    (``base.relay_consensus``) as its only messages — what the consensus alone buys, without
+    learned messages."""
+
+    uses_messages = True
+    relay_only = True
+
+    def forward(self, obs: Observation, agent_index=None):
+        action_mean = self.actor(self.encode_observation(obs, agent_index))
+        B, A = obs.active.shape
+        return self.finish(obs, action_mean, action_mean.new_zeros(B, A, 0), None, None)

@@ -21,7 +21,7 @@ from .base import POLICY_GAIN, FormationModel, MaskedAttention, mlp
 class MASIA(FormationModel):
     def __init__(self, n_max, config=None):
         super().__init__(n_max, config)
-        c, M, O = self.config, self.message_size, self.obs_size
+        c, M, O = self.config, self.learned_size, self.obs_size
         self.message_encoder = mlp(O, c.hidden, M)
         self.aggregator = MaskedAttention(M, M, c.heads)
         self.actor = mlp(O + M, c.hidden, 2, out_gain=POLICY_GAIN)
@@ -29,7 +29,7 @@ class MASIA(FormationModel):
 
     def forward(self, obs: Observation, agent_index=None):
         B, A = obs.active.shape
-        K, M = self.n_max - 1, self.message_size
+        K, M = self.n_max - 1, self.learned_size
         o = self.encode_observation(obs, agent_index)
         own = self.message_encoder(o)
         att = self.aggregator

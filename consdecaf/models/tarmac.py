@@ -24,7 +24,7 @@ class TarMAC(FormationModel):
 
     def __init__(self, n_max, config=None):
         super().__init__(n_max, config)
-        c, M = self.config, self.message_size
+        c, M = self.config, self.learned_size
         self.key_size = M // 4
         H = c.hidden
         self.observation_encoder = mlp(self.obs_size, H, H)
@@ -37,7 +37,7 @@ class TarMAC(FormationModel):
 
     def forward(self, obs: Observation, agent_index=None):
         B, A = obs.active.shape
-        K, M = self.n_max - 1, self.message_size
+        K, M = self.n_max - 1, self.learned_size
         e = self.observation_encoder(self.encode_observation(obs, agent_index))
         own_msg, _ = self.received_messages(obs)
         att, ks = self.attention, self.key_size
