@@ -65,6 +65,19 @@ def test_resume_redoes_rows_logged_after_the_checkpoint(tmp_path):
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"] and rows[-1] != "3,0,0"
 
 
+def test_resume_with_only_a_time_budget_keeps_the_runs_update_count(tmp_path):
+    """Extending the wall-clock budget must not cap the run at the default --updates."""
+    out = tmp_path / "run"
+    assert main(["train", "--algo", "mappo", "--out", str(out), *TINY, "--updates", "2",
+                 "--time-budget-s", "1000"]) == 0
+    data = torch.load(out / "checkpoint.pt", weights_only=True)
+    data["config"]["updates"] = 4  # as if it had been started with --updates 4 and killed at 2
+    torch.save(data, out / "checkpoint.pt")
+    assert main(["train", "--resume", "--time-budget-s", "2000", "--out", str(out), "--no-progress"]) == 0
+    data = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert data["update"] == 4 and data["config"]["time_budget_s"] == 2000 and data["config"]["updates"] == 4
+
+
 def test_plot_curves_writes_png(run_dir, tmp_path):
     out = tmp_path / "curves.png"
     assert main(["plot", "curves", str(run_dir), "--metric", "return", "--out", str(out)]) == 0

@@ -59,8 +59,12 @@ def _truncate_csv(path: Path, last_update: int) -> None:
     path.write_text("".join(keep))
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, command: str = "") -> dict:
-    """Train; returns the best evaluation metrics (or the last training stats)."""
+def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, command: str = "",
+          extend: tuple[str, ...] = ("updates", "time_budget_s")) -> dict:
+    """Train; returns the best evaluation metrics (or the last training stats).
+
+    On ``resume`` the checkpoint's config is used, except the budget fields named in ``extend``,
+    which are taken from ``cfg`` (the CLI passes only the ones given on the command line)."""
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
@@ -73,7 +77,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
             old = config_from_dict(saved["config"])
         except Exception as exc:
             raise ResumeError(f"{ckpt_path} is not a readable training checkpoint ({type(exc).__name__})") from None
-        old.updates, old.time_budget_s = cfg.updates, cfg.time_budget_s  # a resumed run may be extended
+        for name in extend:  # a resumed run may be extended
+            setattr(old, name, getattr(cfg, name))
         old.out = cfg.out
         cfg = old
     out.mkdir(parents=True, exist_ok=True)

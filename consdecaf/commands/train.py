@@ -34,7 +34,8 @@ def _run(args) -> int:
         raise CliError(str(exc)) from None
     command = "consdecaf " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
     try:
-        result = train(cfg, resume=args.resume, progress_bar=not args.no_progress, command=command)
+        given = tuple(name for name in ("updates", "time_budget_s") if getattr(args, f"cfg__{name}", None) is not None)
+        result = train(cfg, resume=args.resume, progress_bar=not args.no_progress, command=command, extend=given)
     except (ResumeError, ValueError) as exc:
         raise CliError(str(exc)) from None
     if "success_rate" in result:
