@@ -154,9 +154,9 @@ class Policy:
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # The policy `load_policy("bundled")` and `consdecaf fly` use. Meant to be the distilled Cons-DecAF
-# student; until its teachers form (docs/results/distill.md) it is the 7-drone ConsMAC policy with
-# the rank feature, which holds up best when drones drop out (docs/results/adaptive_bundled.md).
-BUNDLED_NAME = "consmac_n7_rank.pt"
+# student; until its teachers form (docs/results/distill.md) it is the MAPPO actor with the relayed
+# rank consensus trained directly on 5-8 drones, the best forming policy we have (model card beside it).
+BUNDLED_NAME = "mappo_relay_5to8.pt"
 
 
 def bundled_policy_path(name: str = "bundled") -> Path:
