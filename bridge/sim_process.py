@@ -45,7 +45,8 @@ class SimProcess:
                     "--autopilot", autopilot, "--base-port", str(base_port), "--client-port", str(client_port),
                     "--status-period", "0", "--json", "--seed", str(seed), *extra]
         if homes is not None:
-            self.cmd += ["--homes", ";".join(f"{x:.3f},{y:.3f}" for x, y in homes)]
+            # "=" form: a first home with a negative x would otherwise read as an option
+            self.cmd.append("--homes=" + ";".join(f"{x:.3f},{y:.3f}" for x, y in homes))
         if signing_key:
             self.cmd += ["--signing-key", signing_key]
         for drone, at in kills:

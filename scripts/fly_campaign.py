@@ -2,6 +2,7 @@
 
     python scripts/fly_campaign.py --seeds 0,1,2 --out runs/fly_campaign --table docs/results/fly_campaign
     python scripts/fly_campaign.py --settings local,mqtt --seeds 0 --mqtt mqtt://localhost:1883/swarm
+    python scripts/fly_campaign.py --collect --out runs/fly_campaign --table docs/results/fly_campaign
 
 Every flight is a real `consdecaf fly` process (simulator child, MAVLink, per-drone controllers);
 this script only starts them one after another and reads their `summary.json`. Settings:
@@ -62,10 +63,17 @@ def main(argv=None) -> int:
     p.add_argument("--mqtt", default="mqtt://localhost:1883/swarm", help="broker URL for the mqtt setting")
     p.add_argument("--out", default="runs/fly_campaign")
     p.add_argument("--table", default=None, help="write TABLE.csv and TABLE.md")
+    p.add_argument("--collect", action="store_true",
+                   help="fly nothing: tabulate every SETTING-sSEED flight already in --out")
     args = p.parse_args(argv)
     SETTINGS["mqtt"] = ["--link", args.mqtt]
     rows = []
-    for setting in args.settings.split(","):
+    if args.collect:
+        found = sorted((f.name.rsplit("-s", 1), f) for f in Path(args.out).glob("*-s*") if (f / "summary.json").is_file())
+        order = {name: k for k, name in enumerate(SETTINGS)}
+        for (setting, seed), folder in sorted(found, key=lambda x: (order.get(x[0][0], 99), int(x[0][1]))):
+            rows.append(row_from(setting, int(seed), folder))
+    for setting in ([] if args.collect else args.settings.split(",")):
         if setting not in SETTINGS:
             p.error(f"unknown setting {setting!r}; choose from {', '.join(SETTINGS)}")
         for seed in (int(s) for s in args.seeds.split(",")):

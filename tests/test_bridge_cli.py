@@ -56,3 +56,18 @@ def test_agent_broker_refuses_password(tmp_path):
 
 def test_link_relay_no_broker():
     _one_line_error(consdecaf("link-relay", "--link", f"mqtt://127.0.0.1:{free_port()}"), "refused the connection")
+
+
+def test_simulator_command_takes_homes_whose_first_x_is_negative():
+    """`consdecaf fly --seed 2` put a home at negative x first, and argparse read it as an option."""
+    import argparse
+
+    from bridge.sim_process import SimProcess
+    from sitl_sim.cli import add_arguments
+
+    homes = [(-1.25, 0.5), (0.75, -1.0)]
+    proc = SimProcess(2, 1.0, homes=homes)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(proc.cmd[3:])  # after "python -m sitl_sim"
+    assert [tuple(h[:2]) for h in args.homes] == homes
