@@ -74,9 +74,10 @@ class FormationModel(nn.Module):
         #: then the ``RELAY_CHANNELS`` relayed numbers when ``relay``)
         self.learned_size = self.config.message_size if self.uses_messages and not self.relay_only else 0
         self.message_size = self.learned_size + (RELAY_CHANNELS if self.relay else 0)
-        local = self.config.rank_feature or (bool(self.config.relay_rank) and not self.relay)
+        #: the local-rank one-hot is an input: asked for, or the fallback of relay_rank without messages
+        self.local_rank_input = bool(self.config.rank_feature) or (bool(self.config.relay_rank) and not self.relay)
         self.obs_size = (observation_size(n_max) + (n_max if self.config.agent_id else 0)
-                         + (n_max if local else 0) + (2 * n_max if self.relay else 0))
+                         + (n_max if self.local_rank_input else 0) + (2 * n_max if self.relay else 0))
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
         self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
@@ -93,7 +94,7 @@ class FormationModel(nn.Module):
             if agent_index is None:
                 agent_index = torch.arange(A, device=own.device).expand(B, A)
             parts.append(nn.functional.one_hot(agent_index.long(), self.n_max).to(own.dtype) * act)
-        if self.config.rank_feature or (self.config.relay_rank and not self.relay):
+        if self.local_rank_input:
             parts.append(nn.functional.one_hot(local_rank(obs), self.n_max).to(own.dtype) * act)
         if self.relay:
             rank, size = relay_consensus(obs, self.learned_size, self.n_max)

@@ -17,7 +17,9 @@ class MAPPOActor(FormationModel):
 
     def forward(self, obs: Observation, agent_index=None):
         action_mean = self.actor(self.encode_observation(obs, agent_index))
-        return self.finish(obs, action_mean, None, None, None)
+        # with the relay, an empty learned message that ``finish`` extends by the relayed numbers
+        message = action_mean.new_zeros(*action_mean.shape[:2], 0) if self.relay else None
+        return self.finish(obs, action_mean, message, None, None)
 
 
 class MAPPORelayActor(MAPPOActor):
@@ -27,8 +29,3 @@ class MAPPORelayActor(MAPPOActor):
 
     uses_messages = True
     relay_only = True
-
-    def forward(self, obs: Observation, agent_index=None):
-        action_mean = self.actor(self.encode_observation(obs, agent_index))
-        B, A = obs.active.shape
-        return self.finish(obs, action_mean, action_mean.new_zeros(B, A, 0), None, None)
