@@ -206,3 +206,24 @@ def test_hd_reduce_mean_changes_only_the_reward():
     rel = pos[0, :5] - pos[0, :5].mean(0)
     assert out["mean"][3] == pytest.approx(-average_hausdorff(rel, shape).item(), rel=1e-5)
     assert out["max"][3] == pytest.approx(-out["max"][1], rel=1e-5)
+
+
+def test_local_reward_charges_each_agent_its_own_distance_to_the_nearest_point():
+    pos = torch.zeros(1, 8, 2)
+    shape = formation(5)
+    pos[0, :5] = shape
+    pos[0, 1, 0] += 0.3  # one agent off its point (the centroid moves by 0.06 m)
+    env = FormationEnv(num_envs=1, seed=0, agents=5, local_reward=5.0)
+    env.reset(positions=pos)
+    _, reward, _, info = env.step(torch.zeros(1, 8, 2))
+    rel = pos[0, :5] - pos[0, :5].mean(0)
+    nearest = (rel.unsqueeze(1) - shape.unsqueeze(0)).norm(dim=-1).min(-1).values
+    torch.testing.assert_close(info["agent_reward"][0, :5], reward[0] - 5.0 * nearest)
+    assert torch.all(info["agent_reward"][0, 5:] == 0)  # inactive slots
+    assert nearest[1] > nearest[[0, 2, 3, 4]].max()  # the displaced agent pays most
+    plain = FormationEnv(num_envs=1, seed=0, agents=5)
+    plain.reset(positions=pos)
+    _, plain_reward, _, plain_info = plain.step(torch.zeros(1, 8, 2))
+    assert "agent_reward" not in plain_info and torch.equal(plain_reward, reward)  # shared reward unchanged
+    with pytest.raises(ValueError, match="local_reward"):
+        EnvConfig(local_reward=-1.0)

@@ -100,3 +100,44 @@ def test_config_rejects_unknown_fields_and_wrong_types():
     cfg = config_from_dict({"algo": "mappo", "env": {"agents": 7}, "model": {"hidden": 32}})
     assert cfg.env.agents == (7, 7) and cfg.model.hidden == 32
     assert config_from_dict(cfg.to_dict()) == cfg
+
+
+def test_gae_per_agent_rewards_equal_one_gae_per_agent():
+    gen = torch.Generator().manual_seed(0)
+    rewards, values = torch.randn(5, 2, 3, generator=gen), torch.randn(5, 2, 3, generator=gen)
+    dones = torch.zeros(5, 2)
+    dones[2, 0] = 1.0
+    last = torch.randn(2, 3, generator=gen)
+    adv, ret = mappo.gae(rewards, values, dones, last, gamma=0.8, lam=0.95)
+    for a in range(3):
+        one, _ = mappo.gae(rewards[..., a], values[..., a], dones, last[:, a], gamma=0.8, lam=0.95)
+        torch.testing.assert_close(adv[..., a], one)
+
+
+def test_per_agent_critic_trains_and_ignores_inactive_slots():
+    """With local_reward the critic gives one value per slot; garbage in inactive slots' values,
+    rewards and log-probs must not change the update."""
+    from consdecaf.models import Critic, build_model
+    from training.env import FormationEnv
+    from training.rollout import collect
+
+    cfg = TrainConfig(algo="mappo", num_envs=2, epochs=1, minibatches=1, model=dict(hidden=8),
+                      env=dict(n_max=4, agents=(3, 3), episode_length=4, local_reward=5.0))
+
+    def run(garbage):
+        torch.manual_seed(0)
+        env = FormationEnv(cfg.env, num_envs=2, seed=0)
+        model, critic = build_model("mappo", 4, cfg.model), Critic(env.state_size, 8, agents=4)
+        opt = torch.optim.SGD(list(model.parameters()) + list(critic.parameters()), lr=0.1)
+        steps, _ = collect(env, model, critic, torch.tensor(0.5), 1.0, 0.02)
+        assert steps["values"].shape == (4, 2, 4) and steps["rewards"].shape == (4, 2, 4)
+        if garbage:
+            inactive = ~steps["active"]
+            steps["logprobs"][inactive] = -50.0
+            steps["values"][inactive] = 9.0
+            steps["rewards"][inactive] = 9.0
+        norm = mappo.ValueNorm()
+        mappo.update(model, critic, opt, steps, cfg, lambda: torch.tensor(0.5), norm, torch.Generator().manual_seed(0))
+        return torch.cat([p.detach().flatten() for p in [*model.parameters(), *critic.parameters()]])
+
+    torch.testing.assert_close(run(False), run(True))

@@ -108,3 +108,133 @@ def test_relay_rank_models_send_two_more_channels_and_mappo_falls_back_to_the_lo
     mappo = build_model("mappo", 8, ModelConfig(**cfg))
     plain = build_model("mappo", 8, ModelConfig(**{**cfg, "relay_rank": False, "rank_feature": True}))
     assert mappo.message_size == 0 and mappo.obs_size == plain.obs_size
+
+
+def test_slot_offsets_are_each_formation_in_rank_order():
+    from consdecaf.formations import formation
+    from consdecaf.models.base import slot_offsets
+
+    table = slot_offsets(8, spacing=1.5)
+    for n in range(2, 9):
+        rows = table[n, :n]
+        key = rows[:, 0] + RANK_KEY_Y * rows[:, 1]
+        assert torch.all(key[1:] > key[:-1]), n  # strictly increasing: every rank owns one slot
+        points = formation(n, 1.5)
+        assert torch.allclose(torch.sort(rows[:, 0]).values, torch.sort(points[:, 0]).values, atol=1e-6)
+        assert torch.allclose(rows.mean(0), torch.zeros(2), atol=1e-6)
+
+
+def _slot_hint(model, obs):
+    return model.encode_observation(obs)[..., -4:-2] / 0.2  # the unclipped slot error (m)
+
+
+def test_slot_hint_is_zero_exactly_when_every_drone_is_at_its_slot():
+    """A formed swarm at the destination: with relayed ranks (delta_obs 2 m, where no drone sees
+    everyone) every slot error converges to zero; moving one drone shows up in its own error."""
+    from consdecaf.formations import formation
+
+    cfg = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2, relay_rank=True, slot_hint=True)
+    model = build_model("consmac", 8, cfg)
+    gen = torch.Generator().manual_seed(5)
+    pos = (formation(7)[torch.randperm(7, generator=gen)] + DEST).expand(3, 7, 2).clone()
+    active = torch.ones(3, 7, dtype=torch.bool)
+    message = None
+    with torch.no_grad():
+        for _ in range(8):
+            obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=message)
+            _, message, *_ = model(obs)
+    assert torch.allclose(_slot_hint(model, obs), torch.zeros(3, 7, 2), atol=1e-5)
+    pos[0, 2, 1] += 0.05  # small enough to keep every rank
+    obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=message)
+    error = _slot_hint(model, obs)
+    assert torch.allclose(error[0, 2], torch.tensor([0.0, 0.05]), atol=1e-5)
+    assert torch.allclose(error[0, [0, 1, 3, 4, 5, 6]], torch.zeros(6, 2), atol=1e-5)
+
+
+def test_slot_hint_without_messages_uses_the_local_rank_and_a_mismatched_spacing_is_refused():
+    import pytest
+
+    from consdecaf.formations import formation
+    from training.config import ConfigError, TrainConfig
+
+    model = build_model("mappo", 8, ModelConfig(hidden=16, slot_hint=True))
+    assert model.local_rank_input and model.message_size == 0
+    pos = (formation(6) + DEST).unsqueeze(0)
+    obs = build_observation(pos, torch.zeros_like(pos), torch.ones(1, 6, dtype=torch.bool), DEST, 100.0, n_max=8)
+    assert torch.allclose(_slot_hint(model, obs), torch.zeros(1, 6, 2), atol=1e-5)  # everyone visible
+    with pytest.raises(ConfigError, match="slot_spacing"):
+        TrainConfig(model=dict(slot_hint=True), env=dict(spacing=1.5))
+
+
+def _run_map(pos, active, steps, sent=None):
+    from consdecaf.models.base import map_channels, relay_map
+
+    B, A, _ = pos.shape
+    ids = torch.arange(A).expand(B, A)
+    sent = torch.zeros(B, A, map_channels(8)) if sent is None else sent
+    for _ in range(steps):
+        obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=sent)
+        rank, size, table = relay_map(obs, 0, 8, ids)
+        sent = table.flatten(-2)
+    return rank, size, sent
+
+
+def test_relay_map_stays_swarm_consistent_where_the_rank_relay_breaks():
+    """Formed shapes jittered by +-0.4 m at delta_obs 2 m: some drone misses its predecessor, so
+    the rank relay undercounts; the flooded map only needs the link graph to be connected."""
+    from consdecaf.formations import formation
+    from consdecaf.models.base import relay_consensus
+
+    gen = torch.Generator().manual_seed(6)
+    for n in (5, 6, 7, 8):
+        pos = formation(n).expand(300, n, 2) + (torch.rand(300, n, 2, generator=gen) * 2 - 1) * 0.4
+        active = torch.ones(300, n, dtype=torch.bool)
+        rank, size, _ = _run_map(pos, active, n)
+        assert torch.equal(rank, _global_rank(pos)) and torch.all(size == n), n
+        sent = torch.zeros(300, n, 2)
+        for _ in range(n):
+            obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=sent)
+            r, s = relay_consensus(obs, 0, 8)
+            sent = torch.stack([r, s], dim=-1).float()
+        assert not (torch.equal(r, _global_rank(pos)) and torch.all(s == n)), n
+
+
+def test_relay_map_forgets_a_dropped_drone_and_silence_knows_only_itself():
+    from consdecaf.formations import formation
+
+    pos = formation(7).unsqueeze(0).clone()
+    active = torch.ones(1, 7, dtype=torch.bool)
+    rank, size, sent = _run_map(pos, active, 1)  # first step: only itself and what was heard (nothing)
+    assert torch.all(size == 1) and torch.all(rank == 0)
+    rank, size, sent = _run_map(pos, active, 8, sent)
+    assert torch.all(size == 7)
+    victim = int(torch.argmax(pos[0, :, 0] + RANK_KEY_Y * pos[0, :, 1]))  # the last in the order
+    active[0, victim] = False
+    pos[0, victim] = 0.0
+    rank, size, sent = _run_map(pos, active, 8, sent * active.unsqueeze(-1))  # its link goes silent
+    keep = active[0]
+    assert torch.all(size[0, keep] == 6)
+    assert torch.equal(rank[0, keep], _global_rank(pos[:, keep])[0])
+
+
+def test_relay_map_model_in_flight_matches_the_swarm_batch():
+    """A drone in flight passes its own id (``agent_index``); with it, one drone's forward equals its
+    row of the swarm batch, message (the map) included."""
+    from consdecaf.formations import formation
+
+    cfg = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2, relay_map=True, slot_hint=True)
+    for name in ("consmac", "mappo_relay"):
+        model = build_model(name, 8, cfg)
+        assert model.message_size == model.learned_size + 24
+        pos = (formation(6) + DEST).unsqueeze(0).expand(2, 6, 2).clone()
+        pos[1] += 0.2
+        active = torch.ones(2, 6, dtype=torch.bool)
+        message = None
+        with torch.no_grad():
+            for _ in range(4):
+                obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=message)
+                mean, message, *_ = model(obs)
+            for i in range(6):
+                single = model(obs.select((slice(1, 2), slice(i, i + 1))), torch.tensor([[i]]))
+                torch.testing.assert_close(single[1][0, 0], message[1, i], atol=1e-5, rtol=1e-5)
+                torch.testing.assert_close(single[0][0, 0], mean[1, i], atol=1e-5, rtol=1e-5)

@@ -29,6 +29,8 @@ def gae(rewards, values, dones, last_value, gamma: float, lam: float):
     ``dones[t]`` = the episode ended after step t (no bootstrap across it). Returns
     ``(advantages, returns)`` with ``returns = advantages + values``."""
     T = rewards.shape[0]
+    if rewards.dim() > dones.dim():  # per-agent rewards (T, B, A), episodes end for all agents
+        dones = dones.unsqueeze(-1)
     advantages = torch.zeros_like(rewards)
     last = torch.zeros_like(rewards[0])
     for t in reversed(range(T)):
@@ -93,9 +95,15 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
     values = steps["values"]
     real_values = value_norm.denormalize(values) if value_norm is not None else values
     real_last = value_norm.denormalize(steps["last_value"]) if value_norm is not None else steps["last_value"]
-    advantages, returns = gae(steps["rewards"], real_values, steps["dones"], real_last, cfg.gamma, cfg.gae_lambda)
+    dones = steps["dones"]
+    per_agent = steps["rewards"].dim() == 3  # (T, B, A): per-agent rewards and values
+    if per_agent:  # a slot that drops out ends its own episode there (no bootstrap from a dead slot)
+        gone = torch.zeros_like(steps["rewards"])
+        gone[:-1] = (~steps["active"][1:]).to(gone.dtype)
+        dones = torch.maximum(dones.unsqueeze(-1), gone)
+    advantages, returns = gae(steps["rewards"], real_values, dones, real_last, cfg.gamma, cfg.gae_lambda)
     if value_norm is not None:
-        value_norm.update(returns)
+        value_norm.update(returns[steps["active"]] if per_agent else returns)
         old_values = value_norm.normalize(real_values)
         targets = value_norm.normalize(returns)
     else:
@@ -123,13 +131,19 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
             log_ratio = logprob - old_logprobs[idx]
             ratio = log_ratio.exp()
             mb_adv = advantages[idx]
-            if cfg.norm_advantages:
-                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-            mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)  # shared reward: one advantage per agent
+            if per_agent:
+                if cfg.norm_advantages:
+                    live = mb_adv[active]
+                    mb_adv = (mb_adv - live.mean()) / (live.std() + 1e-8)
+            else:
+                if cfg.norm_advantages:
+                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)  # shared reward: one advantage per agent
             policy_loss = masked_mean(clipped_surrogate(ratio, mb_adv, cfg.clip), active)
             entropy_loss = masked_mean(entropy, active)
             value = critic(state[idx])
-            value_loss = 0.5 * clipped_value_loss(value, old_values[idx], targets[idx], cfg.value_clip).mean()
+            value_loss = clipped_value_loss(value, old_values[idx], targets[idx], cfg.value_clip)
+            value_loss = 0.5 * (masked_mean(value_loss, active) if per_agent else value_loss.mean())
             aux = model.auxiliary_loss(estimate, mb_obs)
             aux_loss = aux if aux is not None else value.new_zeros(())
             loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy_loss + cfg.ce_coef * aux_loss

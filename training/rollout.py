@@ -71,6 +71,8 @@ def collect(env, model, critic, sigma: torch.Tensor, action_scale: float, reward
             store[k].append(v)
         obs, reward, done, info = env.step(u * action_scale, message)
         episode_return += reward
+        if value.dim() == 2:  # per-agent values: learn from the per-agent rewards
+            reward = info["agent_reward"]
         store["state"].append(state)
         store["actions"].append(u)
         store["logprobs"].append(logp)

@@ -86,7 +86,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
     device = torch.device(cfg.device)
     env = FormationEnv(cfg.env, num_envs=cfg.num_envs, seed=cfg.seed, device=device)
     model = build_model(cfg.algo, env.n_max, cfg.model).to(device)
-    critic = Critic(env.state_size, cfg.model.hidden).to(device)
+    critic = Critic(env.state_size, cfg.model.hidden, env.n_max if env.per_agent_reward else None).to(device)
     value_norm = mappo.ValueNorm().to(device) if cfg.value_norm else None
     log_std = nn.Parameter(torch.full((2,), math.log(cfg.sigma_start), device=device)) if cfg.sigma_mode == "learned" else None
     params = list(model.parameters()) + list(critic.parameters()) + ([log_std] if log_std is not None else [])

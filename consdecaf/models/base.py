@@ -32,6 +32,9 @@ class ModelConfig:
     agent_id: bool = False  #: append a one-hot agent slot index to o_i (symmetry breaker, see docs/training.md)
     rank_feature: bool = False  #: append a one-hot of the own rank by x + 0.3 y among the visible neighbours (a local symmetry breaker)
     relay_rank: bool = False  #: messages also carry a rank and swarm-size consensus (``relay_consensus``); o_i gets their one-hots. Models without messages use the local rank instead
+    relay_map: bool = False  #: messages carry a map instead: every drone's last known position by id, flooded hop by hop (``relay_map``); rank and size are read off it. Needs each drone's id (its slot; ``agent_index`` in flight)
+    slot_hint: bool = False  #: append the offset from the own slot at the destination (slot = rank-th formation point of the estimated size, ``slot_offsets``); a deviation from the paper, see docs/training.md
+    slot_spacing: float = 1.0  #: formation spacing the slot hint assumes (must equal the env's spacing)
 
 
 def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -69,15 +72,22 @@ class FormationModel(nn.Module):
     def __init__(self, n_max: int, config: ModelConfig | None = None):
         super().__init__()
         self.n_max, self.config = n_max, config or ModelConfig()
-        self.relay = self.uses_messages and (bool(self.config.relay_rank) or self.relay_only)
+        relayed = bool(self.config.relay_rank) or bool(self.config.relay_map)
+        self.relay = self.uses_messages and (relayed or self.relay_only)
+        self.relay_kind = "map" if self.config.relay_map else "rank"
         #: size of the learned part of a message; ``message_size`` is what is sent (learned part,
-        #: then the ``RELAY_CHANNELS`` relayed numbers when ``relay``)
+        #: then the relayed numbers when ``relay``: ``RELAY_CHANNELS`` or the map's ``3 n_max``)
         self.learned_size = self.config.message_size if self.uses_messages and not self.relay_only else 0
-        self.message_size = self.learned_size + (RELAY_CHANNELS if self.relay else 0)
-        #: the local-rank one-hot is an input: asked for, or the fallback of relay_rank without messages
-        self.local_rank_input = bool(self.config.rank_feature) or (bool(self.config.relay_rank) and not self.relay)
+        self.relay_size = (map_channels(n_max) if self.relay_kind == "map" else RELAY_CHANNELS) if self.relay else 0
+        self.message_size = self.learned_size + self.relay_size
+        #: the local-rank one-hot is an input: asked for, or the fallback of a relay without messages
+        self.local_rank_input = bool(self.config.rank_feature) or (relayed and not self.relay)
+        self.local_rank_input = self.local_rank_input or (bool(self.config.slot_hint) and not self.relay)
         self.obs_size = (observation_size(n_max) + (n_max if self.config.agent_id else 0)
-                         + (n_max if self.local_rank_input else 0) + (2 * n_max if self.relay else 0))
+                         + (n_max if self.local_rank_input else 0) + (2 * n_max if self.relay else 0)
+                         + (SLOT_HINT_FEATURES if self.config.slot_hint else 0))
+        if self.config.slot_hint:
+            self.register_buffer("slot_table", slot_offsets(n_max, self.config.slot_spacing), persistent=False)
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
         self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
@@ -97,10 +107,37 @@ class FormationModel(nn.Module):
         if self.local_rank_input:
             parts.append(nn.functional.one_hot(local_rank(obs), self.n_max).to(own.dtype) * act)
         if self.relay:
-            rank, size = relay_consensus(obs, self.learned_size, self.n_max)
+            rank, size, _ = self._relayed(obs, agent_index)
             parts += [nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act,
                       nn.functional.one_hot(size - 1, self.n_max).to(own.dtype) * act]
+        if self.config.slot_hint:
+            if self.relay:
+                rank, size, _ = self._relayed(obs, agent_index)
+            else:  # without messages: the local rank among the visible drones, and their count
+                rank, size = local_rank(obs), obs.visible.sum(-1) + 1
+            error = obs.own[..., :2] - self.slot_table[size, rank]  # own position - own slot at the destination
+            parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
         return torch.cat(parts, dim=-1)
+
+    def _relayed(self, obs: Observation, agent_index: torch.Tensor | None = None):
+        """``(rank, size, relayed channels to send)`` of ``obs`` (``relay_consensus`` or
+        ``relay_map``), computed once per forward: ``encode_observation`` needs rank and size for
+        the one-hots and ``finish`` the channels to send. The cache is matched by the identity of
+        ``obs`` and dropped by ``finish``, so it never outlives one forward."""
+        cached = getattr(self, "_relay_cache", None)
+        if cached is not None and cached[0] is obs:
+            return cached[1]
+        if self.relay_kind == "map":
+            if agent_index is None:
+                B, A = obs.active.shape
+                agent_index = torch.arange(A, device=obs.own.device).expand(B, A)
+            rank, size, table = relay_map(obs, self.learned_size, self.n_max, agent_index)
+            result = rank, size, table.flatten(-2)
+        else:
+            rank, size = relay_consensus(obs, self.learned_size, self.n_max)
+            result = rank, size, torch.stack([rank, size], dim=-1).to(obs.own.dtype)
+        self._relay_cache = (obs, result)
+        return result
 
     def received_messages(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         """``(own_message (B, A, M), neighbour messages (B, A, K, M))``, invisible rows zeroed."""
@@ -138,9 +175,9 @@ class FormationModel(nn.Module):
         """Zero every per-agent output in inactive slots (paper: inactive drones are all-zero), and
         append the relayed rank and swarm size to the message when ``relay``."""
         if self.relay and next_message is not None:
-            rank, size = relay_consensus(obs, self.learned_size, self.n_max)
-            relayed = torch.stack([rank, size], dim=-1).to(next_message.dtype)
-            next_message = torch.cat([next_message, relayed], dim=-1)
+            relayed = self._relayed(obs)[2]
+            self._relay_cache = None  # the forward is over
+            next_message = torch.cat([next_message, relayed.to(next_message.dtype)], dim=-1)
         act = obs.active.unsqueeze(-1)
         return tuple(None if o is None else o * act.to(o.dtype) for o in (action_mean, next_message, *outputs))
 
@@ -201,6 +238,26 @@ def local_rank(obs: Observation) -> torch.Tensor:
     return ((rel < 0) & obs.visible).sum(-1)
 
 
+SLOT_HINT_FEATURES = 4  # slot error scaled by 0.2 (coarse, the whole range) and clipped to 1 m (fine)
+
+
+def slot_offsets(n_max: int, spacing: float = 1.0) -> torch.Tensor:
+    """``(n_max + 1, n_max, 2)``: for a swarm of ``n`` drones, its formation's points (centroid at
+    the origin) in the order x + 0.3 y of ``local_rank``, so the drone of rank ``k`` owns row
+    ``[n, k]``; rows past ``n`` repeat the last point (a rank estimate can never exceed ``n - 1``,
+    see ``relay_consensus``, but the local fallback of a drone that sees more than it should can)."""
+    from consdecaf.formations import formation_table
+
+    targets, valid = formation_table(n_max, spacing)
+    table = torch.zeros(n_max + 1, n_max, 2)  # a lone drone (n = 1) owns the origin
+    for n in range(2, n_max + 1):
+        points = targets[n][valid[n]]
+        points = points[torch.argsort(points[:, 0] + RANK_KEY_Y * points[:, 1])]
+        table[n, :n] = points
+        table[n, n:] = points[-1]
+    return table
+
+
 RELAY_CHANNELS = 2  # relayed numbers at the end of a message: rank estimate, swarm-size estimate
 
 
@@ -234,6 +291,62 @@ def relay_consensus(obs: Observation, offset: int, n_max: int) -> tuple[torch.Te
     return rank.long(), size.long()
 
 
+def map_channels(n_max: int) -> int:
+    """Message channels of the ``relay_map``: ``(x, y, freshness)`` for each of ``n_max`` ids."""
+    return 3 * n_max
+
+
+def relay_map(obs: Observation, offset: int, n_max: int, agent_index: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(rank (B, A), size (B, A), map (B, A, n_max, 3))``: a swarm map flooded over the link.
+
+    Every message carries, from channel ``offset`` on, a row ``(x, y, freshness)`` per drone id:
+    that drone's last known position relative to the destination and how fresh it is (``n_max``
+    when it wrote it itself, one less per hop; 0 = unknown, which is also what silence reads as).
+    Each step a drone keeps, per id, the freshest row among its own previous map and what its
+    visible neighbours sent, ages it by one, and writes its own row (id ``agent_index``) anew.
+    A row travels one hop per step and is forgotten after ``n_max`` steps without a refresh, which
+    outlasts any path through ``n_max`` drones, so a dropped drone vanishes from every map within
+    ``n_max`` steps and nothing circulates for ever (every copy is older than its source).
+
+    Rank and size are read off the map: ``size`` = known drones, ``rank`` = known drones before this
+    one in the order x + 0.3 y of ``local_rank`` (ties by id). Unlike ``relay_consensus`` this only
+    needs the link graph to be connected, not each drone to see its predecessor; the positions it
+    orders are up to one step old per hop."""
+    B, A = obs.active.shape
+    K, C = obs.visible.shape[-1], map_channels(n_max)
+    dtype = obs.own.dtype
+    if obs.messages is None or obs.messages.shape[-1] < offset + C:
+        own, nbr = obs.own.new_zeros(B, A, n_max, 3), obs.own.new_zeros(B, A, K, n_max, 3)
+    else:
+        own = (obs.own_message[..., offset:offset + C] if obs.own_message is not None
+               else obs.own.new_zeros(B, A, C)).view(B, A, n_max, 3)
+        nbr = obs.messages[..., offset:offset + C].view(B, A, K, n_max, 3)
+    visible = obs.visible.view(B, A, K, 1)
+    own_f = own[..., 2].round()
+    nbr_f = torch.where(visible, nbr[..., 2].round(), torch.zeros_like(nbr[..., 2]))
+    newest = torch.maximum(own_f, nbr_f.amax(2))  # (B, A, n_max): the freshest copy of each id
+    # copies of one id with equal freshness come from the same write, so they are equal: average
+    # them rather than pick one (an argmax over the neighbour axis costs ~15x more)
+    own_pick = (own_f == newest).to(dtype)
+    nbr_pick = ((nbr_f == newest.unsqueeze(2)) & visible).to(dtype)
+    xy = own[..., :2] * own_pick.unsqueeze(-1) + (nbr[..., :2] * nbr_pick.unsqueeze(-1)).sum(2)
+    xy = xy / (own_pick + nbr_pick.sum(2)).clamp(min=1.0).unsqueeze(-1) * (newest > 0).unsqueeze(-1).to(dtype)
+    table = torch.cat([xy, (newest - 1).clamp(min=0).unsqueeze(-1)], dim=-1)  # one step older
+    mine = nn.functional.one_hot(agent_index.long().clamp(0, n_max - 1), n_max).bool()  # (B, A, n_max)
+    own_row = torch.cat([obs.own[..., :2], torch.full_like(obs.own[..., :1], float(n_max))], dim=-1)
+    table = torch.where(mine.unsqueeze(-1), own_row.unsqueeze(2), table)
+    table = table * obs.active.view(B, A, 1, 1).to(dtype)
+    known = table[..., 2] > 0
+    key = table[..., 0] + RANK_KEY_Y * table[..., 1]
+    own_key = obs.own[..., 0] + RANK_KEY_Y * obs.own[..., 1]
+    ids = torch.arange(n_max, device=key.device)
+    before = (key < own_key.unsqueeze(-1)) | ((key == own_key.unsqueeze(-1)) & (ids < agent_index.unsqueeze(-1)))
+    rank = (known & before & ~mine).sum(-1).clamp(0, n_max - 1)
+    size = known.sum(-1).clamp(1, n_max)
+    return rank, size, table
+
+
 def gather_senders(sent: torch.Tensor, neighbour_index: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     """Rows of ``sent (B, A, F)`` for each agent's neighbours: ``(B, A, K, F)``, zeros where not
     visible — exactly how ``build_observation`` places received messages."""
@@ -253,11 +366,16 @@ def consensus_loss(global_estimate: torch.Tensor, obs: Observation) -> torch.Ten
 
 
 class Critic(nn.Module):
-    """Centralized value function V_φ: a 3-layer MLP on ``FormationEnv.global_state()`` (B, 5N+3)."""
+    """Centralized value function V_φ: a 3-layer MLP on ``FormationEnv.global_state()`` (B, 5N+3).
 
-    def __init__(self, state_size: int, hidden: int = 256):
+    One value per state ``(B,)`` for the shared reward, or with ``agents`` one per agent slot
+    ``(B, agents)`` for per-agent rewards (``EnvConfig.local_reward``)."""
+
+    def __init__(self, state_size: int, hidden: int = 256, agents: int | None = None):
         super().__init__()
-        self.net = mlp(state_size, hidden, 1, layers=3, out_gain=VALUE_GAIN)
+        self.agents = agents
+        self.net = mlp(state_size, hidden, agents or 1, layers=3, out_gain=VALUE_GAIN)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return self.net(state * 0.2).squeeze(-1)
+        out = self.net(state * 0.2)
+        return out if self.agents else out.squeeze(-1)
