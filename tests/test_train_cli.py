@@ -135,3 +135,13 @@ def test_resume_from_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     assert (out / "checkpoint.pt").read_bytes() == b"\x00" * 64
     code = main(["train", "--resume", "--out", str(tmp_path / "none"), "--no-progress"])
     assert "nothing to resume" in one_error_line(capsys, code)
+
+
+def test_plot_label_joins_several_config_fields():
+    from training.plots import _label
+
+    config = {"algo": "mappo_relay", "env": {"local_reward": 5.0}, "model": {"hidden": 128}}
+    assert _label(config, "algo") == "mappo_relay"
+    assert _label(config, "algo,local_reward,hidden") == "mappo_relay, local_reward=5.0, hidden=128"
+    assert _label(config, "nope") == "?"
+    assert _label({"algo": "mappo", "env": {}}, "local_reward") == "0.0"  # a run older than the field

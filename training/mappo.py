@@ -1,8 +1,10 @@
 """The MAPPO update (paper eqs. 5, 6, 16), read top to bottom.
 
 Shared parameters: one actor network for every agent, one centralized critic on the global state.
-The reward is shared by the swarm, so the critic gives one value per environment step and its
-advantage is every active agent's advantage. Per minibatch of environment steps:
+The paper's reward is shared by the swarm, so the critic gives one value per environment step and
+its advantage is every active agent's advantage. With ``EnvConfig.local_reward`` each agent has its
+own reward; the critic then gives one value per agent slot, GAE runs per agent and each agent gets
+its own advantage. Per minibatch of environment steps:
 
     ratio      = exp(log π(u|z) - log π_old(u|z))                    per active agent
     L_clip     = -min(ratio * A, clip(ratio, 1 - ε, 1 + ε) * A)       eq. (5)

@@ -6,6 +6,7 @@ import csv
 import math
 import tomllib
 from collections import defaultdict
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -32,9 +33,19 @@ def read_run(run: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 
 def _label(config: dict, key: str) -> str:
+    """The value of config field ``key``; for ``"a,b"`` the values of both (``"x, b=y"``)."""
+    keys = [k.strip() for k in key.split(",") if k.strip()]
+    if len(keys) > 1:
+        return ", ".join([_label(config, keys[0])] + [f"{k}={_label(config, k)}" for k in keys[1:]])
     for table in (config, config.get("env", {}), config.get("model", {})):
         if key in table:
             return str(table[key])
+    from training.config import SECTIONS, _default  # a run older than the field: its default
+
+    for cls in SECTIONS.values():
+        for f in fields(cls):
+            if f.name == key:
+                return str(_default(f))
     return "?"
 
 

@@ -15,7 +15,7 @@ def register(sub) -> None:
                         help="metrics.csv column to plot (default eval_success; e.g. return, success, eval_return)")
     curves.add_argument("--x", default="wall_s", choices=("wall_s", "update", "agent_steps"), help="x axis (default wall_s)")
     curves.add_argument("--label", default="algo",
-                        help="group runs by this config field (default algo); runs of one group are seeds")
+                        help="group runs by this config field, or several joined by commas (e.g. algo,local_reward); default algo; runs of one group are seeds")
     curves.add_argument("--title", default=None, help="figure title")
     curves.set_defaults(func=_run)
 
