@@ -153,10 +153,10 @@ class Policy:
 
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
-# The policy `load_policy("bundled")` and `consdecaf fly` use. Meant to be the distilled Cons-DecAF
-# student; until its teachers form (docs/results/distill.md) it is the MAPPO actor with the relayed
-# rank consensus trained directly on 5-8 drones, the best forming policy we have (model card beside it).
-BUNDLED_NAME = "mappo_relay_5to8.pt"
+# The policy `load_policy("bundled")` and `consdecaf fly` use: the student distilled from four
+# per-size MAPPO-relay teachers trained with per-agent credit (model card beside it). Not the
+# ConsMAC-based Cons-DecAF student: ConsMAC teachers that form were not available.
+BUNDLED_NAME = "student_relay_5to8.pt"
 
 
 def bundled_policy_path(name: str = "bundled") -> Path:
