@@ -22,19 +22,24 @@ def _pairwise(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (dx.square() + dy.square()).sqrt()
 
 
+def nearest_distances(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
+                      b_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``min_{y in B} d(x, y)`` for every point ``x`` of ``A``: ``(..., Na)``, 0 where ``a_mask`` is off
+    (each point's own share of the directed Hausdorff distance)."""
+    dist = _pairwise(a, b)
+    if b_mask is not None:
+        dist = dist.masked_fill(~b_mask.unsqueeze(-2), math.inf)
+    nearest = dist.min(dim=-1).values
+    return nearest if a_mask is None else nearest.masked_fill(~a_mask, 0.0)
+
+
 def directed_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
                        b_mask: torch.Tensor | None = None) -> torch.Tensor:
     """``h(A, B) = max_{x in A} min_{y in B} d(x, y)`` over the masked points; ``(...)`` tensor.
 
     Empty ``A`` gives 0; empty ``B`` (with non-empty ``A``) gives ``inf``.
     """
-    dist = _pairwise(a, b)
-    if b_mask is not None:
-        dist = dist.masked_fill(~b_mask.unsqueeze(-2), math.inf)
-    nearest = dist.min(dim=-1).values  # (..., Na)
-    if a_mask is not None:
-        nearest = nearest.masked_fill(~a_mask, 0.0)
-    return nearest.max(dim=-1).values
+    return nearest_distances(a, b, a_mask, b_mask).max(dim=-1).values
 
 
 def hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,

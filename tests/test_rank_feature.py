@@ -110,6 +110,18 @@ def test_relay_rank_models_send_two_more_channels_and_mappo_falls_back_to_the_lo
     assert mappo.message_size == 0 and mappo.obs_size == plain.obs_size
 
 
+def _fly(model, pos, active, steps):
+    """Run ``model`` on a frozen swarm for ``steps`` steps, feeding its messages back; returns the
+    last observation and the model's outputs on it."""
+    message = None
+    with torch.no_grad():
+        for _ in range(steps):
+            obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=message)
+            out = model(obs)
+            message = out[1]
+    return obs, out
+
+
 def test_slot_offsets_are_each_formation_in_rank_order():
     from consdecaf.formations import formation
     from consdecaf.models.base import slot_offsets
@@ -138,11 +150,7 @@ def test_slot_hint_is_zero_exactly_when_every_drone_is_at_its_slot():
     gen = torch.Generator().manual_seed(5)
     pos = (formation(7)[torch.randperm(7, generator=gen)] + DEST).expand(3, 7, 2).clone()
     active = torch.ones(3, 7, dtype=torch.bool)
-    message = None
-    with torch.no_grad():
-        for _ in range(8):
-            obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=message)
-            _, message, *_ = model(obs)
+    obs, (_, message, *_) = _fly(model, pos, active, 8)
     assert torch.allclose(_slot_hint(model, obs), torch.zeros(3, 7, 2), atol=1e-5)
     pos[0, 2, 1] += 0.05  # small enough to keep every rank
     obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=message)
@@ -229,11 +237,8 @@ def test_relay_map_model_in_flight_matches_the_swarm_batch():
         pos = (formation(6) + DEST).unsqueeze(0).expand(2, 6, 2).clone()
         pos[1] += 0.2
         active = torch.ones(2, 6, dtype=torch.bool)
-        message = None
+        obs, (mean, message, *_) = _fly(model, pos, active, 4)
         with torch.no_grad():
-            for _ in range(4):
-                obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 2.0, n_max=8, messages=message)
-                mean, message, *_ = model(obs)
             for i in range(6):
                 single = model(obs.select((slice(1, 2), slice(i, i + 1))), torch.tensor([[i]]))
                 torch.testing.assert_close(single[1][0, 0], message[1, i], atol=1e-5, rtol=1e-5)

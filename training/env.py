@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from consdecaf.formations import formation_table
-from consdecaf.metrics import average_hausdorff, hausdorff, ptp_distance
+from consdecaf.metrics import average_hausdorff, hausdorff, nearest_distances, ptp_distance
 from consdecaf.observation import Observation, build_observation
 
 
@@ -271,10 +271,8 @@ class FormationEnv:
             shaped = average_hausdorff(rel, targets, active, valid)
         centroid_dist = (centroid - self.destination).norm(dim=-1)
         collisions = ((obs.distance < c.delta_safe) & obs.visible).sum((-1, -2)).to(pos.dtype)
-        nearest = None
-        if c.local_reward:  # each active agent's distance to its nearest formation point
-            gap = (rel.unsqueeze(2) - targets.unsqueeze(1)).norm(dim=-1).masked_fill(~valid.unsqueeze(1), float("inf"))
-            nearest = gap.min(-1).values * actf.squeeze(-1)
+        # each active agent's distance to its nearest formation point (the local reward)
+        nearest = nearest_distances(rel, targets, active, valid) if c.local_reward else None
         return metric, hd, centroid_dist, collisions, shaped, nearest
 
     def _observe(self, messages: torch.Tensor | None = None) -> Observation:

@@ -80,9 +80,9 @@ class FormationModel(nn.Module):
         self.learned_size = self.config.message_size if self.uses_messages and not self.relay_only else 0
         self.relay_size = (map_channels(n_max) if self.relay_kind == "map" else RELAY_CHANNELS) if self.relay else 0
         self.message_size = self.learned_size + self.relay_size
-        #: the local-rank one-hot is an input: asked for, or the fallback of a relay without messages
-        self.local_rank_input = bool(self.config.rank_feature) or (relayed and not self.relay)
-        self.local_rank_input = self.local_rank_input or (bool(self.config.slot_hint) and not self.relay)
+        #: the local-rank one-hot is an input: asked for, or the fallback of a relay or slot hint without messages
+        self.local_rank_input = bool(self.config.rank_feature) or (
+            (relayed or bool(self.config.slot_hint)) and not self.relay)
         self.obs_size = (observation_size(n_max) + (n_max if self.config.agent_id else 0)
                          + (n_max if self.local_rank_input else 0) + (2 * n_max if self.relay else 0)
                          + (SLOT_HINT_FEATURES if self.config.slot_hint else 0))
@@ -105,16 +105,15 @@ class FormationModel(nn.Module):
                 agent_index = torch.arange(A, device=own.device).expand(B, A)
             parts.append(nn.functional.one_hot(agent_index.long(), self.n_max).to(own.dtype) * act)
         if self.local_rank_input:
-            parts.append(nn.functional.one_hot(local_rank(obs), self.n_max).to(own.dtype) * act)
+            rank = local_rank(obs)
+            parts.append(nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act)
         if self.relay:
             rank, size, _ = self._relayed(obs, agent_index)
             parts += [nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act,
                       nn.functional.one_hot(size - 1, self.n_max).to(own.dtype) * act]
         if self.config.slot_hint:
-            if self.relay:
-                rank, size, _ = self._relayed(obs, agent_index)
-            else:  # without messages: the local rank among the visible drones, and their count
-                rank, size = local_rank(obs), obs.visible.sum(-1) + 1
+            if not self.relay:  # without messages: the local rank (above) and the visible count
+                size = obs.visible.sum(-1) + 1
             error = obs.own[..., :2] - self.slot_table[size, rank]  # own position - own slot at the destination
             parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
         return torch.cat(parts, dim=-1)
