@@ -137,6 +137,39 @@ def test_resume_from_corrupt_checkpoint_is_one_line(tmp_path, capsys):
     assert "nothing to resume" in one_error_line(capsys, code)
 
 
+def test_init_from_starts_a_new_run_from_another_runs_weights(run_dir, tmp_path):
+    """Fine-tuning in another scenario: the actor, critic and value norm come from the source run; with
+    a vanishing learning rate one update leaves them where they were."""
+    out = tmp_path / "finetune"
+    assert main(["train", "--algo", "consmac", "--updates", "1", "--out", str(out), *TINY, "--delta-obs", "1.5",
+                 "--lr", "1e-12", "--init-from", str(run_dir / "checkpoint.pt")]) == 0
+    source = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    tuned = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert tuned["update"] == 1 and tuned["config"]["env"]["delta_obs"] == 1.5
+    for part in ("model", "critic"):
+        for name, value in source[part].items():
+            assert torch.allclose(tuned[part][name].float(), value.float(), atol=1e-6), (part, name)
+    beta = 0.999  # the running value statistics went on from the source's (a fresh one would be 1 - beta)
+    assert torch.isclose(tuned["value_norm"]["debias"], source["value_norm"]["debias"] * beta + (1 - beta))
+    # a policy file gives the actor only
+    out2 = tmp_path / "from_policy"
+    assert main(["train", "--algo", "consmac", "--updates", "1", "--out", str(out2), *TINY, "--lr", "1e-12",
+                 "--init-from", str(run_dir / "policy.pt")]) == 0
+    assert torch.allclose(torch.load(out2 / "final.pt", weights_only=True)["state_dict"]["executor.weight"],
+                          torch.load(run_dir / "policy.pt", weights_only=True)["state_dict"]["executor.weight"])
+
+
+def test_init_from_a_different_network_is_one_line(run_dir, tmp_path, capsys):
+    args = ["train", "--updates", "1", "--out", str(tmp_path / "x"), *TINY, "--init-from", str(run_dir / "checkpoint.pt")]
+    code = main([*args, "--algo", "mappo"])
+    assert "a consmac network for n_max 4, this run trains mappo" in one_error_line(capsys, code)
+    code = main([*args[:-2], "--algo", "consmac", "--hidden", "16", "--init-from", str(run_dir / "checkpoint.pt")])
+    assert "network config differs in hidden" in one_error_line(capsys, code)
+    code = main([*args[:-2], "--algo", "consmac", "--init-from", str(tmp_path / "missing.pt")])
+    assert "no such policy file" in one_error_line(capsys, code)
+    assert not (tmp_path / "x" / "checkpoint.pt").exists()
+
+
 def test_plot_label_joins_several_config_fields():
     from training.plots import _label
 

@@ -34,6 +34,7 @@ class TrainConfig:
     device: str = "cpu"  #: torch device
     threads: int = 1  #: torch CPU threads (the machine is shared: keep 1)
     out: str = "runs/train"  #: output directory (checkpoints, metrics.csv, TensorBoard events)
+    init_from: str = ""  #: start from another run's weights (its checkpoint.pt: actor, critic, value norm, log-std; a policy file: the actor), with a fresh optimiser and update count, e.g. to fine-tune in a new scenario
     lr: float = 1e-4  #: Adam learning rate (paper: 1e-4)
     gamma: float = 0.8  #: discount (paper: 0.8)
     gae_lambda: float = 0.95  #: GAE lambda (paper: 0.95)

@@ -44,6 +44,39 @@ def _sigma(cfg: TrainConfig, log_std: nn.Parameter | None, progress: float):
     return lambda: torch.tensor(value)
 
 
+def _init_weights(cfg: TrainConfig, env, model, critic, value_norm, log_std) -> None:
+    """Load ``cfg.init_from`` into a fresh run (fine-tuning). A training checkpoint gives the actor,
+    critic, value-norm statistics and log-std; a policy file the actor only. The algorithm and the
+    network config must match; the scenario ([env]) may differ, e.g. another delta_obs."""
+    from dataclasses import asdict
+
+    from consdecaf.policy import read_policy_file
+
+    path = Path(cfg.init_from)
+    policy = read_policy_file(path)  # validates: one clear line for a missing or foreign file
+    if policy["algo"] != cfg.algo or int(policy["n_max"]) != env.n_max:
+        raise ResumeError(f"init_from {path}: a {policy['algo']} network for n_max {policy['n_max']}, "
+                          f"this run trains {cfg.algo} for n_max {env.n_max}")
+    theirs, ours = policy["model_config"], asdict(cfg.model)
+    differ = sorted(k for k in ours if k in theirs and theirs[k] != ours[k])
+    if differ:
+        raise ResumeError(f"init_from {path}: network config differs in {', '.join(differ)} "
+                          f"({', '.join(f'{k}={theirs[k]!r} there, {ours[k]!r} here' for k in differ)})")
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in policy["state_dict"].items()})
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if data.get("format") != "consdecaf-checkpoint":
+        return  # a policy file: the critic starts fresh
+    try:
+        critic.load_state_dict(data["critic"])
+    except RuntimeError:
+        raise ResumeError(f"init_from {path}: its critic does not fit this run (per-agent values "
+                          f"come with env.local_reward > 0 on both sides)") from None
+    if value_norm is not None and data.get("value_norm"):
+        value_norm.load_state_dict(data["value_norm"])
+    if log_std is not None and data["config"].get("sigma_mode") == "learned":
+        log_std.data.copy_(data["log_std"])
+
+
 def _write_toml(cfg: TrainConfig, path: Path) -> None:
     import tomli_w
 
@@ -105,6 +138,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
         start, elapsed_before, best = saved["update"], saved["wall_s"], saved.get("best")
         _truncate_csv(out / "metrics.csv", start)  # rows logged after the checkpoint are redone
     else:
+        if cfg.init_from:
+            _init_weights(cfg, env, model, critic, value_norm, log_std)
         for name in ("metrics.csv",):
             if (out / name).exists():
                 (out / name).unlink()
