@@ -117,6 +117,7 @@ class Policy:
         self.action_scale = float(action_scale)
         self.message_size = model.message_size
         self.message: torch.Tensor | None = None
+        self.guard = None  # a consdecaf.safety.SeparationGuard applied to every action, or None
         self.reset()
 
     def reset(self) -> None:
@@ -128,6 +129,8 @@ class Policy:
         """Batched inference: ``(acceleration (B, A, 2) clipped, next_message or None, h, estimate)``."""
         mean, message, h, estimate = self.model(obs, agent_index)
         accel = (mean * self.action_scale).clamp(-self.accel_limit, self.accel_limit)
+        if self.guard is not None:
+            accel = self.guard(obs, accel, self.accel_limit)
         return accel, message, h, estimate
 
     @torch.no_grad()

@@ -25,7 +25,7 @@ SETTINGS = {
     "mqtt": None,  # filled from --mqtt
     "faulty": ["--link-loss", "0.3", "--link-latency", "0.2"],
 }
-COLUMNS = ("setting", "seed", "formed", "time_to_form_s", "env_time_to_form_s", "final_hd_m", "mean_hd_m",
+COLUMNS = ("setting", "seed", "guard_m", "formed", "time_to_form_s", "env_time_to_form_s", "final_hd_m", "mean_hd_m",
            "sim2sim_gap_m", "collisions",
            "min_separation_m", "distance_to_destination_m", "reformed", "dropouts", "mean_recovery_s",
            "latency_p99_ms", "missed_deadlines")
@@ -36,7 +36,7 @@ def row_from(setting: str, seed: int, folder: Path) -> dict:
     drops = summary.get("dropouts", [])
     rec = [d["recovery_s"] for d in drops if d.get("recovery_s") is not None]
     gap = summary.get("sim2sim") or {}
-    return {"setting": setting, "seed": seed, "formed": summary["formed"],
+    return {"setting": setting, "seed": seed, "guard_m": summary.get("guard_m", 0.0), "formed": summary["formed"],
             "time_to_form_s": summary["time_to_form_s"], "final_hd_m": summary["final_hd_m"], "mean_hd_m": gap.get("mean_flight_hd_m"),
             "env_time_to_form_s": gap.get("env_time_to_form_s"), "sim2sim_gap_m": gap.get("mean_abs_hd_gap_m"),
             "collisions": summary["collisions"], "min_separation_m": summary["min_separation_m"],

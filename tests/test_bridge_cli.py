@@ -43,6 +43,11 @@ def test_fly_bad_url(tmp_path):
     _one_line_error(r, "bad connection URL")
 
 
+def test_fly_negative_guard(tmp_path):
+    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--guard", "-1", "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "--guard must be a distance >= 0")
+
+
 def test_agent_broker_refuses_password(tmp_path):
     broker = Broker(tmp_path, user="drone", password="right").start()
     try:

@@ -45,6 +45,10 @@ def test_eval_json_reports_the_protocol_metrics(run_dir, capsys):
         assert key in result
     assert main(["eval", str(run_dir), "--episodes", "2", "--agents", "2"]) == 0
     assert "success rate" in capsys.readouterr().out
+    assert main(["eval", str(run_dir), "--episodes", "2", "--guard", "0.4", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["guard_m"] == 0.4
+    code = main(["eval", str(run_dir), "--episodes", "2", "--guard", "-0.4"])
+    assert "--guard: separation guard needs min_separation > 0" in one_error_line(capsys, code)
 
 
 def test_resume_continues_from_the_checkpoint(run_dir):

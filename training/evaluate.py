@@ -29,8 +29,9 @@ def _contacts(env) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate(model, env_config: EnvConfig | dict, action_scale: float, episodes: int = 50,
-             agents: int | None = None, seed: int = 12345, device: str = "cpu") -> dict:
-    """Run ``episodes`` deterministic episodes; returns the metrics above as plain floats."""
+             agents: int | None = None, seed: int = 12345, device: str = "cpu", guard=None) -> dict:
+    """Run ``episodes`` deterministic episodes; returns the metrics above as plain floats.
+    ``guard`` (a ``consdecaf.safety.SeparationGuard``) filters the actions as in flight."""
     cfg = env_config if isinstance(env_config, EnvConfig) else EnvConfig(**env_config)
     T = cfg.episode_length
     # one extra step of length so the final state is read before any auto-reset
@@ -48,6 +49,8 @@ def evaluate(model, env_config: EnvConfig | dict, action_scale: float, episodes:
     for _ in range(T):
         mean, message, _, _ = model(obs)
         accel = (mean * action_scale).clamp(-cfg.accel_limit, cfg.accel_limit)
+        if guard is not None:
+            accel = guard(obs, accel, cfg.accel_limit)
         obs, reward, _, info = env.step(accel, message)
         ret += reward
         now = _contacts(env)

@@ -23,6 +23,9 @@ def register(sub) -> None:
     parser.add_argument("--agents", type=int, default=None, help="active agents (default: the training range)")
     parser.add_argument("--delta-obs", type=float, default=None, help="override the observation range (m)")
     parser.add_argument("--seed", type=int, default=12345, help="evaluation seed (default 12345)")
+    parser.add_argument("--guard", type=float, default=0.0, metavar="R",
+                        help="apply the separation guard (consdecaf.safety) keeping R metres to every "
+                             "visible neighbour, as `consdecaf fly --guard R` does (default 0: off)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.set_defaults(func=_run)
 
@@ -53,14 +56,24 @@ def _run(args) -> int:
         env_config = EnvConfig(**env)
     except (TypeError, ValueError) as exc:
         raise CliError(f"{path}: unusable environment config in the policy ({exc})") from None
-    result = evaluate(policy.model, env_config, policy.action_scale, args.episodes, args.agents, seed=args.seed)
+    guard = None
+    if args.guard:
+        from consdecaf.safety import SeparationGuard
+
+        try:
+            guard = SeparationGuard(min_separation=args.guard)
+        except ValueError as exc:
+            raise CliError(f"--guard: {exc}") from None
+    result = evaluate(policy.model, env_config, policy.action_scale, args.episodes, args.agents, seed=args.seed,
+                      guard=guard)
     result["policy"] = str(path)
+    result["guard_m"] = args.guard
     result["algo"] = policy.algo
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
     print(f"{path}  ({policy.algo}, agents {result['agents']}, delta_obs {env_config.delta_obs:g} m, "
-          f"{args.episodes} episodes)")
+          f"{args.episodes} episodes{f', guard {args.guard:g} m' if guard else ''})")
     for key, label, fmt in ROWS:
         value = result[key]
         print(f"  {label:<32} {'-' if isinstance(value, float) and math.isnan(value) else fmt.format(value)}")

@@ -40,6 +40,9 @@ def add_vehicle_arguments(p) -> None:
                    help="geodetic origin of the shared ENU frame (default PX4 SITL's home, as sitl_sim)")
     p.add_argument("--signing-key", default=None, metavar="HEX", help="MAVLink 2 signing secret, 64 hex digits")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="wall s to wait for each vehicle")
+    p.add_argument("--guard", type=float, default=0.4, metavar="M",
+                   help="separation guard between policy and autopilot (consdecaf.safety): keep M metres to "
+                        "every neighbour heard on the link; 0 flies the raw policy (default 0.4)")
 
 
 def register(sub) -> None:
@@ -114,12 +117,22 @@ def load(args):
     from consdecaf.cli import CliError
     from consdecaf.policy import PolicyError, bundled_policy_path, load_policy
 
+    from consdecaf.safety import SeparationGuard
+
     try:
         path = Path(args.policy) if args.policy and args.policy != "bundled" else bundled_policy_path()
         load_policy(path)
     except PolicyError as exc:
         raise CliError(str(exc)) from None
-    return (lambda: load_policy(path)), path
+    if args.guard < 0:
+        raise CliError(f"--guard must be a distance >= 0 (0 = off), got {args.guard}")
+
+    def factory():
+        policy = load_policy(path)
+        policy.guard = SeparationGuard(min_separation=args.guard) if args.guard else None
+        return policy
+
+    return factory, path
 
 
 def start_positions(n: int, seed: int, half_width: float = 2.0, min_sep: float = 0.6):
@@ -182,7 +195,7 @@ def run(args) -> int:
                             seed=args.seed, connect_timeout=args.connect_timeout,
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
     print(f"fly: {len(urls)} drones, policy {path}, link {args.link}, backend {args.backend}, "
-          f"speedup {args.speedup:g}, logs in {out}/", flush=True)
+          f"speedup {args.speedup:g}, guard {f'{args.guard:g} m' if args.guard else 'off'}, logs in {out}/", flush=True)
     progress = None if args.quiet else progress_printer(sys.stdout)
     try:
         summary, fleet = asyncio.run(fly(
@@ -199,6 +212,7 @@ def run(args) -> int:
             sim.stop()
     summary["policy"] = str(path)
     summary["link"] = args.link
+    summary["guard_m"] = args.guard
     arrays = fleet.record.arrays()
     summary["sim2sim"], arrays["env_hd"] = sim_to_sim(policy, fleet.record)
     _write_atomic(out / "summary.json", (__import__("json").dumps(summary, indent=2) + "\n").encode())
