@@ -39,6 +39,10 @@ def test_adaptive_cli_writes_results(tmp_path, capsys):
     for f in ("adaptive.csv", "adaptive_summary.csv", "adaptive_summary.md", "adaptive.png"):
         assert (out / f).stat().st_size > 0
     assert "MAPPO-AF" in (out / "adaptive_summary.md").read_text()
+    assert main(["experiment", "adaptive", "--consdecaf", str(a), "--episodes", "2", "--interval", "10",
+                 "--guard", "0.4", "--out", str(tmp_path / "guarded")]) == 0
+    assert main(["experiment", "adaptive", "--consdecaf", str(a), "--guard", "-1", "--out", str(tmp_path / "x")]) == 2
+    assert "--guard: separation guard needs" in capsys.readouterr().err
 
 
 def test_table2_smoke(tmp_path):

@@ -28,6 +28,9 @@ def register(sub) -> None:
     ad.add_argument("--episodes", type=int, default=100)
     ad.add_argument("--interval", type=int, default=100, help="steps between drop-outs (paper: 100)")
     ad.add_argument("--seed", type=int, default=2024)
+    ad.add_argument("--guard", type=float, default=0.0, metavar="M",
+                    help="fly every policy behind the separation guard keeping M metres, as `consdecaf fly` "
+                         "does (default 0: the raw policies)")
     ad.add_argument("--out", default="docs/results")
     ad.set_defaults(func=_adaptive)
 
@@ -81,8 +84,16 @@ def _adaptive(args) -> int:
         if not sep or not name.strip():
             raise CliError(f"--policy must look like NAME=PATH, got {item!r}")
         policies[name.strip()] = path
+    guard = None
+    if args.guard:
+        from consdecaf.safety import SeparationGuard
+
+        try:
+            guard = SeparationGuard(min_separation=args.guard)
+        except ValueError as exc:
+            raise CliError(f"--guard: {exc}") from None
     try:
-        run_adaptive(policies, args.out, args.episodes, args.interval, args.seed)
+        run_adaptive(policies, args.out, args.episodes, args.interval, args.seed, guard=guard)
     except PolicyError as exc:
         raise CliError(str(exc)) from None
     print(f"wrote {args.out}/adaptive.csv, adaptive_summary.md and adaptive.png")

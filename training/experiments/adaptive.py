@@ -48,9 +48,14 @@ def adaptive_run(policy, episodes: int = 100, interval: int = 100, start: int = 
 
 
 def run_adaptive(policies: dict[str, str], out_dir: str, episodes: int = 100, interval: int = 100,
-                 seed: int = 2024, log=print) -> dict:
-    """Run every named policy file, write ``adaptive.csv``, ``adaptive_summary.{csv,md}``, ``adaptive.png``."""
-    results = {name: adaptive_run(load_policy(path), episodes, interval, seed=seed) for name, path in policies.items()}
+                 seed: int = 2024, log=print, guard=None) -> dict:
+    """Run every named policy file, write ``adaptive.csv``, ``adaptive_summary.{csv,md}``, ``adaptive.png``.
+    ``guard`` (a ``consdecaf.safety.SeparationGuard``) filters every policy's actions, as in flight."""
+    results = {}
+    for name, path in policies.items():
+        policy = load_policy(path)
+        policy.guard = guard
+        results[name] = adaptive_run(policy, episodes, interval, seed=seed)
     out = Path(out_dir)
     T = next(iter(results.values()))["reward"].shape[0]
     rows = []

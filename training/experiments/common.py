@@ -29,10 +29,9 @@ def run_episodes(policy, env_config: EnvConfig, episodes: int, seed: int, n_agen
     keys = ("metric", "hd", "formed", "collisions", "distance_to_destination", "n_active", "travelled", "formed_at")
     trace = {k: [] for k in (*keys, "new_contacts")}
     prev = _contacts(env)
-    model = policy.model.eval()
+    policy.model.eval()
     for _ in range(T):
-        mean, message, _, _ = model(obs)
-        accel = (mean * policy.action_scale).clamp(-policy.accel_limit, policy.accel_limit)
+        accel, message, _, _ = policy.forward(obs)  # clipped, and guarded when policy.guard is set
         obs, _, _, info = env.step(accel, message)
         now = _contacts(env)
         trace["new_contacts"].append((now & ~prev).sum((-1, -2)))
