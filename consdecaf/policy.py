@@ -157,9 +157,10 @@ class Policy:
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # The policy `load_policy("bundled")` and `consdecaf fly` use: the student distilled from four
-# per-size MAPPO-relay teachers trained with per-agent credit (model card beside it). Not the
+# per-size MAPPO-relay teachers trained with per-agent credit on 200-step episodes, so that they
+# hold at the destination (model card beside it; the teachers are in the folder too). Not the
 # ConsMAC-based Cons-DecAF student: ConsMAC teachers that form were not available.
-BUNDLED_NAME = "student_relay_5to8.pt"
+BUNDLED_NAME = "student_hold_5to8.pt"
 
 
 def bundled_policy_path(name: str = "bundled") -> Path:

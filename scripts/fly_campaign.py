@@ -7,7 +7,7 @@
 Every flight is a real `consdecaf fly` process (simulator child, MAVLink, per-drone controllers);
 this script only starts them one after another and reads their `summary.json`. Settings:
 ``local`` (defaults), ``mqtt`` (through the broker given by ``--mqtt``), ``faulty`` (local link
-with 30 % packet loss and 200 ms latency). Extra arguments after ``--`` go to every flight.
+with 30 % packet loss and 200 ms latency), ``raw`` (local link, separation guard off). Extra arguments after ``--`` go to every flight.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ SETTINGS = {
     "local": [],
     "mqtt": None,  # filled from --mqtt
     "faulty": ["--link-loss", "0.3", "--link-latency", "0.2"],
+    "raw": ["--guard", "0"],  # local link, no separation guard: the policy alone
 }
 COLUMNS = ("setting", "seed", "guard_m", "formed", "time_to_form_s", "env_time_to_form_s", "final_hd_m", "mean_hd_m",
            "sim2sim_gap_m", "collisions",

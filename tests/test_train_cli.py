@@ -47,6 +47,10 @@ def test_eval_json_reports_the_protocol_metrics(run_dir, capsys):
     assert "success rate" in capsys.readouterr().out
     assert main(["eval", str(run_dir), "--episodes", "2", "--guard", "0.4", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["guard_m"] == 0.4
+    assert main(["eval", str(run_dir), "--episodes", "2", "--episode-length", "9"]) == 0
+    assert "2 episodes of 9 steps" in capsys.readouterr().out
+    code = main(["eval", str(run_dir), "--episodes", "2", "--episode-length", "0"])
+    assert "--episode-length must be >= 1" in one_error_line(capsys, code)
     code = main(["eval", str(run_dir), "--episodes", "2", "--guard", "-0.4"])
     assert "--guard: separation guard needs min_separation > 0" in one_error_line(capsys, code)
 

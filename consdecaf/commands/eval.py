@@ -22,6 +22,9 @@ def register(sub) -> None:
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default 50, paper protocol)")
     parser.add_argument("--agents", type=int, default=None, help="active agents (default: the training range)")
     parser.add_argument("--delta-obs", type=float, default=None, help="override the observation range (m)")
+    parser.add_argument("--episode-length", type=int, default=None, metavar="STEPS",
+                        help="override the episode length (steps of dt), e.g. to see whether the swarm holds "
+                             "at the destination after it arrives")
     parser.add_argument("--seed", type=int, default=12345, help="evaluation seed (default 12345)")
     parser.add_argument("--guard", type=float, default=0.0, metavar="R",
                         help="apply the separation guard (consdecaf.safety) keeping R metres to every "
@@ -50,6 +53,10 @@ def _run(args) -> int:
     env = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.env_config.items()}
     if args.delta_obs is not None:
         env["delta_obs"] = args.delta_obs
+    if args.episode_length is not None:
+        if args.episode_length < 1:
+            raise CliError(f"--episode-length must be >= 1, got {args.episode_length}")
+        env["episode_length"] = args.episode_length
     if args.agents is not None and not 2 <= args.agents <= env["n_max"]:
         raise CliError(f"--agents must be between 2 and the policy's n_max={env['n_max']}, got {args.agents}")
     try:
@@ -73,7 +80,7 @@ def _run(args) -> int:
         print(json.dumps(result, indent=2))
         return 0
     print(f"{path}  ({policy.algo}, agents {result['agents']}, delta_obs {env_config.delta_obs:g} m, "
-          f"{args.episodes} episodes{f', guard {args.guard:g} m' if guard else ''})")
+          f"{args.episodes} episodes of {env_config.episode_length} steps{f', guard {args.guard:g} m' if guard else ''})")
     for key, label, fmt in ROWS:
         value = result[key]
         print(f"  {label:<32} {'-' if isinstance(value, float) and math.isnan(value) else fmt.format(value)}")
