@@ -47,3 +47,20 @@ def test_bench_env_json(capsys):
                  "--no-compile", "--no-vmas", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
     assert [r["num_envs"] for r in rows] == [1, 8] and all(r["eager_env_steps_s"] > 0 for r in rows)
+
+
+def test_bench_train_with_a_config_file(tmp_path, capsys):
+    """The preset path: relay, per-agent critic (local reward) and the file's sizes are what is timed."""
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text('num_envs = 2\nepochs = 1\nminibatches = 1\n[env]\nn_max = 4\nagents = [3, 3]\n'
+                   'episode_length = 5\nlocal_reward = 5.0\n[model]\nhidden = 8\nmessage_size = 8\n'
+                   'distance_code = 4\nheads = 2\nrelay_rank = true\n')
+    assert main(["bench", "train", "--algo", "consmac,mappo_relay", "--config", str(cfg), "--updates", "1", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["algo"] for r in rows] == ["mappo", "consmac", "mappo_relay"]
+    assert all(r["num_envs"] == 2 and r["hidden"] == 8 and r["agent_samples_per_s"] > 0 for r in rows)
+    assert rows[0]["ratio_vs_mappo"] == 1.0
+    cfg.write_text("num_envs = 0\n")
+    assert main(["bench", "train", "--config", str(cfg), "--updates", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "num_envs must be >= 1" in err[0]

@@ -15,54 +15,74 @@ import torch
 
 
 def measure(algo: str, agents: int, num_envs: int, hidden: int, message: int, updates: int, threads: int,
-            episode_length: int = 100, epochs: int = 5, minibatches: int = 4, seed: int = 0) -> dict:
+            episode_length: int = 100, epochs: int = 5, minibatches: int = 4, seed: int = 0,
+            config: dict | None = None) -> dict:
+    """Time ``updates`` rollout + update cycles of ``algo``. ``config`` (a training TOML as a dict,
+    e.g. a preset) replaces the size arguments with its own fields, per-agent critic included."""
+    import math
+
+    from torch import nn
+
     from consdecaf.models import Critic, build_model
     from training import mappo
-    from training.config import TrainConfig
+    from training.config import config_from_dict
     from training.env import FormationEnv
     from training.rollout import collect
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    cfg = TrainConfig(algo=algo, num_envs=num_envs, epochs=epochs, minibatches=minibatches,
-                      model=dict(hidden=hidden, message_size=message),
-                      env=dict(agents=(agents, agents), episode_length=episode_length))
-    env = FormationEnv(cfg.env, num_envs=num_envs, seed=seed)
+    if config is None:
+        config = {"num_envs": num_envs, "epochs": epochs, "minibatches": minibatches,
+                  "model": {"hidden": hidden, "message_size": message},
+                  "env": {"agents": [agents, agents], "episode_length": episode_length}}
+    cfg = config_from_dict({**config, "algo": algo})
+    env = FormationEnv(cfg.env, num_envs=cfg.num_envs, seed=seed)
     model = build_model(algo, env.n_max, cfg.model)
-    critic = Critic(env.state_size, hidden)
-    optimizer = torch.optim.Adam(list(model.parameters()) + list(critic.parameters()), lr=cfg.lr)
+    critic = Critic(env.state_size, cfg.model.hidden, env.n_max if env.per_agent_reward else None)
+    log_std = nn.Parameter(torch.full((2,), math.log(cfg.sigma_start)))
+    optimizer = torch.optim.Adam([*model.parameters(), *critic.parameters(), log_std], lr=cfg.lr)
     norm = mappo.ValueNorm()
-    sigma = lambda: torch.tensor(0.5)  # noqa: E731
+    sigma = lambda: log_std.exp()  # noqa: E731
     rollout_s = update_s = 0.0
     for i in range(updates + 1):  # the first update warms up and is not timed
         t0 = time.perf_counter()
-        steps, _ = collect(env, model, critic, sigma(), 1.0, cfg.reward_scale, norm)
+        steps, _ = collect(env, model, critic, sigma().detach(), cfg.action_scale, cfg.reward_scale, norm)
         t1 = time.perf_counter()
         mappo.update(model, critic, optimizer, steps, cfg, sigma, norm)
         t2 = time.perf_counter()
         if i:
             rollout_s += t1 - t0
             update_s += t2 - t1
-    agent_steps = updates * episode_length * num_envs * agents
-    return {"algo": algo, "agents": agents, "num_envs": num_envs, "hidden": hidden, "message_size": message,
-            "threads": threads, "rollout_s_per_update": rollout_s / updates, "update_s_per_update": update_s / updates,
+    mean_agents = sum(cfg.env.agents) / 2
+    agent_steps = updates * cfg.env.episode_length * cfg.num_envs * mean_agents
+    return {"algo": algo, "agents": mean_agents, "num_envs": cfg.num_envs, "hidden": cfg.model.hidden,
+            "message_size": cfg.model.message_size, "threads": threads,
+            "rollout_s_per_update": rollout_s / updates, "update_s_per_update": update_s / updates,
             "agent_steps_per_s": agent_steps / (rollout_s + update_s),
-            "agent_samples_per_s": agent_steps * (1 + epochs) / (rollout_s + update_s),
+            "agent_samples_per_s": agent_steps * (1 + cfg.epochs) / (rollout_s + update_s),
             "parameters": sum(p.numel() for p in model.parameters())}
 
 
 def bench_train(args) -> int:
     algos = list(dict.fromkeys(["mappo", *args.algo]))
+    config = None
+    if getattr(args, "config", None):
+        from training.config import load_toml
+
+        config = load_toml(args.config)
     results = [measure(a, args.agents, args.num_envs, args.hidden, args.message_size, args.updates, args.threads,
-                       episode_length=args.episode_length) for a in algos]
+                       episode_length=args.episode_length, config=config) for a in algos]
     base = results[0]["agent_samples_per_s"]
     for r in results:
         r["ratio_vs_mappo"] = r["agent_samples_per_s"] / base
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
-    print(f"training throughput: {args.agents} agents, {args.num_envs} envs x {args.episode_length} steps, "
-          f"hidden {args.hidden}, message {args.message_size}, {args.threads} thread(s), 5 epochs x 4 minibatches")
+    if config is not None:
+        print(f"training throughput: config {args.config}, {args.threads} thread(s)")
+    else:
+        print(f"training throughput: {args.agents} agents, {args.num_envs} envs x {args.episode_length} steps, "
+              f"hidden {args.hidden}, message {args.message_size}, {args.threads} thread(s), 5 epochs x 4 minibatches")
     print(f"{'algo':<14}{'params':>9}{'rollout s':>11}{'update s':>10}{'agent-samples/s':>17}{'vs mappo':>10}")
     for r in results:
         print(f"{r['algo']:<14}{r['parameters']:>9}{r['rollout_s_per_update']:>11.2f}{r['update_s_per_update']:>10.2f}"

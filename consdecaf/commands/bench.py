@@ -59,6 +59,9 @@ def register(sub) -> None:
     train.add_argument("--message-size", type=int, default=64, help="message size (default 64, the CPU preset)")
     train.add_argument("--updates", type=int, default=2, help="timed updates after one warm-up (default 2)")
     train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    train.add_argument("--config", default=None, metavar="FILE.toml",
+                       help="measure with this training config (e.g. a preset: sizes, relay, per-agent "
+                            "critic); overrides --agents, --num-envs, --episode-length, --hidden, --message-size")
     train.add_argument("--json", action="store_true", help="print JSON instead of a table")
     train.set_defaults(func=_run_train)
 
@@ -70,9 +73,14 @@ def _run_env(args) -> int:
 
 
 def _run_train(args) -> int:
+    from consdecaf.cli import CliError
     from training.bench_train import bench_train
+    from training.config import ConfigError
 
-    return bench_train(args)
+    try:
+        return bench_train(args)
+    except ConfigError as exc:
+        raise CliError(f"--config: {exc}") from None
 
 
 def _run_sim(args) -> int:
