@@ -24,6 +24,33 @@ def test_one_step_by_hand_and_clipping():
     assert torch.all(env.state.pos[0, 5:] == 0) and torch.all(env.state.vel[0, 5:] == 0)
 
 
+def test_accel_lag_is_a_first_order_lag_on_the_applied_acceleration():
+    """A constant command: the applied acceleration approaches it as 1 - exp(-t/tau), the velocity
+    integrates that, and a dropped agent keeps nothing of it."""
+    tau, u = 0.15, 0.5
+    env = FormationEnv(num_envs=1, seed=0, agents=5, accel_lag=tau, speed_limit=10.0)
+    env.reset()
+    v0 = env.state.vel[0, 0].clone()
+    command = torch.zeros(1, 8, 2)
+    command[0, :5, 0] = u
+    applied = []
+    for _ in range(5):
+        env.step(command)
+        applied.append(float(env.state.acc[0, 0, 0]))
+    expected = [u * (1 - math.exp(-(k + 1) * 0.1 / tau)) for k in range(5)]
+    assert applied == pytest.approx(expected, rel=1e-5)
+    assert float(env.state.vel[0, 0, 0] - v0[0]) == pytest.approx(sum(expected) * 0.1, rel=1e-5)
+    drop = torch.zeros(1, 8, dtype=torch.bool)
+    drop[0, 1] = True
+    env.deactivate(drop)
+    assert torch.all(env.state.acc[0, 1] == 0)
+    # without the lag the command is applied at once (the paper's double integrator)
+    plain = FormationEnv(num_envs=1, seed=0, agents=5, speed_limit=10.0)
+    plain.reset()
+    plain.step(command)
+    assert float(plain.state.acc[0, 0, 0]) == pytest.approx(u)
+
+
 def test_speed_limit():
     env = FormationEnv(num_envs=1, seed=0, agents=5, speed_limit=0.3, accel_limit=100.0)
     env.reset()
@@ -137,6 +164,7 @@ def test_final_info_and_success():
 @pytest.mark.parametrize("kwargs, word", [
     (dict(agents=9), "n_max"), (dict(delta_obs=-1.0), "delta_obs"), (dict(metric="l2"), "metric"),
     (dict(agents=1), "agents"), (dict(delta_safe=4.0), "delta_safe"), (dict(dt=float("nan")), "dt"),
+    (dict(accel_lag=-0.1), "accel_lag"),
 ])
 def test_bad_config(kwargs, word):
     with pytest.raises(ValueError, match=word):

@@ -40,6 +40,7 @@ class EnvConfig:
     accel_limit: float = 0.5  #: per-axis acceleration clip (m/s²), Table I: [-0.5, 0.5]
     speed_limit: float = 2.0  #: speed clip (m/s)
     drag: float = 0.0  #: linear velocity damping (1/s)
+    accel_lag: float = 0.0  #: time constant (s) of a first-order lag between commanded and applied acceleration; 0 = none (the paper's double integrator). A PX4-style cascade in sitl_sim responds with about 0.15 s
     episode_length: int = 100  #: steps per episode
     spawn_half_width: float = 2.0  #: initial positions uniform in [-w, w]² (m), Table I
     destination: tuple[float, float] = (0.0, 10.0)  #: Δ_p (m), Table I
@@ -82,6 +83,8 @@ class EnvConfig:
             raise ValueError(f"metric must be 'hd' or 'ptp', got {self.metric!r}")
         if self.episode_length < 1 or self.dropout_interval < 0 or self.drag < 0:
             raise ValueError("episode_length must be >= 1, dropout_interval and drag >= 0")
+        if not (math.isfinite(self.accel_lag) and self.accel_lag >= 0):
+            raise ValueError(f"accel_lag must be a time constant >= 0 (s), got {self.accel_lag!r}")
         if self.delta_safe >= self.delta_obs:
             raise ValueError(f"delta_safe ({self.delta_safe}) must be smaller than delta_obs ({self.delta_obs})")
         if not 2 <= self.dropout_floor:
@@ -94,6 +97,7 @@ class EnvState:
 
     pos: torch.Tensor
     vel: torch.Tensor
+    acc: torch.Tensor  #: applied acceleration (differs from the command under ``accel_lag``)
     active: torch.Tensor
     t: torch.Tensor
     r_f: torch.Tensor  #: previous formation reward term (eq. 1 lag)
@@ -141,7 +145,7 @@ class FormationEnv:
         pos = (torch.rand(count, c.n_max, 2, generator=g, device=dev) * 2 - 1) * c.spawn_half_width
         pos = pos * active.unsqueeze(-1)
         zeros = torch.zeros(count, device=dev)
-        return dict(pos=pos, vel=torch.zeros_like(pos), active=active,
+        return dict(pos=pos, vel=torch.zeros_like(pos), acc=torch.zeros_like(pos), active=active,
                     t=torch.zeros(count, dtype=torch.long, device=dev), r_f=zeros, r_v=zeros.clone(),
                     travelled=torch.zeros(count, c.n_max, device=dev),
                     formed_at=torch.full((count,), -1, dtype=torch.long, device=dev))
@@ -174,8 +178,8 @@ class FormationEnv:
         drop_score = None
         if c.dropout_interval:
             drop_score = torch.rand(s.active.shape, generator=self.generator, device=self.device)
-        (s.pos, s.vel, s.active, s.t, s.r_f, s.r_v, s.travelled, s.formed_at, obs, reward, info) = \
-            self._transition(s.pos, s.vel, s.active, s.t, s.r_f, s.r_v, s.travelled, s.formed_at,
+        (s.pos, s.vel, s.acc, s.active, s.t, s.r_f, s.r_v, s.travelled, s.formed_at, obs, reward, info) = \
+            self._transition(s.pos, s.vel, s.acc, s.active, s.t, s.r_f, s.r_v, s.travelled, s.formed_at,
                              actions, messages, drop_score)
         done = s.t >= c.episode_length
         if bool(done.any()):
@@ -188,12 +192,14 @@ class FormationEnv:
         self.obs = obs
         return obs, reward, done, info
 
-    def _transition_eager(self, pos, vel, active, t, r_f, r_v, travelled, formed_at, actions,
+    def _transition_eager(self, pos, vel, acc, active, t, r_f, r_v, travelled, formed_at, actions,
                           messages, drop_score):
         """One step of every episode as a pure function of tensors (compiled when ``compile``)."""
         c = self.config
         act = active.unsqueeze(-1).to(pos.dtype)
         accel = actions.clamp(-c.accel_limit, c.accel_limit) * act
+        if c.accel_lag > 0:  # first-order lag, exact over one step: a ← a + (1 - e^(-dt/τ)) (u - a)
+            accel = acc + (1.0 - math.exp(-c.dt / c.accel_lag)) * (accel - acc)
         new_vel = vel * (1.0 - c.drag * c.dt) + accel * c.dt
         speed = new_vel.norm(dim=-1, keepdim=True)
         new_vel = new_vel * (c.speed_limit / speed.clamp(min=c.speed_limit))
@@ -206,7 +212,7 @@ class FormationEnv:
             drop = due.unsqueeze(-1) & (self._arange.unsqueeze(0) == victim.unsqueeze(-1))
             active = active & ~drop
             keep = (~drop).unsqueeze(-1).to(pos.dtype)
-            new_pos, new_vel = new_pos * keep, new_vel * keep
+            new_pos, new_vel, accel = new_pos * keep, new_vel * keep, accel * keep
         obs = build_observation(new_pos, new_vel, active, self.destination, c.delta_obs, self.n_max,
                                 messages=messages)
         metric, hd, centroid_dist, collisions, shaped, nearest = self._metrics(new_pos, active, obs)
@@ -222,7 +228,7 @@ class FormationEnv:
                 "r_f": r_f, "r_v": r_v}
         if c.local_reward:  # per-agent rewards (B, N): the shared one plus the own HD term
             info["agent_reward"] = (reward.unsqueeze(-1) - c.local_reward * nearest) * active.to(pos.dtype)
-        return new_pos, new_vel, active, t, r_f, r_v, travelled, formed_at, obs, reward, info
+        return new_pos, new_vel, accel, active, t, r_f, r_v, travelled, formed_at, obs, reward, info
 
     def deactivate(self, drop: torch.Tensor, messages: torch.Tensor | None = None) -> Observation:
         """Remove the agents marked in ``drop (B, N)`` bool now (a drop-out chosen by the caller);
@@ -230,7 +236,7 @@ class FormationEnv:
         s = self.state
         s.active = s.active & ~drop.to(self.device)
         keep = s.active.unsqueeze(-1).to(s.pos.dtype)
-        s.pos, s.vel = s.pos * keep, s.vel * keep
+        s.pos, s.vel, s.acc = s.pos * keep, s.vel * keep, s.acc * keep
         self.obs = self._observe(messages)
         return self.obs
 
