@@ -157,10 +157,11 @@ class Policy:
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # The policy `load_policy("bundled")` and `consdecaf fly` use: the student distilled from four
-# per-size MAPPO-relay teachers trained with per-agent credit on 200-step episodes, so that they
-# hold at the destination (model card beside it; the teachers are in the folder too). Not the
-# ConsMAC-based Cons-DecAF student: ConsMAC teachers that form were not available.
-BUNDLED_NAME = "student_hold_5to8.pt"
+# per-size MAPPO-relay teachers trained with per-agent credit on 200-step episodes (they hold at
+# the destination) and with the simulator's acceleration lag (EnvConfig.accel_lag 0.15 s); model
+# card beside it, teachers in the folder. Not the ConsMAC-based Cons-DecAF student: ConsMAC
+# teachers that form were not available.
+BUNDLED_NAME = "student_lag_5to8.pt"
 
 
 def bundled_policy_path(name: str = "bundled") -> Path:
