@@ -58,3 +58,16 @@ class SeparationGuard:
             step = worst.clamp_min(0).unsqueeze(-1)
             a = a + step * torch.gather(e, -2, j[..., None, None].expand(*j.shape, 1, 2)).squeeze(-2)
         return a.clamp(-accel_limit, accel_limit)
+
+
+def guard_option(metres: float) -> SeparationGuard | None:
+    """The guard a ``--guard M`` option asks for: None when ``M`` is 0 (off). A value the guard
+    refuses raises the CLI's one-line error, naming the option."""
+    if not metres:
+        return None
+    from consdecaf.cli import CliError
+
+    try:
+        return SeparationGuard(min_separation=metres)
+    except ValueError as exc:
+        raise CliError(f"--guard: {exc}") from None

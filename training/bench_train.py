@@ -66,7 +66,7 @@ def measure(algo: str, agents: int, num_envs: int, hidden: int, message: int, up
 def bench_train(args) -> int:
     algos = list(dict.fromkeys(["mappo", *args.algo]))
     config = None
-    if getattr(args, "config", None):
+    if args.config:
         from training.config import load_toml
 
         config = load_toml(args.config)

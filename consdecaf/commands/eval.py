@@ -63,14 +63,9 @@ def _run(args) -> int:
         env_config = EnvConfig(**env)
     except (TypeError, ValueError) as exc:
         raise CliError(f"{path}: unusable environment config in the policy ({exc})") from None
-    guard = None
-    if args.guard:
-        from consdecaf.safety import SeparationGuard
+    from consdecaf.safety import guard_option
 
-        try:
-            guard = SeparationGuard(min_separation=args.guard)
-        except ValueError as exc:
-            raise CliError(f"--guard: {exc}") from None
+    guard = guard_option(args.guard)
     result = evaluate(policy.model, env_config, policy.action_scale, args.episodes, args.agents, seed=args.seed,
                       guard=guard)
     result["policy"] = str(path)

@@ -84,14 +84,9 @@ def _adaptive(args) -> int:
         if not sep or not name.strip():
             raise CliError(f"--policy must look like NAME=PATH, got {item!r}")
         policies[name.strip()] = path
-    guard = None
-    if args.guard:
-        from consdecaf.safety import SeparationGuard
+    from consdecaf.safety import guard_option
 
-        try:
-            guard = SeparationGuard(min_separation=args.guard)
-        except ValueError as exc:
-            raise CliError(f"--guard: {exc}") from None
+    guard = guard_option(args.guard)
     try:
         run_adaptive(policies, args.out, args.episodes, args.interval, args.seed, guard=guard)
     except PolicyError as exc:

@@ -116,8 +116,7 @@ def load(args):
     """``(policy_factory, path)``; CliError for a missing or bad file."""
     from consdecaf.cli import CliError
     from consdecaf.policy import PolicyError, bundled_policy_path, load_policy
-
-    from consdecaf.safety import SeparationGuard
+    from consdecaf.safety import guard_option
 
     try:
         path = Path(args.policy) if args.policy and args.policy != "bundled" else bundled_policy_path()
@@ -126,10 +125,11 @@ def load(args):
         raise CliError(str(exc)) from None
     if args.guard < 0:
         raise CliError(f"--guard must be a distance >= 0 (0 = off), got {args.guard}")
+    guard = guard_option(args.guard)  # stateless: every drone's policy may share it
 
     def factory():
         policy = load_policy(path)
-        policy.guard = SeparationGuard(min_separation=args.guard) if args.guard else None
+        policy.guard = guard
         return policy
 
     return factory, path
