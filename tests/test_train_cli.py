@@ -49,6 +49,8 @@ def test_eval_json_reports_the_protocol_metrics(run_dir, capsys):
     assert json.loads(capsys.readouterr().out)["guard_m"] == 0.4
     assert main(["eval", str(run_dir), "--episodes", "2", "--episode-length", "9"]) == 0
     assert "2 episodes of 9 steps" in capsys.readouterr().out
+    code = main(["eval", str(run_dir), "--episodes", "2", "--accel-lag", "-1"])
+    assert "accel_lag must be a time constant >= 0" in one_error_line(capsys, code)
     code = main(["eval", str(run_dir), "--episodes", "2", "--episode-length", "0"])
     assert "--episode-length must be >= 1" in one_error_line(capsys, code)
     code = main(["eval", str(run_dir), "--episodes", "2", "--guard", "-0.4"])

@@ -25,6 +25,8 @@ def register(sub) -> None:
     parser.add_argument("--episode-length", type=int, default=None, metavar="STEPS",
                         help="override the episode length (steps of dt), e.g. to see whether the swarm holds "
                              "at the destination after it arrives")
+    parser.add_argument("--accel-lag", type=float, default=None, metavar="S",
+                        help="override the acceleration lag time constant (s), e.g. 0.15 as the simulator's cascade")
     parser.add_argument("--seed", type=int, default=12345, help="evaluation seed (default 12345)")
     parser.add_argument("--guard", type=float, default=0.0, metavar="R",
                         help="apply the separation guard (consdecaf.safety) keeping R metres to every "
@@ -57,6 +59,8 @@ def _run(args) -> int:
         if args.episode_length < 1:
             raise CliError(f"--episode-length must be >= 1, got {args.episode_length}")
         env["episode_length"] = args.episode_length
+    if args.accel_lag is not None:
+        env["accel_lag"] = args.accel_lag
     if args.agents is not None and not 2 <= args.agents <= env["n_max"]:
         raise CliError(f"--agents must be between 2 and the policy's n_max={env['n_max']}, got {args.agents}")
     try:
