@@ -69,6 +69,10 @@ class Agent:
         self.seq = 0
         self.hold_xy = None
         self.latencies: list[float] = []   # seconds, telemetry datagram in → setpoint sent
+        # vehicle seconds from a neighbour's decision (its packet's time stamp) to this decision
+        # using it, for every packet the policy used; one clock only when the vehicles share one
+        # (one simulator, or GPS-synchronised autopilots)
+        self.packet_ages: list[float] = []
         self.decisions = 0
         self.missed = 0
         self.last_accel = np.zeros(2)
@@ -108,9 +112,12 @@ class Agent:
                 self.event("link_up" if up else "link_down")
             self.link_up = up
         flying = self.state == POLICY and up
+        ages = []
         if flying:
             nbr_p = np.array([pk.position[:2] + pk.velocity[:2] * age for pk, age in heard]).reshape(-1, 2)
             nbr_v = np.array([pk.velocity[:2] for pk, _ in heard]).reshape(-1, 2)
+            ages = [tel.time_s - pk.time_s for pk, _ in heard]
+            self.packet_ages.extend(ages)
             msgs = None
             if getattr(self.policy, "message_size", 0) and heard:
                 size = self.policy.message_size
@@ -141,7 +148,7 @@ class Agent:
         self.seq += 1
         if self.log is not None:
             self.log.decision(tel.time_s, self.state if flying or self.state != POLICY else HOLD,
-                              p, v, axy, az, len(heard), latency)
+                              p, v, axy, az, len(heard), latency, max(ages, default=None))
 
     # -- phases ---------------------------------------------------------------------------------------
     def lost(self) -> bool:

@@ -87,14 +87,24 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
             relay_task.cancel()
             await asyncio.gather(relay_task, return_exceptions=True)
     lat = sorted(x for a in agents for x in a.latencies)
+    ages = sorted(x for a in agents for x in a.packet_ages)
     summary["decisions"] = len(lat)
-    summary["latency_p50_ms"] = round(1e3 * lat[len(lat) // 2], 3) if lat else None
-    summary["latency_p99_ms"] = round(1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))], 3) if lat else None
+    summary["latency_p50_ms"] = _percentile_ms(lat, 0.5, 3)
+    summary["latency_p99_ms"] = _percentile_ms(lat, 0.99, 3)
+    summary["packet_age_p50_ms"] = _percentile_ms(ages, 0.5, 1)
+    summary["packet_age_p95_ms"] = _percentile_ms(ages, 0.95, 1)
     summary["missed_deadlines"] = sum(a.missed for a in agents)
     summary["flavour"] = getattr(fleet, "flavour", None)
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary, fleet
+
+
+def _percentile_ms(sorted_s: list, q: float, digits: int):
+    """The q-quantile (nearest rank) of sorted seconds, in ms; None for no samples."""
+    if not sorted_s:
+        return None
+    return round(1e3 * sorted_s[min(len(sorted_s) - 1, int(q * len(sorted_s)))], digits)
 
 
 __all__ = ["fly", "MissionConfig", "ChannelModel", "LinkError"]

@@ -46,13 +46,16 @@ def print_summary(summary: dict, stream) -> None:
             ("collisions", "collisions"), ("min separation (m)", "min_separation_m"),
             ("distance to destination (m)", "distance_to_destination_m"), ("arrived", "arrived"),
             ("drones start / end", None), ("flight time (s)", "flight_time_s"),
-            ("decision latency p50 / p99 (ms)", None), ("missed deadlines", "missed_deadlines")]
+            ("decision latency p50 / p99 (ms)", None), ("missed deadlines", "missed_deadlines"),
+            ("neighbour packet age p50 / p95 (ms)", None)]
     stream.write("\nsummary\n")
     for label, key in rows:
         if label.startswith("drones"):
             value = f"{summary['drones_start']} / {summary['drones_end']}"
         elif label.startswith("decision"):
             value = f"{_fmt(summary.get('latency_p50_ms'))} / {_fmt(summary.get('latency_p99_ms'))}"
+        elif label.startswith("neighbour"):
+            value = f"{_fmt(summary.get('packet_age_p50_ms'))} / {_fmt(summary.get('packet_age_p95_ms'))}"
         else:
             value = _fmt(summary.get(key))
         stream.write(f"  {label:<34} {value}\n")

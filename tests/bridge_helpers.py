@@ -40,7 +40,8 @@ class Broker:
         if MOSQUITTO is None:
             pytest.skip("mosquitto is not installed (apt-get install mosquitto; CI installs it)")
         self.port = free_port()
-        lines = [f"listener {self.port} 127.0.0.1", "persistence false", "log_dest none"]
+        lines = [f"listener {self.port} 127.0.0.1", "persistence false", "log_dest none",
+                 "set_tcp_nodelay true"]   # as examples/mosquitto.conf
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             lines.append("user root")   # else mosquitto drops to 'mosquitto' and cannot read tmp files
         if user:

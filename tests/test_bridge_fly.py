@@ -94,6 +94,19 @@ def test_fly_over_mqtt(tmp_path):
     heard = [e["neighbours"] for e in read_log(out / "drone0.jsonl")
              if e["kind"] == "decision" and e["state"] == "policy"]
     assert max(heard) == 2   # homes are within 3 m: both others were heard through the broker
+    # a neighbour's packet is used within a control period or two of the decision that sent it
+    # (seconds-old packets once, when the relay took one message per several event-loop passes)
+    assert 0.0 <= summary["packet_age_p50_ms"] <= summary["packet_age_p95_ms"] < 1000.0
+
+
+@pytest.mark.slow
+def test_fly_reports_neighbour_packet_age(tmp_path):
+    summary, out, r = _fly(tmp_path, "--link-latency", 0.3, "--drop-every", 0, "--max-time", 4, drones=3)
+    assert summary["packet_age_p50_ms"] >= 300.0   # the link's 0.3 s shows in every packet used
+    ages = [e["age_ms"] for e in read_log(out / "drone1.jsonl")
+            if e["kind"] == "decision" and e["state"] == "policy" and e["neighbours"]]
+    assert ages and min(ages) >= 300.0
+    assert "neighbour packet age" in r.stdout
 
 
 @pytest.mark.slow

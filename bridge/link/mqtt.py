@@ -21,6 +21,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import select
+import socket
 import ssl
 import uuid
 from dataclasses import dataclass
@@ -34,6 +36,10 @@ from .packet import Packet, PacketError
 #: log (link_down / link_up), not a traceback on the console. Configure logging to see them.
 LOGGER = logging.getLogger(__name__)
 LOGGER.addHandler(logging.NullHandler())
+
+# Small packets, sent one at a time: with Nagle's algorithm on, each waits for the broker's
+# delayed ACK (tens of ms on Linux), which made packets arrive a control period late.
+_NO_NAGLE = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 
 
 def quiet_socket_race(loop: asyncio.AbstractEventLoop) -> None:
@@ -102,7 +108,9 @@ class BrokerConfig:
     def describe(self) -> str:
         return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
 
-    def client(self, name: str):
+    def client(self, name: str, on_message=None):
+        """An aiomqtt client. With ``on_message``, every message is handed to it as paho parses it
+        (see :func:`direct_queue`); ``client.messages`` then only waits for a disconnect."""
         import aiomqtt
 
         tls_context = None
@@ -116,7 +124,29 @@ class BrokerConfig:
         return aiomqtt.Client(self.host, self.port, username=self.username, password=self.password,
                               identifier=f"{name}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                               tls_context=tls_context, tls_insecure=self.tls_insecure if self.tls else None,
-                              keepalive=10, timeout=5, max_queued_outgoing_messages=1000, logger=LOGGER)
+                              keepalive=10, timeout=5, max_queued_outgoing_messages=1000, logger=LOGGER,
+                              socket_options=_NO_NAGLE,
+                              queue_type=None if on_message is None else direct_queue(on_message))
+
+
+def direct_queue(handler):
+    """An incoming-message "queue" class for aiomqtt that hands each message to ``handler`` at once.
+
+    ``async for msg in client.messages`` costs a task and an ``asyncio.wait`` per message, several
+    event-loop passes each; on the busy loop of a flight the relay, which hears every drone, fell
+    behind and neighbours' packets arrived hundreds of ms late. ``handler`` runs inside paho's
+    read (it must be quick and never raise; exceptions are counted on it as ``errors``).
+    """
+    class DirectQueue(asyncio.Queue):
+        errors = 0
+
+        def put_nowait(self, item) -> None:
+            try:
+                handler(item)
+            except Exception:
+                DirectQueue.errors += 1
+
+    return DirectQueue
 
 
 def refused(config: BrokerConfig, exc: Exception) -> LinkError:
@@ -130,6 +160,56 @@ def refused(config: BrokerConfig, exc: Exception) -> LinkError:
     return LinkError(f"MQTT broker {config.describe()} refused the connection ({text}){hint}")
 
 
+def read_all_pending(client) -> None:
+    """Make each of ``client``'s socket reads take every MQTT packet already received.
+
+    aiomqtt hands a readable socket to paho's ``loop_read``, which for QoS 0 reads one packet per
+    call, so a client took one packet per event-loop pass. The relay, which hears every drone,
+    then fell behind the control rate on a busy loop (8 drones, or a simulator sped up) and its
+    backlog grew without bound. Reading until the socket is drained (at most 256 packets per
+    pass, to stay fair to the rest of the loop) keeps packets as fresh as the broker sends them.
+    """
+    paho = getattr(client, "_client", None)
+    if paho is None or getattr(paho, "_consdecaf_drains", False):
+        return
+    read_one = paho.loop_read
+
+    def loop_read(max_packets: int = 1):
+        rc = read_one()
+        for _ in range(255):
+            sock = paho.socket()
+            if rc != 0 or sock is None:
+                break
+            pending = getattr(sock, "pending", None)   # TLS: bytes decrypted, not yet read
+            if not ((pending is not None and pending() > 0) or select.select([sock], [], [], 0)[0]):
+                break
+            rc = read_one()
+        return rc
+
+    paho.loop_read = loop_read
+    paho._consdecaf_drains = True
+
+
+def publish_now(client, topic: str, data: bytes) -> bool:
+    """Send one QoS-0 packet without awaiting anything; False if the client cannot take it
+    (disconnected, or its outgoing queue is full): the packet is lost, as on a radio.
+
+    ``await client.publish`` costs a task, an event and a wait per packet; the relay forwards
+    every packet to up to seven receivers, and that overhead (about 0.15 ms a forward) queued
+    neighbours' packets by 10 ms and more per control period. paho's own ``publish`` only puts
+    the bytes on the client's outgoing queue, which aiomqtt writes out on the next loop pass.
+    """
+    paho = getattr(client, "_client", None)
+    if paho is None:   # an aiomqtt without the paho client underneath: the slow, public way
+        task = asyncio.get_running_loop().create_task(client.publish(topic, data, qos=0))
+        task.add_done_callback(lambda t: t.cancelled() or t.exception())
+        return True
+    try:
+        return paho.publish(topic, data, qos=0).rc == 0
+    except (ValueError, OSError):
+        return False
+
+
 class MqttEndpoint(Endpoint):
     def __init__(self, config: BrokerConfig, drone_id: int):
         super().__init__(drone_id)
@@ -137,14 +217,14 @@ class MqttEndpoint(Endpoint):
         self.connected = False
         self.bad_packets = 0
         self.reconnects = 0
-        self._outbox: asyncio.Queue | None = None
+        self._topic = f"{config.prefix}/tx/{drone_id}"
+        self._client = None                     #: the connected aiomqtt client, else None
         self._task: asyncio.Task | None = None
         self._first: asyncio.Future | None = None
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         quiet_socket_race(loop)
-        self._outbox = asyncio.Queue(maxsize=64)
         self._first = loop.create_future()
         self._task = asyncio.create_task(self._session_loop())
         error = await self._first
@@ -157,52 +237,37 @@ class MqttEndpoint(Endpoint):
 
         prefix, backoff = self.config.prefix, 0.2
         while True:
-            writer = None
             try:
-                async with self.config.client(f"consdecaf-drone{self.id}") as client:
+                async with self.config.client(f"consdecaf-drone{self.id}", self._on_message) as client:
+                    read_all_pending(client)
                     await client.subscribe(f"{prefix}/rx/{self.id}", qos=0)
-                    self.connected, backoff = True, 0.2
+                    self._client, self.connected, backoff = client, True, 0.2
                     if not self._first.done():
                         self._first.set_result(None)
-                    writer = asyncio.create_task(self._write(client))
-                    async for msg in client.messages:
-                        try:
-                            self.deliver(Packet.decode(bytes(msg.payload)))
-                        except PacketError:
-                            self.bad_packets += 1
+                    async for _ in client.messages:   # delivered by _on_message; ends on disconnect
+                        pass
             except aiomqtt.MqttError as exc:
                 if not self._first.done():
                     self._first.set_result(exc)
                     return
             finally:
-                self.connected = False
-                if writer is not None:
-                    writer.cancel()
+                self.connected, self._client = False, None
             self.reconnects += 1
             await asyncio.sleep(backoff)
             backoff = min(2.0, backoff * 2)
 
-    async def _write(self, client) -> None:
-        import aiomqtt
-
-        topic = f"{self.config.prefix}/tx/{self.id}"
-        while True:
-            data = await self._outbox.get()
-            try:
-                await client.publish(topic, data, qos=0)
-            except aiomqtt.MqttError:
-                # The broker went away between two packets: this one is lost (as on a radio); the
-                # session loop sees the disconnect and reconnects. Ending here with the exception
-                # would leave a "Task exception was never retrieved" on stderr.
-                return
+    def _on_message(self, msg) -> None:
+        try:
+            self.deliver(Packet.decode(bytes(msg.payload)))
+        except PacketError:
+            self.bad_packets += 1
 
     def publish(self, packet: Packet) -> None:
-        if not self.connected:
+        client = self._client
+        if not self.connected or client is None:
             return
-        if self._outbox.full():   # the broker is slow: drop the oldest, keep the newest
-            self._outbox.get_nowait()
-        self._outbox.put_nowait(packet.encode())
-        self.sent += 1
+        if publish_now(client, self._topic, packet.encode()):
+            self.sent += 1
 
     async def close(self) -> None:
         if self._task is not None:

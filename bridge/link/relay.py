@@ -12,7 +12,7 @@ import asyncio
 import time
 
 from .channel import ChannelModel
-from .mqtt import BrokerConfig, quiet_socket_race, refused
+from .mqtt import BrokerConfig, publish_now, quiet_socket_race, read_all_pending, refused
 from .packet import Packet, PacketError
 
 
@@ -32,12 +32,16 @@ class Relay:
         first, backoff = True, 0.2
         while True:
             try:
-                async with self.config.client("consdecaf-relay") as client:
+                holder = []
+                async with self.config.client("consdecaf-relay",
+                                              lambda m: self._on_packet(holder[0], bytes(m.payload))) as client:
+                    holder.append(client)
+                    read_all_pending(client)
                     await client.subscribe(f"{self.config.prefix}/tx/+", qos=0)
                     first, backoff = False, 0.2
                     self.ready.set()
-                    async for msg in client.messages:
-                        self._on_packet(client, bytes(msg.payload))
+                    async for _ in client.messages:   # handled by _on_packet; ends on disconnect
+                        pass
             except aiomqtt.MqttError as exc:
                 self.ready.clear()
                 if first and once_error:
@@ -68,14 +72,10 @@ class Relay:
                 continue
             self.forwarded += 1
             topic = f"{self.config.prefix}/rx/{rid}"
-            loop.call_later(delay, lambda t=topic: asyncio.ensure_future(self._send(client, t, data)))
-
-    @staticmethod
-    async def _send(client, topic: str, data: bytes) -> None:
-        try:
-            await client.publish(topic, data, qos=0)
-        except Exception:
-            pass   # the broker went away meanwhile: the packet is lost, as on a radio
+            if delay > 0:
+                loop.call_later(delay, publish_now, client, topic, data)
+            else:
+                publish_now(client, topic, data)
 
 
 async def run_relay(url: str, channel: ChannelModel, **broker_options) -> None:
