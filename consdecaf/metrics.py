@@ -79,6 +79,18 @@ def average_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | N
     return 0.5 * (mean(near_a, a_mask) + mean(near_b, b_mask))
 
 
+def ptp_distances(positions: torch.Tensor, targets: torch.Tensor, assignment: torch.Tensor,
+                  mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Each drone's distance to its assigned point, ``(..., N)`` (0 where ``mask`` is False);
+    the arguments as in :func:`ptp_distance`."""
+    idx = assignment.long().unsqueeze(-1).expand(*assignment.shape, 2)
+    assigned = torch.gather(targets, -2, idx)
+    dist = (positions - assigned).square().sum(-1).sqrt()
+    if mask is not None:
+        dist = dist.masked_fill(~mask, 0.0)
+    return dist
+
+
 def ptp_distance(positions: torch.Tensor, targets: torch.Tensor, assignment: torch.Tensor,
                  mask: torch.Tensor | None = None) -> torch.Tensor:
     """Point-to-point distance under a fixed assignment (the paper's PTP baseline).
@@ -87,12 +99,7 @@ def ptp_distance(positions: torch.Tensor, targets: torch.Tensor, assignment: tor
     flies to ``targets[assignment[i]]``. Returns the largest single-drone distance ``(...)`` — the
     same "largest move" reading as the Hausdorff distance, so the two rewards are comparable.
     """
-    idx = assignment.long().unsqueeze(-1).expand(*assignment.shape, 2)
-    assigned = torch.gather(targets, -2, idx)
-    dist = (positions - assigned).square().sum(-1).sqrt()
-    if mask is not None:
-        dist = dist.masked_fill(~mask, 0.0)
-    return dist.max(dim=-1).values
+    return ptp_distances(positions, targets, assignment, mask).max(dim=-1).values
 
 
 # --------------------------------------------------------------------------------------------

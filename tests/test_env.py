@@ -255,3 +255,19 @@ def test_local_reward_charges_each_agent_its_own_distance_to_the_nearest_point()
     assert "agent_reward" not in plain_info and torch.equal(plain_reward, reward)  # shared reward unchanged
     with pytest.raises(ValueError, match="local_reward"):
         EnvConfig(local_reward=-1.0)
+
+
+def test_local_reward_under_ptp_is_the_distance_to_the_own_slot():
+    pos = torch.zeros(1, 8, 2)
+    shape = formation(5)
+    pos[0, :5] = shape[[1, 0, 2, 3, 4]]  # the shape exactly, agents 0 and 1 in each other's slots
+    hd_env = FormationEnv(num_envs=1, seed=0, agents=5, local_reward=5.0)
+    hd_env.reset(positions=pos)
+    _, hd_reward, _, hd_info = hd_env.step(torch.zeros(1, 8, 2))
+    torch.testing.assert_close(hd_info["agent_reward"][0, :5], hd_reward[0].expand(5), atol=1e-4, rtol=0)
+    env = FormationEnv(num_envs=1, seed=0, agents=5, local_reward=5.0, metric="ptp")
+    env.reset(positions=pos)
+    _, reward, _, info = env.step(torch.zeros(1, 8, 2))
+    swap = (shape[0] - shape[1]).norm()
+    own = torch.tensor([swap, swap, 0.0, 0.0, 0.0])
+    torch.testing.assert_close(info["agent_reward"][0, :5], reward[0] - 5.0 * own, atol=1e-4, rtol=0)

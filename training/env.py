@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from consdecaf.formations import formation_table
-from consdecaf.metrics import average_hausdorff, hausdorff, nearest_distances, ptp_distance
+from consdecaf.metrics import average_hausdorff, hausdorff, nearest_distances, ptp_distances
 from consdecaf.observation import Observation, build_observation
 
 
@@ -56,7 +56,7 @@ class EnvConfig:
     hd_reduce: str = "max"  #: HD reward: "max" (paper eq. 1) or "mean" (average Hausdorff; formed/success still use the max)
     formed_tol: float = 0.15  #: formation counts as formed when its metric is under this (m)
     arrive_tol: float = 0.5  #: centroid within this of the destination counts as arrived (m)
-    local_reward: float = 0.0  #: ω_l: each agent's reward also gets -ω_l x its distance to the nearest formation point (its part of the directed HD); 0 = the paper's shared reward only. Not in the paper: per-agent credit, see docs/training.md
+    local_reward: float = 0.0  #: ω_l: each agent's reward also gets -ω_l x its distance to the nearest formation point (its part of the directed HD; under PTP: to its own slot); 0 = the paper's shared reward only. Not in the paper: per-agent credit, see docs/training.md
     dropout_interval: int = 0  #: deactivate a random active agent every this many steps (0 = off)
     dropout_floor: int = 5  #: never drop below this many active agents
 
@@ -267,18 +267,23 @@ class FormationEnv:
         rel = (pos - centroid.unsqueeze(1)) * actf
         targets, valid = self.targets[n_active], self.target_valid[n_active]
         hd = hausdorff(rel, targets, active, valid)
+        own = None   # each active agent's part of the metric (the local reward)
         if c.metric == "hd":
             metric = hd
         else:  # PTP: active agents in slot order fly to the slots of the same rank
             rank = (active.long().cumsum(-1) - 1).clamp(min=0)
-            metric = ptp_distance(rel, targets, rank, active)
+            own = ptp_distances(rel, targets, rank, active)
+            metric = own.max(dim=-1).values
         shaped = metric  # what the formation reward uses
         if c.metric == "hd" and c.hd_reduce == "mean":
             shaped = average_hausdorff(rel, targets, active, valid)
         centroid_dist = (centroid - self.destination).norm(dim=-1)
         collisions = ((obs.distance < c.delta_safe) & obs.visible).sum((-1, -2)).to(pos.dtype)
-        # each active agent's distance to its nearest formation point (the local reward)
-        nearest = nearest_distances(rel, targets, active, valid) if c.local_reward else None
+        # the local reward: under HD each active agent's distance to its nearest formation point,
+        # under PTP to its own slot
+        nearest = None
+        if c.local_reward:
+            nearest = own if own is not None else nearest_distances(rel, targets, active, valid)
         return metric, hd, centroid_dist, collisions, shaped, nearest
 
     def _observe(self, messages: torch.Tensor | None = None) -> Observation:
