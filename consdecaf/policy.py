@@ -162,6 +162,7 @@ BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # card beside it, teachers in the folder. Not the ConsMAC-based Cons-DecAF student: ConsMAC
 # teachers that form were not available.
 BUNDLED_NAME = "student_lag_5to8.pt"
+MAPPO_AF_NAME = "mappo_af_5to8.pt"   #: the MAPPO-AF baseline student (no messages), for Fig. 5
 
 
 def bundled_policy_path(name: str = "bundled") -> Path:

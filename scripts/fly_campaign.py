@@ -29,7 +29,7 @@ SETTINGS = {
 COLUMNS = ("setting", "seed", "guard_m", "formed", "time_to_form_s", "env_time_to_form_s", "final_hd_m", "mean_hd_m",
            "sim2sim_gap_m", "collisions",
            "min_separation_m", "distance_to_destination_m", "reformed", "dropouts", "mean_recovery_s",
-           "latency_p99_ms", "missed_deadlines")
+           "latency_p99_ms", "missed_deadlines", "packet_age_p50_ms", "packet_age_p95_ms")
 
 
 def row_from(setting: str, seed: int, folder: Path) -> dict:
@@ -44,7 +44,8 @@ def row_from(setting: str, seed: int, folder: Path) -> dict:
             "distance_to_destination_m": summary["distance_to_destination_m"],
             "reformed": f"{len(rec)}/{len(drops)}", "dropouts": len(drops),
             "mean_recovery_s": round(statistics.fmean(rec), 2) if rec else None,
-            "latency_p99_ms": summary.get("latency_p99_ms"), "missed_deadlines": summary.get("missed_deadlines")}
+            "latency_p99_ms": summary.get("latency_p99_ms"), "missed_deadlines": summary.get("missed_deadlines"),
+            "packet_age_p50_ms": summary.get("packet_age_p50_ms"), "packet_age_p95_ms": summary.get("packet_age_p95_ms")}
 
 
 def markdown(rows: list[dict]) -> str:

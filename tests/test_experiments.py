@@ -41,6 +41,11 @@ def test_adaptive_cli_writes_results(tmp_path, capsys):
     assert "MAPPO-AF" in (out / "adaptive_summary.md").read_text()
     assert main(["experiment", "adaptive", "--consdecaf", str(a), "--episodes", "2", "--interval", "10",
                  "--guard", "0.4", "--out", str(tmp_path / "guarded")]) == 0
+    # without --mappo-af the shipped MAPPO-AF student is the baseline; 'none' leaves it out
+    assert "MAPPO-AF" in (tmp_path / "guarded" / "adaptive_summary.md").read_text()
+    assert main(["experiment", "adaptive", "--consdecaf", str(a), "--mappo-af", "none", "--episodes", "2",
+                 "--interval", "10", "--out", str(tmp_path / "alone")]) == 0
+    assert "MAPPO-AF" not in (tmp_path / "alone" / "adaptive_summary.md").read_text()
     assert main(["experiment", "adaptive", "--consdecaf", str(a), "--guard", "-1", "--out", str(tmp_path / "x")]) == 2
     assert "--guard: separation guard needs" in capsys.readouterr().err
 

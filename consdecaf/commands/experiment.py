@@ -22,7 +22,8 @@ def register(sub) -> None:
 
     ad = exp.add_parser("adaptive", help="Fig. 5: drop-outs 8 -> 5, Cons-DecAF vs MAPPO-AF")
     ad.add_argument("--consdecaf", default="bundled", help="Cons-DecAF student policy (default: the bundled one)")
-    ad.add_argument("--mappo-af", required=False, help="MAPPO-AF student policy")
+    ad.add_argument("--mappo-af", default=None,
+                    help="MAPPO-AF student policy (default: the one shipped, mappo_af_5to8.pt; 'none' to leave it out)")
     ad.add_argument("--policy", action="append", default=[], metavar="NAME=PATH",
                     help="fly this policy too, under this name (repeatable; instead of or beside the two above)")
     ad.add_argument("--episodes", type=int, default=100)
@@ -76,9 +77,14 @@ def _adaptive(args) -> int:
     from consdecaf.policy import PolicyError
     from training.experiments.adaptive import run_adaptive
 
+    from consdecaf.policy import MAPPO_AF_NAME, bundled_policy_path
+
     policies = {} if args.policy and args.consdecaf == "bundled" else {"Cons-DecAF": args.consdecaf}
-    if args.mappo_af:
-        policies["MAPPO-AF"] = args.mappo_af
+    mappo_af = args.mappo_af
+    if mappo_af is None:   # the shipped baseline, unless only --policy was asked for
+        mappo_af = None if args.policy else str(bundled_policy_path(MAPPO_AF_NAME))
+    if mappo_af and mappo_af.lower() != "none":
+        policies["MAPPO-AF"] = mappo_af
     for item in args.policy:
         name, sep, path = item.partition("=")
         if not sep or not name.strip():
