@@ -95,3 +95,25 @@ def test_cli_end_to_end(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "student written" in text and "teacher success" in text
     assert load_policy(out).algo == "consmac"
+
+
+def test_dropout_replay_is_labelled_by_the_teacher_of_the_current_size(tmp_path):
+    from training.distill import collect_dropout_replay
+    from training.rollout import observation_from
+
+    teachers = {n: load_policy(_teacher(tmp_path, n, "mappo")) for n in (5, 6, 7, 8)}
+    replay = collect_dropout_replay(teachers, tuples=8 * 6 * 40, num_envs=6, seed=0, interval=10)
+    sizes = replay["active"].sum(-1)
+    assert set(sizes.tolist()) == {5, 6, 7, 8}   # 8 -> 7 -> 6 -> 5, one drone every 10 steps
+    for n, teacher in teachers.items():
+        rows = sizes == n
+        obs = observation_from({k: v[rows] for k, v in replay.items()}, teacher.message_size)
+        with torch.no_grad():
+            mean = teacher.model(obs)[0]
+        torch.testing.assert_close(replay["u"][rows], mean)
+    cfg = DistillConfig(teachers={n: _teacher(tmp_path, n, "mappo") for n in (5, 6, 7, 8)}, steps_per_teacher=400,
+                        num_envs=4, iterations=20, batch=100, dropout_steps=400, dropout_interval=10)
+    result = distill(cfg, str(tmp_path / "s.pt"), progress_bar=False)
+    assert load_policy(tmp_path / "s.pt").provenance["dropout_steps"] == 400 and result["train_s"] >= 0
+    with pytest.raises(DistillError, match="dropout_interval"):
+        collect_dropout_replay(teachers, 10, 2, 0, interval=0)

@@ -42,6 +42,12 @@ class DistillConfig:
     batch: int = 500  #: tuples per batch (paper: 500), split evenly between teachers
     iterations: int = 3000  #: optimisation steps
     h_coef: float = 1.0  #: weight of the attention-output term ||h - h_S||² (eq. 17)
+    #: tuples collected on the drop-out schedule (largest size down to the smallest, one drone
+    #: removed every ``dropout_interval`` steps), flown and labelled at every step by the teacher
+    #: of the current swarm size; 0 = only the paper's fixed-size replay. Not in the paper: its
+    #: replay never holds the states right after a drop-out, where the student must re-form.
+    dropout_steps: int = 0
+    dropout_interval: int = 100  #: steps between drop-outs in that replay (paper Fig. 5: 100)
     seed: int = 0  #: seed of collection, sampling and the student's initialisation
     threads: int = 1  #: torch CPU threads
 
@@ -107,6 +113,48 @@ def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int) -> dic
     return {k: v[:keep] for k, v in replay.items()}
 
 
+@torch.no_grad()
+def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: int, seed: int,
+                           interval: int) -> dict[str, torch.Tensor]:
+    """Fly the drop-out schedule ``max(teachers)`` → ``min(teachers)`` drones, each swarm steered
+    (and its tuples labelled) by the teacher of its current size; whole swarm steps, as
+    :func:`collect_replay`."""
+    if interval < 1:
+        raise DistillError(f"dropout_interval must be >= 1 step, got {interval}")
+    lo, hi = min(teachers), max(teachers)
+    ref = teachers[hi]
+    env_cfg = EnvConfig(**{**ref.env_config, "agents": (hi, hi), "dropout_interval": interval,
+                           "dropout_floor": lo, "episode_length": interval * (hi - lo + 1)})
+    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
+    obs = env.reset(n_agents=hi)
+    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h")}
+    stored = 0
+    M = ref.message_size
+    while stored < tuples:
+        size = obs.active.sum(-1)
+        mean = message = h = None
+        for n, teacher in teachers.items():
+            m_n, msg_n, h_n, _ = teacher.model(obs)
+            if h_n is None:
+                h_n = m_n.new_zeros(*m_n.shape[:2], 0)
+            if mean is None:
+                mean, h = torch.zeros_like(m_n), torch.zeros_like(h_n)
+                message = None if msg_n is None else torch.zeros_like(msg_n)
+            rows = size == n
+            mean[rows], h[rows] = m_n[rows], h_n[rows]
+            if message is not None:
+                message[rows] = msg_n[rows]
+        for k in OBS_FIELDS:
+            v = getattr(obs, k)
+            store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, M))
+        store["u"].append(mean)
+        store["h"].append(h)
+        accel = (mean * ref.action_scale).clamp(-ref.accel_limit, ref.accel_limit)
+        stored += int(size.sum())
+        obs, _, _, _ = env.step(accel, message)
+    return {k: torch.cat(v) for k, v in store.items()}
+
+
 def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float) -> tuple[torch.Tensor, dict]:
     """Eq. (17), averaged over the active agents of the batch."""
     obs = observation_from(batch, student.message_size)
@@ -132,13 +180,20 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
     teachers = load_teachers(cfg)
     t0 = time.time()
     replays = {n: collect_replay(p, n, cfg.steps_per_teacher, cfg.num_envs, cfg.seed + n) for n, p in teachers.items()}
+    if cfg.dropout_steps:
+        replays["dropout"] = collect_dropout_replay(teachers, cfg.dropout_steps, cfg.num_envs, cfg.seed + 99,
+                                                    cfg.dropout_interval)
     collect_s = time.time() - t0
     ref = teachers[cfg.sizes[0]]
     torch.manual_seed(cfg.seed)
     student = build_model(ref.algo, ref.n_max, ref.model.config)
     optimizer = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
-    per_teacher = {n: max(1, round(cfg.batch / len(cfg.sizes) / n)) for n in cfg.sizes}  # swarm steps
+    # swarm steps per batch: an equal share of the tuples for every teacher (and the drop-out replay)
+    share = cfg.batch / len(replays)
+    per_teacher = {n: max(1, round(share / n)) for n in cfg.sizes}
+    if "dropout" in replays:
+        per_teacher["dropout"] = max(1, round(share / float(replays["dropout"]["active"].sum(-1).float().mean())))
 
     def sample() -> dict[str, torch.Tensor]:
         parts = []
@@ -177,7 +232,8 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
                "loss_last_100": sum(history[-100:]) / len(history[-100:])}
     save_policy(out, student, ref.algo, env_config, ref.action_scale, metrics,
                 {"command": command, "seed": cfg.seed, "teachers": {str(n): str(p) for n, p in cfg.teachers.items()},
-                 "steps_per_teacher": cfg.steps_per_teacher, "iterations": cfg.iterations})
+                 "steps_per_teacher": cfg.steps_per_teacher, "iterations": cfg.iterations,
+                 "dropout_steps": cfg.dropout_steps, "dropout_interval": cfg.dropout_interval})
     return {"out": str(out), **metrics}
 
 

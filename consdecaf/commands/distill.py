@@ -15,6 +15,10 @@ def register(sub) -> None:
     p.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (paper: 2e-4)")
     p.add_argument("--batch", type=int, default=500, help="tuples per batch (paper: 500)")
     p.add_argument("--h-coef", type=float, default=1.0, help="weight of the attention-output term")
+    p.add_argument("--dropout-steps", type=int, default=0,
+                   help="also collect this many tuples on the drop-out schedule (8 -> 5), each step flown and "
+                        "labelled by the teacher of the current swarm size (default 0: the paper's replay only)")
+    p.add_argument("--dropout-interval", type=int, default=100, help="steps between drop-outs in that replay")
     p.add_argument("--num-envs", type=int, default=64, help="parallel episodes while collecting")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-episodes", type=int, default=50,
@@ -55,7 +59,8 @@ def run(args) -> int:
         teachers[int(n)] = path
     cfg = DistillConfig(teachers=teachers, sizes=sizes, steps_per_teacher=args.steps_per_teacher,
                         num_envs=args.num_envs, lr=args.lr, batch=args.batch, iterations=args.iterations,
-                        h_coef=args.h_coef, seed=args.seed)
+                        h_coef=args.h_coef, seed=args.seed, dropout_steps=args.dropout_steps,
+                        dropout_interval=args.dropout_interval)
     command = "consdecaf " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
         result = distill(cfg, args.out, progress_bar=not args.json, command=command)
