@@ -161,7 +161,7 @@ BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # the destination) and with the simulator's acceleration lag (EnvConfig.accel_lag 0.15 s); model
 # card beside it, teachers in the folder. Not the ConsMAC-based Cons-DecAF student: ConsMAC
 # teachers that form were not available.
-BUNDLED_NAME = "student_lag_5to8.pt"
+BUNDLED_NAME = "student_drop_5to8.pt"
 MAPPO_AF_NAME = "mappo_af_5to8.pt"   #: the MAPPO-AF baseline student (no messages), for Fig. 5
 
 
