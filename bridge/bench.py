@@ -95,3 +95,85 @@ def bench_fly(args) -> int:
               f"{r['deadline_ms']:>11} {r['bare_step_ms']:>12} {r['p50_over_bare']!s:>8}")
     sys.stdout.flush()
     return 0
+
+
+async def _link_delays(url: str | None, drones: int, rate_hz: float, seconds: float) -> list[float]:
+    """Delivery delays (s) of every packet on one link: ``drones`` endpoints in this process, each
+    publishing every 1/rate s as a controller does (all in the same tick), all within range."""
+    from .link import ChannelModel, make_link
+    from .link.packet import Packet
+
+    link = make_link(url, ChannelModel(range_m=1e3))
+    relay_task = None
+    if url:
+        from .link.relay import Relay
+
+        relay = Relay(link.config, ChannelModel(range_m=1e3))
+        relay_task = asyncio.create_task(relay.run())
+        await asyncio.wait_for(relay.ready.wait(), 10)
+    delays: list[float] = []
+    endpoints = []
+    try:
+        for i in range(drones):
+            ep = link.endpoint(i)
+            ep.clock = time.monotonic
+            deliver = ep.deliver
+
+            def record(packet, deliver=deliver):
+                delays.append(time.monotonic() - packet.time_s)
+                deliver(packet)
+
+            ep.deliver = record
+            await ep.start()
+            endpoints.append(ep)
+        msg = np.zeros(64, np.float32)
+        warm = int(rate_hz)   # the first second only connects and fills the relay's table
+        t0 = time.monotonic()
+        for k in range(int((seconds + 1.0) * rate_hz)):
+            if k == warm:
+                delays.clear()
+            for ep in endpoints:
+                ep.publish(Packet(ep.id, k, time.monotonic(), np.zeros(3), np.zeros(3), msg))
+            await asyncio.sleep(max(0.0, t0 + (k + 1) / rate_hz - time.monotonic()))
+        await asyncio.sleep(2.0 / rate_hz)   # the last tick's packets
+    finally:
+        for ep in endpoints:
+            await ep.close()
+        if relay_task is not None:
+            relay_task.cancel()
+            await asyncio.gather(relay_task, return_exceptions=True)
+    return delays
+
+
+def bench_link(args) -> int:
+    """``consdecaf bench link``: packet delivery delay of the local link (the baseline: an
+    in-process hub) and, with ``--mqtt URL``, of the MQTT link through the broker and relay."""
+    from .link import LinkError
+
+    links = [("local", None)] + ([("mqtt", args.mqtt)] if args.mqtt else [])
+    period_ms = 1e3 / args.rate
+    rows = []
+    for name, url in links:
+        try:
+            d = np.array(asyncio.run(_link_delays(url, args.drones, args.rate, args.seconds))) * 1e3
+        except LinkError as exc:
+            print(f"bench link: {exc}", file=sys.stderr)
+            return 2
+        rows.append({"link": name, "drones": args.drones, "rate_hz": args.rate, "packets": int(d.size),
+                     "p50_ms": round(float(np.percentile(d, 50)), 3), "p95_ms": round(float(np.percentile(d, 95)), 3),
+                     "p99_ms": round(float(np.percentile(d, 99)), 3),
+                     "late_fraction": round(float((d > period_ms).mean()), 4)})
+    for r in rows:
+        r["p95_over_period"] = round(r["p95_ms"] / period_ms, 3)
+    if args.json:
+        print(json.dumps({"period_ms": period_ms, "results": rows}, indent=2))
+        return 0
+    print(f"bench link: {args.drones} endpoints in one process, each publishing at {args.rate:g} Hz, "
+          f"{args.seconds:g} s; delay = arrival - send; 'late' = over one control period ({period_ms:.0f} ms)")
+    print(f"{'link':>6} {'packets':>8} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'late':>7} {'p95/period':>10}")
+    for r in rows:
+        print(f"{r['link']:>6} {r['packets']:>8} {r['p50_ms']:>8} {r['p95_ms']:>8} {r['p99_ms']:>8} "
+              f"{r['late_fraction']:>7.2%} {r['p95_over_period']:>10}")
+    if not args.mqtt:
+        print("(no --mqtt URL: the MQTT link was not measured)")
+    return 0

@@ -139,3 +139,22 @@ def test_mqtt_no_broker_is_one_clear_line():
 
     with pytest.raises(LinkError, match="refused the connection"):
         asyncio.run(main())
+
+
+def test_bench_link_measures_both_links(tmp_path, capsys):
+    import json
+
+    from consdecaf.cli import main
+
+    broker = Broker(tmp_path).start()
+    try:
+        assert main(["bench", "link", "--mqtt", broker.url, "--drones", "3", "--seconds", "1", "--json"]) == 0
+    finally:
+        broker.stop()
+    out = json.loads(capsys.readouterr().out)
+    rows = {r["link"]: r for r in out["results"]}
+    assert set(rows) == {"local", "mqtt"}
+    for r in rows.values():
+        assert r["packets"] >= 3 * 2 * 8   # each of 3 endpoints hears 2 others for >= 8 ticks
+        assert 0.0 <= r["p50_ms"] <= r["p95_ms"] <= r["p99_ms"] and 0.0 <= r["late_fraction"] <= 1.0
+    assert main(["bench", "link", "--drones", "1"]) == 2

@@ -1,4 +1,4 @@
-"""``consdecaf bench {env,sim,train,fly}``: benchmarks that measure a baseline in the same run."""
+"""``consdecaf bench {env,sim,train,fly,link}``: benchmarks that measure a baseline in the same run."""
 
 from __future__ import annotations
 
@@ -49,6 +49,14 @@ def register(sub) -> None:
     fly.add_argument("--json", action="store_true", help="print JSON instead of a table")
     fly.set_defaults(func=_run_fly)
 
+    link = bench.add_parser("link", help="packet delivery delay: the MQTT link (broker + relay) vs the local hub")
+    link.add_argument("--mqtt", default=None, metavar="URL", help="broker to measure, e.g. mqtt://localhost:1883/bench")
+    link.add_argument("--drones", type=int, default=8, help="endpoints, all in range of each other (default 8)")
+    link.add_argument("--rate", type=float, default=10.0, help="packets per second per endpoint (default 10: dt 0.1 s)")
+    link.add_argument("--seconds", type=float, default=8.0, help="measured seconds per link (default 8)")
+    link.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    link.set_defaults(func=_run_link)
+
     train = bench.add_parser("train", help="training agent-samples/s (rollout + update) vs plain MAPPO")
     train.add_argument("--algo", type=lambda t: [a for a in t.split(",") if a], default=["consmac"],
                        help="comma-separated algorithms (default consmac; mappo is always the baseline)")
@@ -87,6 +95,15 @@ def _run_sim(args) -> int:
     from sitl_sim.bench import bench_sim
 
     return bench_sim(args)
+
+
+def _run_link(args) -> int:
+    from consdecaf.cli import CliError
+    from bridge.bench import bench_link
+
+    if args.drones < 2 or not args.rate > 0 or not args.seconds > 0:
+        raise CliError("bench link needs --drones >= 2, --rate > 0 and --seconds > 0")
+    return bench_link(args)
 
 
 def _run_fly(args) -> int:
