@@ -23,6 +23,7 @@ import torch
 
 from consdecaf.policy import PolicyError, load_policy, save_policy
 from training.env import EnvConfig, FormationEnv
+from consdecaf.observation import Observation
 from training.rollout import OBS_FIELDS, observation_from
 
 
@@ -87,54 +88,23 @@ def load_teachers(cfg: DistillConfig) -> dict[int, object]:
     return teachers
 
 
-@torch.no_grad()
-def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int) -> dict[str, torch.Tensor]:
-    """Fly ``policy`` with ``n`` agents until ``tuples`` agent-steps are stored; whole swarm steps."""
-    if tuples < 1:
-        raise DistillError(f"steps_per_teacher must be >= 1 (an empty replay teaches nothing), got {tuples}")
-    env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n), "dropout_interval": 0})
-    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
-    obs = env.reset(n_agents=n)
-    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h")}
-    stored = 0
-    M = policy.message_size
-    while stored < tuples:
-        mean, message, h, _ = policy.model(obs)
-        for k in OBS_FIELDS:
-            v = getattr(obs, k)
-            store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, M))
-        store["u"].append(mean)
-        store["h"].append(h if h is not None else mean.new_zeros(*mean.shape[:2], 0))
-        accel = (mean * policy.action_scale).clamp(-policy.accel_limit, policy.accel_limit)
-        obs, _, _, _ = env.step(accel, message)
-        stored += num_envs * n
-    replay = {k: torch.cat(v) for k, v in store.items()}
-    keep = math.ceil(tuples / n)  # whole swarm steps holding at least `tuples` agent-steps
-    return {k: v[:keep] for k, v in replay.items()}
+class TeachersBySize(torch.nn.Module):
+    """One network-like module over the per-size teachers: every swarm of the batch is acted on by
+    the teacher of its current size (a switch on the true size, which no drone knows: for
+    collecting data and for analysis). Same call and outputs as a model, ``h`` never None."""
 
+    def __init__(self, teachers: dict[int, object]):
+        super().__init__()
+        self.sizes = sorted(teachers)
+        self.nets = torch.nn.ModuleList(teachers[n].model for n in self.sizes)
+        ref = teachers[self.sizes[-1]]
+        self.n_max, self.message_size = ref.n_max, ref.message_size
 
-@torch.no_grad()
-def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: int, seed: int,
-                           interval: int) -> dict[str, torch.Tensor]:
-    """Fly the drop-out schedule ``max(teachers)`` → ``min(teachers)`` drones, each swarm steered
-    (and its tuples labelled) by the teacher of its current size; whole swarm steps, as
-    :func:`collect_replay`."""
-    if interval < 1:
-        raise DistillError(f"dropout_interval must be >= 1 step, got {interval}")
-    lo, hi = min(teachers), max(teachers)
-    ref = teachers[hi]
-    env_cfg = EnvConfig(**{**ref.env_config, "agents": (hi, hi), "dropout_interval": interval,
-                           "dropout_floor": lo, "episode_length": interval * (hi - lo + 1)})
-    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
-    obs = env.reset(n_agents=hi)
-    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h")}
-    stored = 0
-    M = ref.message_size
-    while stored < tuples:
+    def forward(self, obs: Observation, agent_index=None):
         size = obs.active.sum(-1)
         mean = message = h = None
-        for n, teacher in teachers.items():
-            m_n, msg_n, h_n, _ = teacher.model(obs)
+        for n, net in zip(self.sizes, self.nets):
+            m_n, msg_n, h_n, _ = net(obs, agent_index)
             if h_n is None:
                 h_n = m_n.new_zeros(*m_n.shape[:2], 0)
             if mean is None:
@@ -144,15 +114,53 @@ def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: i
             mean[rows], h[rows] = m_n[rows], h_n[rows]
             if message is not None:
                 message[rows] = msg_n[rows]
+        return mean, message, h, None
+
+
+@torch.no_grad()
+def _fly_and_store(model, env: FormationEnv, obs: Observation, tuples: int, action_scale: float,
+                   accel_limit: float) -> dict[str, torch.Tensor]:
+    """Fly ``model`` in ``env`` until ``tuples`` active agent-steps are stored (whole swarm steps)."""
+    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h")}
+    stored = 0
+    while stored < tuples:
+        mean, message, h, _ = model(obs)
         for k in OBS_FIELDS:
             v = getattr(obs, k)
-            store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, M))
+            store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, model.message_size))
         store["u"].append(mean)
-        store["h"].append(h)
-        accel = (mean * ref.action_scale).clamp(-ref.accel_limit, ref.accel_limit)
-        stored += int(size.sum())
-        obs, _, _, _ = env.step(accel, message)
+        store["h"].append(h if h is not None else mean.new_zeros(*mean.shape[:2], 0))
+        stored += int(obs.active.sum())
+        obs, _, _, _ = env.step((mean * action_scale).clamp(-accel_limit, accel_limit), message)
     return {k: torch.cat(v) for k, v in store.items()}
+
+
+def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int) -> dict[str, torch.Tensor]:
+    """Fly ``policy`` with ``n`` agents until ``tuples`` agent-steps are stored; whole swarm steps."""
+    if tuples < 1:
+        raise DistillError(f"steps_per_teacher must be >= 1 (an empty replay teaches nothing), got {tuples}")
+    env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n), "dropout_interval": 0})
+    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
+    replay = _fly_and_store(policy.model, env, env.reset(n_agents=n), tuples, policy.action_scale,
+                            policy.accel_limit)
+    keep = math.ceil(tuples / n)  # whole swarm steps holding at least `tuples` agent-steps
+    return {k: v[:keep] for k, v in replay.items()}
+
+
+def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: int, seed: int,
+                           interval: int) -> dict[str, torch.Tensor]:
+    """Fly the drop-out schedule ``max(teachers)`` → ``min(teachers)`` drones, each swarm steered
+    (and its tuples labelled) by the teacher of its current size (:class:`TeachersBySize`); whole
+    swarm steps, as :func:`collect_replay`."""
+    if interval < 1:
+        raise DistillError(f"dropout_interval must be >= 1 step, got {interval}")
+    lo, hi = min(teachers), max(teachers)
+    ref = teachers[hi]
+    env_cfg = EnvConfig(**{**ref.env_config, "agents": (hi, hi), "dropout_interval": interval,
+                           "dropout_floor": lo, "episode_length": interval * (hi - lo + 1)})
+    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
+    return _fly_and_store(TeachersBySize(teachers), env, env.reset(n_agents=hi), tuples, ref.action_scale,
+                          ref.accel_limit)
 
 
 def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float) -> tuple[torch.Tensor, dict]:
