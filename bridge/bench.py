@@ -104,13 +104,9 @@ async def _link_delays(url: str | None, drones: int, rate_hz: float, seconds: fl
     from .link.packet import Packet
 
     link = make_link(url, ChannelModel(range_m=1e3))
-    relay_task = None
-    if url:
-        from .link.relay import Relay
+    from .link.relay import start_relay, stop_relay
 
-        relay = Relay(link.config, ChannelModel(range_m=1e3))
-        relay_task = asyncio.create_task(relay.run())
-        await asyncio.wait_for(relay.ready.wait(), 10)
+    relay_task = await start_relay(link.config, ChannelModel(range_m=1e3)) if url else None
     delays: list[float] = []
     endpoints = []
     try:
@@ -139,9 +135,7 @@ async def _link_delays(url: str | None, drones: int, rate_hz: float, seconds: fl
     finally:
         for ep in endpoints:
             await ep.close()
-        if relay_task is not None:
-            relay_task.cancel()
-            await asyncio.gather(relay_task, return_exceptions=True)
+        await stop_relay(relay_task)
     return delays
 
 

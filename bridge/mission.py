@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from .fleet import Fleet, MissionConfig
 from .flightlog import FlightLog
 from .frames import PX4_DEFAULT_ORIGIN, GeodeticOrigin
 from .link import ChannelModel, LinkError, make_link
+from .link.relay import start_relay, stop_relay
 
 
 def make_vehicle(backend: str, url: str, origin, signing_key=None, tlog_path=None, link_id: int = 0):
@@ -60,14 +60,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     ids = ids or list(range(len(urls)))
     relay_task = None
     if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
-        from .link.relay import Relay
-        r = Relay(link.config, channel)
-        relay_task = asyncio.create_task(r.run())
-        waiter = asyncio.create_task(r.ready.wait())
-        await asyncio.wait([relay_task, waiter], return_when=asyncio.FIRST_COMPLETED)
-        if relay_task.done():
-            waiter.cancel()
-            relay_task.result()   # raises the LinkError
+        relay_task = await start_relay(link.config, channel)
     agents, endpoints = [], []
     try:
         for k, (i, url) in enumerate(zip(ids, urls)):
@@ -83,9 +76,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     finally:
         for ep in endpoints:
             await ep.close()
-        if relay_task is not None:
-            relay_task.cancel()
-            await asyncio.gather(relay_task, return_exceptions=True)
+        await stop_relay(relay_task)
     lat = sorted(x for a in agents for x in a.latencies)
     ages = sorted(x for a in agents for x in a.packet_ages)
     summary["decisions"] = len(lat)

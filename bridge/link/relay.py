@@ -78,5 +78,24 @@ class Relay:
                 publish_now(client, topic, data)
 
 
+async def start_relay(config: BrokerConfig, channel: ChannelModel) -> asyncio.Task:
+    """Run a relay as a task of this event loop; returns once it is subscribed (a broker that
+    refuses raises :class:`LinkError` here). End it with :func:`stop_relay`."""
+    relay = Relay(config, channel)
+    task = asyncio.create_task(relay.run())
+    waiter = asyncio.create_task(relay.ready.wait())
+    await asyncio.wait([task, waiter], return_when=asyncio.FIRST_COMPLETED)
+    if task.done():
+        waiter.cancel()
+        task.result()   # raises the LinkError
+    return task
+
+
+async def stop_relay(task: asyncio.Task | None) -> None:
+    if task is not None:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+
 async def run_relay(url: str, channel: ChannelModel, **broker_options) -> None:
     await Relay(BrokerConfig.from_url(url, **broker_options), channel).run()
