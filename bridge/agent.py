@@ -6,7 +6,8 @@ inside the telemetry callback — telemetry in → setpoint out without a schedu
 
 1. own position/velocity in the shared ENU frame (``bridge.frames``);
 2. neighbours: the newest link packet of each sender heard within ``neighbour_timeout_s``,
-   extrapolated by the packet's age (``p + v·age``);
+   extrapolated by the packet's age (``p + v·age``: time since it arrived plus the time the link
+   held it beyond that sender's fastest delivery, ``Endpoint.neighbours``; no shared clock needed);
 3. the policy's ``step`` — which builds the local state with ``consdecaf.observation``
    (CPU, batch of one, no gradients) — gives the horizontal acceleration and the next message;
 4. SET_POSITION_TARGET_LOCAL_NED: x/y acceleration from the policy; on PX4 with a z position

@@ -84,6 +84,33 @@ def test_local_link_latency_and_loss():
     asyncio.run(main())
 
 
+
+def test_packet_age_counts_time_held_in_the_link_without_a_shared_clock():
+    from bridge.link import Endpoint
+
+    now = [0.0]
+    ep = Endpoint(0)
+    ep.clock = lambda: now[0]
+    offset = 500.0   # the sender's clock runs 500 s ahead: only differences of delays may matter
+
+    def arrive(stamp, at):
+        now[0] = at
+        ep.deliver(packet(1, 0, 0, t=stamp + offset))
+
+    arrive(0.0, 0.005)                          # the fastest delivery: 5 ms
+    now[0] = 0.105
+    (_, age), = ep.neighbours(1.0)
+    assert age == pytest.approx(0.100)          # arrived 100 ms ago, on time
+    arrive(1.0, 1.255)                          # held 250 ms in a queue
+    now[0] = 1.305
+    (_, age), = ep.neighbours(1.0)
+    assert age == pytest.approx(0.050 + 0.250, abs=2e-3)  # + time held beyond the fastest (floor drift < 2 ms)
+    arrive(2.0, 2.004)                          # faster than ever: the floor drops to 4 ms
+    (_, age), = ep.neighbours(1.0)
+    assert age == pytest.approx(0.0, abs=1e-9)
+    now[0] = 3.5
+    assert ep.neighbours(1.0) == []             # silent for 1.5 s: gone
+
 def test_broker_url_parsing():
     c = BrokerConfig.from_url("mqtts://alice:s%40cret@broker.example:8884/swarm1")
     assert (c.host, c.port, c.prefix, c.username, c.password, c.tls) == \

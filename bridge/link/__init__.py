@@ -25,6 +25,9 @@ from .channel import ChannelModel
 from .packet import Packet, PacketError
 
 
+FLOOR_DRIFT = 1e-3   # s/s: how fast a sender's delivery floor may rise (clock drift up to 1000 ppm)
+
+
 class LinkError(Exception):
     """The link cannot work (broker unreachable, password refused): one line for the user."""
 
@@ -37,6 +40,9 @@ class Endpoint:
         self.clock = time.monotonic           #: receiver's vehicle clock; the agent sets it
         self.connected = True                 #: False while the link is down (agent holds)
         self._latest: dict[int, tuple[Packet, float]] = {}
+        #: per sender, the smallest ``arrival - stamp`` seen (clock offset + the fastest delivery),
+        #: and when it was last lowered; see ``neighbours``
+        self._floor: dict[int, tuple[float, float]] = {}
         self.received = 0
         self.sent = 0
 
@@ -56,14 +62,36 @@ class Endpoint:
         old = self._latest.get(packet.sender)
         if old is not None and old[0].time_s > packet.time_s:
             return   # jitter reordered it: keep the newer one
-        self._latest[packet.sender] = (packet, self.clock())
+        now = self.clock()
+        self._latest[packet.sender] = (packet, now)
+        delay = now - packet.time_s
+        floor = self._floor.get(packet.sender)
+        if floor is not None:   # let the floor rise slowly, so clock drift cannot freeze it
+            floor = (floor[0] + FLOOR_DRIFT * max(0.0, now - floor[1]), now)
+        if floor is None or delay <= floor[0]:
+            floor = (delay, now)
+        self._floor[packet.sender] = floor
         self.received += 1
 
     def neighbours(self, max_age_s: float) -> list[tuple[Packet, float]]:
         """``(packet, age_s)``: newest packet of every sender heard within the last ``max_age_s``
-        seconds of the receiver's clock, with how long ago it arrived."""
+        seconds of the receiver's clock, with how old its content is.
+
+        The age is the time since the packet arrived plus how much later than the sender's
+        fastest packet it was delivered: ``(now - arrival) + (arrival - stamp) - floor``, where
+        ``floor`` is the smallest ``arrival - stamp`` seen from that sender. The sender's clock
+        offset cancels, so no shared clock is needed, and a packet held up in a queue (a broker
+        backlog) is extrapolated over the whole time it was held, not only since it arrived. The
+        floor rises by ``FLOOR_DRIFT`` s per second so that clock drift cannot pin it."""
         now = self.clock()
-        return [(p, now - t) for p, t in self._latest.values() if now - t <= max_age_s]
+        out = []
+        for sender, (p, t) in self._latest.items():
+            if now - t > max_age_s:
+                continue
+            held = max(0.0, (t - p.time_s) - self._floor[sender][0]) if sender in self._floor else 0.0
+            out.append((p, now - t + held))
+        return out
+
 
 
 class Link:
