@@ -117,3 +117,28 @@ def test_dropout_replay_is_labelled_by_the_teacher_of_the_current_size(tmp_path)
     assert load_policy(tmp_path / "s.pt").provenance["dropout_steps"] == 400 and result["train_s"] >= 0
     with pytest.raises(DistillError, match="dropout_interval"):
         collect_dropout_replay(teachers, 10, 2, 0, interval=0)
+
+
+def test_dagger_rounds_label_the_students_own_flight_with_the_teacher(tmp_path):
+    from training.distill import collect_replay
+    from training.rollout import observation_from
+
+    teacher = load_policy(_teacher(tmp_path, 5, "mappo"))
+    (tmp_path / "other").mkdir()
+    student = load_policy(_teacher(tmp_path / "other", 5, "mappo", seed=7)).model   # another network flies
+    flown = collect_replay(teacher, 5, tuples=5 * 30, num_envs=4, seed=0, flyer=student)
+    own = collect_replay(teacher, 5, tuples=5 * 30, num_envs=4, seed=0)
+    obs = observation_from(flown, teacher.message_size)
+    with torch.no_grad():
+        torch.testing.assert_close(flown["u"], teacher.model(obs)[0])   # labels: the teacher's
+        assert not torch.allclose(flown["u"], student(obs)[0])
+    assert not torch.allclose(flown["own"], own["own"])               # states: where the student went
+    cfg = DistillConfig(teachers={n: _teacher(tmp_path, n, "mappo") for n in (5, 6)}, sizes=(5, 6),
+                        steps_per_teacher=300, num_envs=4, iterations=20, batch=100, dagger_rounds=2,
+                        dagger_steps=120, dagger_iterations=10)
+    result = distill(cfg, str(tmp_path / "s.pt"), progress_bar=False)
+    assert [d["round"] for d in result["dagger"]] == [1, 2]
+    assert load_policy(tmp_path / "s.pt").provenance["dagger_rounds"] == 2
+    with pytest.raises(DistillError, match="DAgger"):
+        distill(DistillConfig(teachers=cfg.teachers, sizes=(5, 6), steps_per_teacher=300, dagger_rounds=1,
+                              dagger_steps=0), str(tmp_path / "t.pt"), False)

@@ -49,6 +49,13 @@ class DistillConfig:
     #: replay never holds the states right after a drop-out, where the student must re-form.
     dropout_steps: int = 0
     dropout_interval: int = 100  #: steps between drop-outs in that replay (paper Fig. 5: 100)
+    #: DAgger rounds after the first training (Ross et al. 2011; not in the paper): each round the
+    #: student flies every replay's setting (each size, and the drop-out schedule when
+    #: ``dropout_steps``) and the teacher of the current size labels the states it reaches; the
+    #: tuples join that replay and training goes on. 0 = the teachers' flights only
+    dagger_rounds: int = 0
+    dagger_steps: int = 30_000  #: tuples added to each replay per DAgger round
+    dagger_iterations: int = 5_000  #: optimisation steps after each DAgger round
     seed: int = 0  #: seed of collection, sampling and the student's initialisation
     threads: int = 1  #: torch CPU threads
 
@@ -119,39 +126,46 @@ class TeachersBySize(torch.nn.Module):
 
 @torch.no_grad()
 def _fly_and_store(model, env: FormationEnv, obs: Observation, tuples: int, action_scale: float,
-                   accel_limit: float) -> dict[str, torch.Tensor]:
-    """Fly ``model`` in ``env`` until ``tuples`` active agent-steps are stored (whole swarm steps)."""
+                   accel_limit: float, flyer=None) -> dict[str, torch.Tensor]:
+    """Fly ``model`` in ``env`` until ``tuples`` active agent-steps are stored (whole swarm steps),
+    each labelled with ``model``'s action and ``h``. With ``flyer`` (DAgger) the flyer's actions
+    and messages steer the swarm and ``model`` only labels the states it reaches."""
     store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h")}
     stored = 0
     while stored < tuples:
         mean, message, h, _ = model(obs)
+        if flyer is not None:
+            label, (mean, message, _, _) = mean, flyer(obs)
+        else:
+            label = mean
         for k in OBS_FIELDS:
             v = getattr(obs, k)
             store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, model.message_size))
-        store["u"].append(mean)
-        store["h"].append(h if h is not None else mean.new_zeros(*mean.shape[:2], 0))
+        store["u"].append(label)
+        store["h"].append(h if h is not None else label.new_zeros(*label.shape[:2], 0))
         stored += int(obs.active.sum())
         obs, _, _, _ = env.step((mean * action_scale).clamp(-accel_limit, accel_limit), message)
     return {k: torch.cat(v) for k, v in store.items()}
 
 
-def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int) -> dict[str, torch.Tensor]:
-    """Fly ``policy`` with ``n`` agents until ``tuples`` agent-steps are stored; whole swarm steps."""
+def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int, flyer=None) -> dict[str, torch.Tensor]:
+    """Fly ``policy`` with ``n`` agents until ``tuples`` agent-steps are stored; whole swarm steps.
+    With ``flyer`` (a model), the flyer flies and ``policy`` labels (DAgger)."""
     if tuples < 1:
         raise DistillError(f"steps_per_teacher must be >= 1 (an empty replay teaches nothing), got {tuples}")
     env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n), "dropout_interval": 0})
     env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
     replay = _fly_and_store(policy.model, env, env.reset(n_agents=n), tuples, policy.action_scale,
-                            policy.accel_limit)
+                            policy.accel_limit, flyer)
     keep = math.ceil(tuples / n)  # whole swarm steps holding at least `tuples` agent-steps
     return {k: v[:keep] for k, v in replay.items()}
 
 
 def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: int, seed: int,
-                           interval: int) -> dict[str, torch.Tensor]:
+                           interval: int, flyer=None) -> dict[str, torch.Tensor]:
     """Fly the drop-out schedule ``max(teachers)`` → ``min(teachers)`` drones, each swarm steered
     (and its tuples labelled) by the teacher of its current size (:class:`TeachersBySize`); whole
-    swarm steps, as :func:`collect_replay`."""
+    swarm steps, as :func:`collect_replay`. With ``flyer`` the flyer steers and the teachers label."""
     if interval < 1:
         raise DistillError(f"dropout_interval must be >= 1 step, got {interval}")
     lo, hi = min(teachers), max(teachers)
@@ -160,7 +174,7 @@ def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: i
                            "dropout_floor": lo, "episode_length": interval * (hi - lo + 1)})
     env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
     return _fly_and_store(TeachersBySize(teachers), env, env.reset(n_agents=hi), tuples, ref.action_scale,
-                          ref.accel_limit)
+                          ref.accel_limit, flyer)
 
 
 def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float) -> tuple[torch.Tensor, dict]:
@@ -185,6 +199,9 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
         raise DistillError(f"batch must hold at least one tuple per teacher, got {cfg.batch}")
     if cfg.iterations < 1:
         raise DistillError(f"iterations must be >= 1, got {cfg.iterations}")
+    if cfg.dagger_rounds < 0 or (cfg.dagger_rounds and (cfg.dagger_steps < 1 or cfg.dagger_iterations < 1)):
+        raise DistillError(f"DAgger needs rounds >= 0 and, with rounds, steps and iterations >= 1; got "
+                           f"{cfg.dagger_rounds} rounds, {cfg.dagger_steps} steps, {cfg.dagger_iterations} iterations")
     teachers = load_teachers(cfg)
     t0 = time.time()
     replays = {n: collect_replay(p, n, cfg.steps_per_teacher, cfg.num_envs, cfg.seed + n) for n, p in teachers.items()}
@@ -212,24 +229,44 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
 
     with torch.no_grad():
         first = distillation_loss(student, sample(), cfg.h_coef)[1]
-    bar = None
-    if progress_bar:
-        from tqdm import tqdm
+    history: list[float] = []
 
-        bar = tqdm(total=cfg.iterations, desc="distill", file=sys.stderr, dynamic_ncols=True)
-    history = []
-    for it in range(cfg.iterations):
-        loss, parts = distillation_loss(student, sample(), cfg.h_coef)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        history.append(float(loss.detach()))
+    def train(iterations: int, desc: str) -> None:
+        bar = None
+        if progress_bar:
+            from tqdm import tqdm
+
+            bar = tqdm(total=iterations, desc=desc, file=sys.stderr, dynamic_ncols=True)
+        for it in range(iterations):
+            loss, parts = distillation_loss(student, sample(), cfg.h_coef)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            history.append(float(loss.detach()))
+            if bar is not None:
+                bar.update(1)
+                if it % 20 == 0:
+                    bar.set_postfix(loss=f"{loss.item():.4f}", u=f"{parts['action_mse']:.4f}", h=f"{parts['h_mse']:.3f}")
         if bar is not None:
-            bar.update(1)
-            if it % 20 == 0:
-                bar.set_postfix(loss=f"{loss.item():.4f}", u=f"{parts['action_mse']:.4f}", h=f"{parts['h_mse']:.3f}")
-    if bar is not None:
-        bar.close()
+            bar.close()
+
+    train(cfg.iterations, "distill")
+    dagger = []
+    for r in range(1, cfg.dagger_rounds + 1):  # the student flies, the teachers label, the replays grow
+        t_r = time.time()
+        for n, policy in teachers.items():
+            new = collect_replay(policy, n, cfg.dagger_steps, cfg.num_envs, cfg.seed + 1000 * r + n, flyer=student)
+            replays[n] = {k: torch.cat([replays[n][k], new[k]]) for k in replays[n]}
+        if "dropout" in replays:
+            new = collect_dropout_replay(teachers, cfg.dagger_steps, cfg.num_envs, cfg.seed + 1000 * r + 99,
+                                         cfg.dropout_interval, flyer=student)
+            replays["dropout"] = {k: torch.cat([replays["dropout"][k], new[k]]) for k in replays["dropout"]}
+        collect_r = time.time() - t_r
+        collect_s += collect_r
+        with torch.no_grad():
+            before = distillation_loss(student, sample(), cfg.h_coef)[1]  # on the grown replays
+        train(cfg.dagger_iterations, f"dagger {r}/{cfg.dagger_rounds}")
+        dagger.append({"round": r, "collect_s": round(collect_r, 1), "action_mse_before": before["action_mse"]})
     student.eval()
     with torch.no_grad():
         last = distillation_loss(student, sample(), cfg.h_coef)[1]
@@ -238,10 +275,14 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
                "train_s": round(time.time() - t0 - collect_s, 1),
                "loss_first_100": sum(history[:100]) / len(history[:100]),
                "loss_last_100": sum(history[-100:]) / len(history[-100:])}
+    if dagger:
+        metrics["dagger"] = dagger
     save_policy(out, student, ref.algo, env_config, ref.action_scale, metrics,
                 {"command": command, "seed": cfg.seed, "teachers": {str(n): str(p) for n, p in cfg.teachers.items()},
                  "steps_per_teacher": cfg.steps_per_teacher, "iterations": cfg.iterations,
-                 "dropout_steps": cfg.dropout_steps, "dropout_interval": cfg.dropout_interval})
+                 "dropout_steps": cfg.dropout_steps, "dropout_interval": cfg.dropout_interval,
+                 "dagger_rounds": cfg.dagger_rounds, "dagger_steps": cfg.dagger_steps,
+                 "dagger_iterations": cfg.dagger_iterations})
     return {"out": str(out), **metrics}
 
 

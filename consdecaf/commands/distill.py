@@ -19,6 +19,11 @@ def register(sub) -> None:
                    help="also collect this many tuples on the drop-out schedule (8 -> 5), each step flown and "
                         "labelled by the teacher of the current swarm size (default 0: the paper's replay only)")
     p.add_argument("--dropout-interval", type=int, default=100, help="steps between drop-outs in that replay")
+    p.add_argument("--dagger-rounds", type=int, default=0,
+                   help="DAgger rounds after training: the student flies every replay's setting, the teacher of the "
+                        "current size labels what it reaches, training goes on (default 0: teachers' flights only)")
+    p.add_argument("--dagger-steps", type=int, default=30_000, help="tuples added to each replay per DAgger round")
+    p.add_argument("--dagger-iterations", type=int, default=5_000, help="optimisation steps after each DAgger round")
     p.add_argument("--num-envs", type=int, default=64, help="parallel episodes while collecting")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-episodes", type=int, default=50,
@@ -60,7 +65,8 @@ def run(args) -> int:
     cfg = DistillConfig(teachers=teachers, sizes=sizes, steps_per_teacher=args.steps_per_teacher,
                         num_envs=args.num_envs, lr=args.lr, batch=args.batch, iterations=args.iterations,
                         h_coef=args.h_coef, seed=args.seed, dropout_steps=args.dropout_steps,
-                        dropout_interval=args.dropout_interval)
+                        dropout_interval=args.dropout_interval, dagger_rounds=args.dagger_rounds,
+                        dagger_steps=args.dagger_steps, dagger_iterations=args.dagger_iterations)
     command = "consdecaf " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
         result = distill(cfg, args.out, progress_bar=not args.json, command=command)
