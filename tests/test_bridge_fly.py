@@ -105,7 +105,10 @@ def test_fly_reports_neighbour_packet_age(tmp_path):
     assert summary["packet_age_p50_ms"] >= 300.0   # the link's 0.3 s shows in every packet used
     ages = [e["age_ms"] for e in read_log(out / "drone1.jsonl")
             if e["kind"] == "decision" and e["state"] == "policy" and e["neighbours"]]
-    assert ages and min(ages) >= 300.0
+    # the latency is counted on the receiver's vehicle clock, so it holds even when the simulator
+    # falls behind --speedup on a loaded machine; that clock is the receiver's last telemetry,
+    # up to one 30 Hz GLOBAL_POSITION_INT interval behind the sender's stamp
+    assert ages and min(ages) >= 300.0 - 1000.0 / 30 - 1.0 and max(ages) < 500.0
     assert "neighbour packet age" in r.stdout
 
 

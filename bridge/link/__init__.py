@@ -19,6 +19,8 @@ in ``neighbours`` once its last packet is older than ``max_age_s`` (receiver's v
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import time
 
 from .channel import ChannelModel
@@ -43,6 +45,9 @@ class Endpoint:
         #: per sender, the smallest ``arrival - stamp`` seen (clock offset + the fastest delivery),
         #: and when it was last lowered; see ``neighbours``
         self._floor: dict[int, tuple[float, float]] = {}
+        #: packets in flight to this drone: (due on its clock, tie-break, packet); see ``hold``
+        self._held: list[tuple[float, int, Packet]] = []
+        self._order = itertools.count()
         self.received = 0
         self.sent = 0
 
@@ -55,14 +60,19 @@ class Endpoint:
     def publish(self, packet: Packet) -> None:
         raise NotImplementedError
 
-    def deliver(self, packet: Packet) -> None:
-        """Called by the link when a packet arrives at this drone."""
+    def hold(self, packet: Packet, delay_s: float) -> None:
+        """A packet that arrives ``delay_s`` seconds of this drone's clock from now (a link's
+        latency in vehicle time): it appears in ``neighbours`` from then on."""
+        heapq.heappush(self._held, (self.clock() + delay_s, next(self._order), packet))
+
+    def deliver(self, packet: Packet, at: float | None = None) -> None:
+        """Called by the link when a packet arrives at this drone (``at``: when, on its clock)."""
         if packet.sender == self.id:
             return
         old = self._latest.get(packet.sender)
         if old is not None and old[0].time_s > packet.time_s:
             return   # jitter reordered it: keep the newer one
-        now = self.clock()
+        now = self.clock() if at is None else at
         self._latest[packet.sender] = (packet, now)
         delay = now - packet.time_s
         floor = self._floor.get(packet.sender)
@@ -84,6 +94,9 @@ class Endpoint:
         backlog) is extrapolated over the whole time it was held, not only since it arrived. The
         floor rises by ``FLOOR_DRIFT`` s per second so that clock drift cannot pin it."""
         now = self.clock()
+        while self._held and self._held[0][0] <= now:   # packets whose latency is over
+            due, _, packet = heapq.heappop(self._held)
+            self.deliver(packet, at=due)
         out = []
         for sender, (p, t) in self._latest.items():
             if now - t > max_age_s:

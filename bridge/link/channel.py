@@ -40,11 +40,16 @@ class ChannelModel:
         dx, dy = sender_xy[0] - receiver_xy[0], sender_xy[1] - receiver_xy[1]
         return dx * dx + dy * dy < self.range_m * self.range_m
 
-    def delay(self) -> float | None:
-        """Wall-clock seconds until one packet arrives at one receiver, or None if it is lost."""
+    def vehicle_delay(self) -> float | None:
+        """Vehicle seconds until one packet arrives at one receiver, or None if it is lost."""
         if self.loss and self.rng.random() < self.loss:
             return None
         d = self.latency_s
         if self.jitter_s:
             d = max(0.0, self.rng.gauss(d, self.jitter_s))
-        return d / self.time_scale
+        return d
+
+    def delay(self) -> float | None:
+        """Wall-clock seconds until one packet arrives at one receiver, or None if it is lost."""
+        d = self.vehicle_delay()
+        return None if d is None else d / self.time_scale

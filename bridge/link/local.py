@@ -2,12 +2,12 @@
 
 The hub knows each drone's position only from what that drone last published (as a radio
 knows nothing else); a packet reaches drone j if j's last published position is in range of
-the sender's, survives the loss draw, and arrives after the drawn latency.
+the sender's, survives the loss draw, and arrives after the drawn latency — counted on the
+receiver's vehicle clock (``Endpoint.hold``), so the latency stays what was asked for even when
+the simulator falls behind its ``--speedup`` on a loaded machine.
 """
 
 from __future__ import annotations
-
-import asyncio
 
 from . import Endpoint, Link
 from .channel import ChannelModel
@@ -40,14 +40,13 @@ class LocalLink(Link):
         return ep
 
     def broadcast(self, sender: LocalEndpoint, packet: Packet) -> None:
-        loop = asyncio.get_running_loop()
         for ep in list(self.endpoints.values()):
             if ep is sender or ep.position is None or not self.channel.in_range(packet.position, ep.position):
                 continue
-            delay = self.channel.delay()
+            delay = self.channel.vehicle_delay()
             if delay is None:
                 continue
             if delay <= 0.0:
                 ep.deliver(packet)
             else:
-                loop.call_later(delay, ep.deliver, packet)
+                ep.hold(packet, delay)
