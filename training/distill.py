@@ -254,13 +254,13 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
     dagger = []
     for r in range(1, cfg.dagger_rounds + 1):  # the student flies, the teachers label, the replays grow
         t_r = time.time()
-        for n, policy in teachers.items():
-            new = collect_replay(policy, n, cfg.dagger_steps, cfg.num_envs, cfg.seed + 1000 * r + n, flyer=student)
-            replays[n] = {k: torch.cat([replays[n][k], new[k]]) for k in replays[n]}
+        grown = {n: collect_replay(policy, n, cfg.dagger_steps, cfg.num_envs, cfg.seed + 1000 * r + n, flyer=student)
+                 for n, policy in teachers.items()}
         if "dropout" in replays:
-            new = collect_dropout_replay(teachers, cfg.dagger_steps, cfg.num_envs, cfg.seed + 1000 * r + 99,
-                                         cfg.dropout_interval, flyer=student)
-            replays["dropout"] = {k: torch.cat([replays["dropout"][k], new[k]]) for k in replays["dropout"]}
+            grown["dropout"] = collect_dropout_replay(teachers, cfg.dagger_steps, cfg.num_envs,
+                                                      cfg.seed + 1000 * r + 99, cfg.dropout_interval, flyer=student)
+        for key, new in grown.items():
+            replays[key] = {k: torch.cat([replays[key][k], new[k]]) for k in replays[key]}
         collect_r = time.time() - t_r
         collect_s += collect_r
         with torch.no_grad():

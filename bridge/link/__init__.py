@@ -101,10 +101,9 @@ class Endpoint:
         for sender, (p, t) in self._latest.items():
             if now - t > max_age_s:
                 continue
-            held = max(0.0, (t - p.time_s) - self._floor[sender][0]) if sender in self._floor else 0.0
+            held = max(0.0, (t - p.time_s) - self._floor[sender][0])   # set by deliver with _latest
             out.append((p, now - t + held))
         return out
-
 
 
 class Link:
