@@ -257,6 +257,30 @@ def test_local_reward_charges_each_agent_its_own_distance_to_the_nearest_point()
         EnvConfig(local_reward=-1.0)
 
 
+def test_local_collision_charges_only_the_agents_in_contact():
+    pos = torch.zeros(1, 8, 2)
+    pos[0, :5] = formation(5) * 3.0  # spread: no pair within delta_safe ...
+    pos[0, 1] = pos[0, 0] + torch.tensor([0.2, 0.0])  # ... except agents 0 and 1 (0.2 m < 0.3 m)
+    env = FormationEnv(num_envs=1, seed=0, agents=5, local_collision=2.0)
+    assert env.per_agent_reward
+    env.reset(positions=pos)
+    _, reward, _, info = env.step(torch.zeros(1, 8, 2))
+    assert float(info["collisions"][0]) == 2.0  # eq. (3): one pair, counted once per direction
+    expected = reward[0] - 2.0 * torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0])
+    torch.testing.assert_close(info["agent_reward"][0, :5], expected)
+    assert torch.all(info["agent_reward"][0, 5:] == 0)
+    both = FormationEnv(num_envs=1, seed=0, agents=5, local_collision=2.0, local_reward=5.0)
+    both.reset(positions=pos)
+    _, _, _, both_info = both.step(torch.zeros(1, 8, 2))
+    only_hd = FormationEnv(num_envs=1, seed=0, agents=5, local_reward=5.0)
+    only_hd.reset(positions=pos)
+    _, _, _, hd_info = only_hd.step(torch.zeros(1, 8, 2))
+    torch.testing.assert_close(both_info["agent_reward"], hd_info["agent_reward"] - 2.0 * torch.tensor(
+        [[1.0, 1.0, 0, 0, 0, 0, 0, 0]]))
+    with pytest.raises(ValueError, match="local_collision"):
+        EnvConfig(local_collision=-0.5)
+
+
 def test_local_reward_under_ptp_is_the_distance_to_the_own_slot():
     pos = torch.zeros(1, 8, 2)
     shape = formation(5)

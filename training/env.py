@@ -57,6 +57,7 @@ class EnvConfig:
     formed_tol: float = 0.15  #: formation counts as formed when its metric is under this (m)
     arrive_tol: float = 0.5  #: centroid within this of the destination counts as arrived (m)
     local_reward: float = 0.0  #: ω_l: each agent's reward also gets -ω_l x its distance to the nearest formation point (its part of the directed HD; under PTP: to its own slot); 0 = the paper's shared reward only. Not in the paper: per-agent credit, see docs/training.md
+    local_collision: float = 0.0  #: ω_lc: each agent's reward also gets -ω_lc x its own contacts (neighbours closer than delta_safe) this step; 0 = collisions only in the shared reward (eq. 4). Not in the paper: per-agent credit for separation, see docs/training.md
     dropout_interval: int = 0  #: deactivate a random active agent every this many steps (0 = off)
     dropout_floor: int = 5  #: never drop below this many active agents
 
@@ -70,8 +71,10 @@ class EnvConfig:
             raise ValueError(f"agents must be n >= 2 or a range lo <= hi with lo >= 2, got {self.agents}")
         if hi > self.n_max:
             raise ValueError(f"agents={hi} is more than n_max={self.n_max}")
-        if not (math.isfinite(self.local_reward) and self.local_reward >= 0):
-            raise ValueError(f"local_reward must be >= 0, got {self.local_reward!r}")
+        for name in ("local_reward", "local_collision"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
         for name in ("dt", "accel_limit", "speed_limit", "spacing", "delta_obs", "delta_safe",
                      "formed_tol", "arrive_tol", "spawn_half_width"):
             value = getattr(self, name)
@@ -215,7 +218,7 @@ class FormationEnv:
             new_pos, new_vel, accel = new_pos * keep, new_vel * keep, accel * keep
         obs = build_observation(new_pos, new_vel, active, self.destination, c.delta_obs, self.n_max,
                                 messages=messages)
-        metric, hd, centroid_dist, collisions, shaped, nearest = self._metrics(new_pos, active, obs)
+        metric, hd, centroid_dist, collisions, shaped, nearest, contacts = self._metrics(new_pos, active, obs)
         r_f = -shaped - c.omega_1 * r_f  # eq. (1)
         r_v = -centroid_dist - c.omega_2 * r_v  # eq. (2)
         reward = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * collisions  # eq. (4)
@@ -226,8 +229,11 @@ class FormationEnv:
                 "distance_to_destination": centroid_dist, "n_active": n_active,
                 "travelled": travelled.sum(-1) / n_active, "formed_at": formed_at,
                 "r_f": r_f, "r_v": r_v}
-        if c.local_reward:  # per-agent rewards (B, N): the shared one plus the own HD term
-            info["agent_reward"] = (reward.unsqueeze(-1) - c.local_reward * nearest) * active.to(pos.dtype)
+        if self.per_agent_reward:  # per-agent rewards (B, N): the shared one plus the own terms
+            own = reward.unsqueeze(-1) - c.local_collision * contacts
+            if c.local_reward:
+                own = own - c.local_reward * nearest
+            info["agent_reward"] = own * active.to(pos.dtype)
         return new_pos, new_vel, accel, active, t, r_f, r_v, travelled, formed_at, obs, reward, info
 
     def deactivate(self, drop: torch.Tensor, messages: torch.Tensor | None = None) -> Observation:
@@ -254,8 +260,9 @@ class FormationEnv:
 
     @property
     def per_agent_reward(self) -> bool:
-        """``step`` also returns per-agent rewards in ``info["agent_reward"]`` (``local_reward`` > 0)."""
-        return bool(self.config.local_reward)
+        """``step`` also returns per-agent rewards in ``info["agent_reward"]`` (``local_reward`` or
+        ``local_collision`` > 0)."""
+        return bool(self.config.local_reward or self.config.local_collision)
 
     def _metrics(self, pos, active, obs: Observation):
         # Collisions come from the observation's neighbour distances: delta_safe < delta_obs, so
@@ -278,13 +285,14 @@ class FormationEnv:
         if c.metric == "hd" and c.hd_reduce == "mean":
             shaped = average_hausdorff(rel, targets, active, valid)
         centroid_dist = (centroid - self.destination).norm(dim=-1)
-        collisions = ((obs.distance < c.delta_safe) & obs.visible).sum((-1, -2)).to(pos.dtype)
+        contacts = ((obs.distance < c.delta_safe) & obs.visible).sum(-1).to(pos.dtype)  # (B, N) per agent
+        collisions = contacts.sum(-1)
         # the local reward: under HD each active agent's distance to its nearest formation point,
         # under PTP to its own slot
         nearest = None
         if c.local_reward:
             nearest = own if own is not None else nearest_distances(rel, targets, active, valid)
-        return metric, hd, centroid_dist, collisions, shaped, nearest
+        return metric, hd, centroid_dist, collisions, shaped, nearest, contacts
 
     def _observe(self, messages: torch.Tensor | None = None) -> Observation:
         s = self.state

@@ -70,7 +70,7 @@ def _init_weights(cfg: TrainConfig, env, model, critic, value_norm, log_std) -> 
         critic.load_state_dict(data["critic"])
     except RuntimeError:
         raise ResumeError(f"init_from {path}: its critic does not fit this run (per-agent values "
-                          f"come with env.local_reward > 0 on both sides)") from None
+                          f"come with env.local_reward or env.local_collision > 0 on both sides)") from None
     if value_norm is not None and data.get("value_norm"):
         value_norm.load_state_dict(data["value_norm"])
     if log_std is not None and data["config"].get("sigma_mode") == "learned":
