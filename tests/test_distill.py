@@ -142,3 +142,22 @@ def test_dagger_rounds_label_the_students_own_flight_with_the_teacher(tmp_path):
     with pytest.raises(DistillError, match="DAgger"):
         distill(DistillConfig(teachers=cfg.teachers, sizes=(5, 6), steps_per_teacher=300, dagger_rounds=1,
                               dagger_steps=0), str(tmp_path / "t.pt"), False)
+
+
+def test_message_term_teaches_the_student_its_teachers_code(tmp_path):
+    from training.rollout import observation_from
+
+    teachers = {n: _teacher(tmp_path, n) for n in (5, 6)}
+    teacher = load_policy(teachers[5])
+    replay = collect_replay(teacher, 5, 200, num_envs=4, seed=0)
+    with torch.no_grad():  # the stored label is the teacher's own next message (its learned part)
+        said = teacher.model(observation_from(replay, teacher.message_size))[1]
+    torch.testing.assert_close(replay["m"], said[..., :teacher.model.learned_size])
+    runs = {}
+    for m_coef in (0.0, 1.0):
+        cfg = DistillConfig(teachers=teachers, sizes=(5, 6), steps_per_teacher=600, num_envs=8, iterations=300,
+                            batch=100, lr=2e-3, m_coef=m_coef, dropout_steps=300, dropout_interval=5)
+        runs[m_coef] = distill(cfg, str(tmp_path / f"s{m_coef}.pt"), progress_bar=False)
+    assert runs[1.0]["final"]["message_mse"] < 0.5 * runs[1.0]["initial"]["message_mse"]
+    assert runs[1.0]["final"]["message_mse"] < 0.5 * runs[0.0]["final"]["message_mse"]   # eq. 17 alone does not
+    assert load_policy(tmp_path / "s1.0.pt").provenance["m_coef"] == 1.0

@@ -81,14 +81,16 @@ def test_adaptive_named_policies(tmp_path):
 
 
 @pytest.mark.slow
-def test_bundled_policy_reproduces_its_recorded_evaluation():
+@pytest.mark.parametrize("name", [None, "consdecaf_5to8.pt"])  # the bundled one; the ConsMAC student
+def test_bundled_policy_reproduces_its_recorded_evaluation(name):
     import math
 
     from consdecaf.policy import bundled_policy_path
     from training.evaluate import evaluate
 
-    policy = load_policy("bundled")
-    assert bundled_policy_path().stat().st_size < 5_000_000
+    path = bundled_policy_path() if name is None else bundled_policy_path(name)
+    policy = load_policy("bundled" if name is None else path)
+    assert path.stat().st_size < 5_000_000
     recorded = policy.metrics
     env = EnvConfig(**policy.env_config)
     now = evaluate(policy.model, env, policy.action_scale, episodes=recorded["episodes"])

@@ -43,6 +43,11 @@ class DistillConfig:
     batch: int = 500  #: tuples per batch (paper: 500), split evenly between teachers
     iterations: int = 3000  #: optimisation steps
     h_coef: float = 1.0  #: weight of the attention-output term ||h - h_S||² (eq. 17)
+    #: weight of a message term ||m - m_S||² on the learned part of the next message (not in the
+    #: paper; 0 = eq. 17). A student that speaks its own code hears, in flight, messages unlike
+    #: the teachers' that its replay holds, and DAgger's teachers would label states from
+    #: messages they never heard; imitating the message keeps both in the teachers' code
+    m_coef: float = 0.0
     #: tuples collected on the drop-out schedule (largest size down to the smallest, one drone
     #: removed every ``dropout_interval`` steps), flown and labelled at every step by the teacher
     #: of the current swarm size; 0 = only the paper's fixed-size replay. Not in the paper: its
@@ -106,6 +111,7 @@ class TeachersBySize(torch.nn.Module):
         self.nets = torch.nn.ModuleList(teachers[n].model for n in self.sizes)
         ref = teachers[self.sizes[-1]]
         self.n_max, self.message_size = ref.n_max, ref.message_size
+        self.learned_size = getattr(ref.model, "learned_size", 0)
 
     def forward(self, obs: Observation, agent_index=None):
         size = obs.active.sum(-1)
@@ -130,19 +136,18 @@ def _fly_and_store(model, env: FormationEnv, obs: Observation, tuples: int, acti
     """Fly ``model`` in ``env`` until ``tuples`` active agent-steps are stored (whole swarm steps),
     each labelled with ``model``'s action and ``h``. With ``flyer`` (DAgger) the flyer's actions
     and messages steer the swarm and ``model`` only labels the states it reaches."""
-    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h")}
+    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h", "m")}
     stored = 0
     while stored < tuples:
-        mean, message, h, _ = model(obs)
-        if flyer is not None:
-            label, (mean, message, _, _) = mean, flyer(obs)
-        else:
-            label = mean
+        label, said, h, _ = model(obs)
+        mean, message = flyer(obs)[:2] if flyer is not None else (label, said)
         for k in OBS_FIELDS:
             v = getattr(obs, k)
             store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, model.message_size))
         store["u"].append(label)
         store["h"].append(h if h is not None else label.new_zeros(*label.shape[:2], 0))
+        learned = getattr(model, "learned_size", 0) if said is not None else 0
+        store["m"].append(said[..., :learned] if learned else label.new_zeros(*label.shape[:2], 0))
         stored += int(obs.active.sum())
         obs, _, _, _ = env.step((mean * action_scale).clamp(-accel_limit, accel_limit), message)
     return {k: torch.cat(v) for k, v in store.items()}
@@ -177,17 +182,22 @@ def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: i
                           ref.accel_limit, flyer)
 
 
-def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float) -> tuple[torch.Tensor, dict]:
-    """Eq. (17), averaged over the active agents of the batch."""
+def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float,
+                      m_coef: float = 0.0) -> tuple[torch.Tensor, dict]:
+    """Eq. (17), averaged over the active agents of the batch, plus ``m_coef`` x the message MSE."""
     obs = observation_from(batch, student.message_size)
-    mean, _, h, _ = student(obs)
+    mean, message, h, _ = student(obs)
     act = batch["active"].to(mean.dtype)
     count = act.sum().clamp_min(1.0)
-    action_term = ((mean - batch["u"]).square().sum(-1) * act).sum() / count
-    h_term = mean.new_zeros(())
-    if h is not None and batch["h"].shape[-1]:
-        h_term = ((h - batch["h"]).square().sum(-1) * act).sum() / count
-    return action_term + h_coef * h_term, {"action_mse": float(action_term.detach()), "h_mse": float(h_term.detach())}
+    mse = lambda a, b: ((a - b).square().sum(-1) * act).sum() / count  # noqa: E731
+    action_term = mse(mean, batch["u"])
+    h_term = mse(h, batch["h"]) if h is not None and batch["h"].shape[-1] else mean.new_zeros(())
+    target = batch.get("m")
+    m_term = mse(message[..., :target.shape[-1]], target) if (
+        message is not None and target is not None and target.shape[-1]) else mean.new_zeros(())
+    loss = action_term + h_coef * h_term + (m_coef * m_term if m_coef else 0.0)
+    return loss, {"action_mse": float(action_term.detach()), "h_mse": float(h_term.detach()),
+                  "message_mse": float(m_term.detach())}
 
 
 def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: str = "") -> dict:
@@ -228,7 +238,7 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
         return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
     with torch.no_grad():
-        first = distillation_loss(student, sample(), cfg.h_coef)[1]
+        first = distillation_loss(student, sample(), cfg.h_coef, cfg.m_coef)[1]
     history: list[float] = []
 
     def train(iterations: int, desc: str) -> None:
@@ -238,7 +248,7 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
 
             bar = tqdm(total=iterations, desc=desc, file=sys.stderr, dynamic_ncols=True)
         for it in range(iterations):
-            loss, parts = distillation_loss(student, sample(), cfg.h_coef)
+            loss, parts = distillation_loss(student, sample(), cfg.h_coef, cfg.m_coef)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -264,12 +274,12 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
         collect_r = time.time() - t_r
         collect_s += collect_r
         with torch.no_grad():
-            before = distillation_loss(student, sample(), cfg.h_coef)[1]  # on the grown replays
+            before = distillation_loss(student, sample(), cfg.h_coef, cfg.m_coef)[1]  # on the grown replays
         train(cfg.dagger_iterations, f"dagger {r}/{cfg.dagger_rounds}")
         dagger.append({"round": r, "collect_s": round(collect_r, 1), "action_mse_before": before["action_mse"]})
     student.eval()
     with torch.no_grad():
-        last = distillation_loss(student, sample(), cfg.h_coef)[1]
+        last = distillation_loss(student, sample(), cfg.h_coef, cfg.m_coef)[1]
     env_config = {**ref.env_config, "agents": [min(cfg.sizes), max(cfg.sizes)]}
     metrics = {"initial": first, "final": last, "collect_s": round(collect_s, 1),
                "train_s": round(time.time() - t0 - collect_s, 1),
@@ -282,7 +292,7 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
                  "steps_per_teacher": cfg.steps_per_teacher, "iterations": cfg.iterations,
                  "dropout_steps": cfg.dropout_steps, "dropout_interval": cfg.dropout_interval,
                  "dagger_rounds": cfg.dagger_rounds, "dagger_steps": cfg.dagger_steps,
-                 "dagger_iterations": cfg.dagger_iterations})
+                 "dagger_iterations": cfg.dagger_iterations, "h_coef": cfg.h_coef, "m_coef": cfg.m_coef})
     return {"out": str(out), **metrics}
 
 

@@ -15,6 +15,9 @@ def register(sub) -> None:
     p.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (paper: 2e-4)")
     p.add_argument("--batch", type=int, default=500, help="tuples per batch (paper: 500)")
     p.add_argument("--h-coef", type=float, default=1.0, help="weight of the attention-output term")
+    p.add_argument("--message-coef", type=float, default=0.0,
+                   help="weight of a term on the learned part of the next message, so the student speaks "
+                        "its teachers' code (default 0: eq. 17 only; not in the paper)")
     p.add_argument("--dropout-steps", type=int, default=0,
                    help="also collect this many tuples on the drop-out schedule (8 -> 5), each step flown and "
                         "labelled by the teacher of the current swarm size (default 0: the paper's replay only)")
@@ -64,7 +67,7 @@ def run(args) -> int:
         teachers[int(n)] = path
     cfg = DistillConfig(teachers=teachers, sizes=sizes, steps_per_teacher=args.steps_per_teacher,
                         num_envs=args.num_envs, lr=args.lr, batch=args.batch, iterations=args.iterations,
-                        h_coef=args.h_coef, seed=args.seed, dropout_steps=args.dropout_steps,
+                        h_coef=args.h_coef, m_coef=args.message_coef, seed=args.seed, dropout_steps=args.dropout_steps,
                         dropout_interval=args.dropout_interval, dagger_rounds=args.dagger_rounds,
                         dagger_steps=args.dagger_steps, dagger_iterations=args.dagger_iterations)
     command = "consdecaf " + " ".join(shlex.quote(a) for a in sys.argv[1:])
