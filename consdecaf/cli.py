@@ -56,6 +56,17 @@ def _command_of(argv: list[str]) -> str | None:
     return first if first in COMMANDS else None
 
 
+def _listen_for_sigint() -> None:
+    """A shell starts background children with SIGINT ignored, and the child inherits that: then
+    ``kill -INT`` (or Ctrl-C reaching a script's process group) would not land a flight or stop a
+    training cleanly. Every command takes SIGINT as KeyboardInterrupt, as the simulator does."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_command_of(argv))
@@ -63,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    _listen_for_sigint()
     try:
         result = args.func(args)
     except CliError as exc:

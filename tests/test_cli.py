@@ -64,3 +64,24 @@ def test_bench_train_with_a_config_file(tmp_path, capsys):
     assert main(["bench", "train", "--config", str(cfg), "--updates", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "num_envs must be >= 1" in err[0]
+
+
+def test_a_command_started_with_sigint_ignored_still_takes_ctrl_c():
+    """A shell starts background jobs with SIGINT ignored; `consdecaf` listens again, so SIGINT
+    ends a command started from a script (here: one that would wait 30 s) with exit code 130."""
+    import signal
+    import subprocess
+    import sys
+
+    code = ("import os, signal, sys, threading\n"
+            "from consdecaf import cli\n"
+            "threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT)).start()\n"
+            "cli._listen_for_sigint()\n"
+            "import time\n"
+            "try:\n"
+            "    time.sleep(30)\n"
+            "except KeyboardInterrupt:\n"
+            "    sys.exit(130)\n")
+    proc = subprocess.run([sys.executable, "-c", code], preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 130, proc.stderr
