@@ -160,7 +160,8 @@ BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # per-size MAPPO-relay teachers trained with per-agent credit on 200-step episodes (they hold at
 # the destination) and with the simulator's acceleration lag (EnvConfig.accel_lag 0.15 s),
 # distilled with a drop-out replay and three DAgger rounds; model card beside it, teachers in the
-# folder. Not the ConsMAC-based Cons-DecAF student: per-size ConsMAC teachers were not trained.
+# folder. Not the ConsMAC-based Cons-DecAF student (`consdecaf_5to8.pt`, beside it): that one
+# re-forms more slowly after drop-outs (docs/results/distill_consmac.md).
 BUNDLED_NAME = "student_dagger_5to8.pt"
 MAPPO_AF_NAME = "mappo_af_5to8.pt"   #: the MAPPO-AF baseline student (no messages), for Fig. 5
 

@@ -111,7 +111,7 @@ class TeachersBySize(torch.nn.Module):
         self.nets = torch.nn.ModuleList(teachers[n].model for n in self.sizes)
         ref = teachers[self.sizes[-1]]
         self.n_max, self.message_size = ref.n_max, ref.message_size
-        self.learned_size = getattr(ref.model, "learned_size", 0)
+        self.learned_size = ref.model.learned_size
 
     def forward(self, obs: Observation, agent_index=None):
         size = obs.active.sum(-1)
@@ -137,6 +137,7 @@ def _fly_and_store(model, env: FormationEnv, obs: Observation, tuples: int, acti
     each labelled with ``model``'s action and ``h``. With ``flyer`` (DAgger) the flyer's actions
     and messages steer the swarm and ``model`` only labels the states it reaches."""
     store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h", "m")}
+    learned = model.learned_size  # the part of a message the student imitates (0: none)
     stored = 0
     while stored < tuples:
         label, said, h, _ = model(obs)
@@ -146,8 +147,7 @@ def _fly_and_store(model, env: FormationEnv, obs: Observation, tuples: int, acti
             store[k].append(v if v is not None else obs.own.new_zeros(*obs.active.shape, model.message_size))
         store["u"].append(label)
         store["h"].append(h if h is not None else label.new_zeros(*label.shape[:2], 0))
-        learned = getattr(model, "learned_size", 0) if said is not None else 0
-        store["m"].append(said[..., :learned] if learned else label.new_zeros(*label.shape[:2], 0))
+        store["m"].append(said[..., :learned] if said is not None else label.new_zeros(*label.shape[:2], 0))
         stored += int(obs.active.sum())
         obs, _, _, _ = env.step((mean * action_scale).clamp(-accel_limit, accel_limit), message)
     return {k: torch.cat(v) for k, v in store.items()}
@@ -195,7 +195,7 @@ def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float,
     target = batch.get("m")
     m_term = mse(message[..., :target.shape[-1]], target) if (
         message is not None and target is not None and target.shape[-1]) else mean.new_zeros(())
-    loss = action_term + h_coef * h_term + (m_coef * m_term if m_coef else 0.0)
+    loss = action_term + h_coef * h_term + m_coef * m_term
     return loss, {"action_mse": float(action_term.detach()), "h_mse": float(h_term.detach()),
                   "message_mse": float(m_term.detach())}
 

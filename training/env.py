@@ -230,7 +230,9 @@ class FormationEnv:
                 "travelled": travelled.sum(-1) / n_active, "formed_at": formed_at,
                 "r_f": r_f, "r_v": r_v}
         if self.per_agent_reward:  # per-agent rewards (B, N): the shared one plus the own terms
-            own = reward.unsqueeze(-1) - c.local_collision * contacts
+            own = reward.unsqueeze(-1)
+            if c.local_collision:
+                own = own - c.local_collision * contacts
             if c.local_reward:
                 own = own - c.local_reward * nearest
             info["agent_reward"] = own * active.to(pos.dtype)
