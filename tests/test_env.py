@@ -281,6 +281,22 @@ def test_local_collision_charges_only_the_agents_in_contact():
         EnvConfig(local_collision=-0.5)
 
 
+def test_proximity_radius_ramps_the_own_charge_before_contact():
+    pos = torch.zeros(1, 8, 2)
+    pos[0, :5] = formation(5) * 3.0  # spread: no pair within 0.6 m ...
+    pos[0, 1] = pos[0, 0] + torch.tensor([0.45, 0.0])  # ... except agents 0 and 1: half-way down the ramp
+    pos[0, 3] = pos[0, 2] + torch.tensor([0.1, 0.0])  # and agents 2 and 3: in contact, a full charge
+    env = FormationEnv(num_envs=1, seed=0, agents=5, local_collision=2.0, proximity_radius=0.6)
+    env.reset(positions=pos)
+    _, reward, _, info = env.step(torch.zeros(1, 8, 2))
+    assert float(info["collisions"][0]) == 2.0  # eq. (3) still counts contacts only
+    expected = reward[0] - 2.0 * torch.tensor([0.5, 0.5, 1.0, 1.0, 0.0])
+    torch.testing.assert_close(info["agent_reward"][0, :5], expected, atol=1e-5, rtol=0)
+    for bad in (0.2, 0.3, 5.0, float("nan")):  # below or at delta_safe, beyond delta_obs, not a number
+        with pytest.raises(ValueError, match="proximity_radius"):
+            EnvConfig(proximity_radius=bad)
+
+
 def test_local_reward_under_ptp_is_the_distance_to_the_own_slot():
     pos = torch.zeros(1, 8, 2)
     shape = formation(5)

@@ -58,6 +58,7 @@ class EnvConfig:
     arrive_tol: float = 0.5  #: centroid within this of the destination counts as arrived (m)
     local_reward: float = 0.0  #: ω_l: each agent's reward also gets -ω_l x its distance to the nearest formation point (its part of the directed HD; under PTP: to its own slot); 0 = the paper's shared reward only. Not in the paper: per-agent credit, see docs/training.md
     local_collision: float = 0.0  #: ω_lc: each agent's reward also gets -ω_lc x its own contacts (neighbours closer than delta_safe) this step; 0 = collisions only in the shared reward (eq. 4). Not in the paper: per-agent credit for separation, see docs/training.md
+    proximity_radius: float = 0.0  #: r_p (m): with local_collision, a neighbour at distance d counts clamp((r_p - d) / (r_p - delta_safe), 0, 1) instead of 1 if d < delta_safe, so the charge ramps up while drones close in; 0 = contacts only. Must lie between delta_safe and delta_obs
     dropout_interval: int = 0  #: deactivate a random active agent every this many steps (0 = off)
     dropout_floor: int = 5  #: never drop below this many active agents
 
@@ -90,6 +91,11 @@ class EnvConfig:
             raise ValueError(f"accel_lag must be a time constant >= 0 (s), got {self.accel_lag!r}")
         if self.delta_safe >= self.delta_obs:
             raise ValueError(f"delta_safe ({self.delta_safe}) must be smaller than delta_obs ({self.delta_obs})")
+        r_p = self.proximity_radius
+        if not (isinstance(r_p, (int, float)) and math.isfinite(r_p)) or (
+                r_p != 0 and not self.delta_safe < r_p <= self.delta_obs):
+            raise ValueError(f"proximity_radius must be 0 (off) or between delta_safe ({self.delta_safe}) "
+                             f"and delta_obs ({self.delta_obs}) m, got {r_p!r}")
         if not 2 <= self.dropout_floor:
             raise ValueError(f"dropout_floor must be >= 2, got {self.dropout_floor}")
 
@@ -289,6 +295,9 @@ class FormationEnv:
         centroid_dist = (centroid - self.destination).norm(dim=-1)
         contacts = ((obs.distance < c.delta_safe) & obs.visible).sum(-1).to(pos.dtype)  # (B, N) per agent
         collisions = contacts.sum(-1)
+        if c.local_collision and c.proximity_radius:  # the own charge ramps from r_p down to delta_safe
+            ramp = ((c.proximity_radius - obs.distance) / (c.proximity_radius - c.delta_safe)).clamp(0.0, 1.0)
+            contacts = (ramp * obs.visible.to(pos.dtype)).sum(-1)
         # the local reward: under HD each active agent's distance to its nearest formation point,
         # under PTP to its own slot
         nearest = None
