@@ -224,7 +224,7 @@ class FormationEnv:
             new_pos, new_vel, accel = new_pos * keep, new_vel * keep, accel * keep
         obs = build_observation(new_pos, new_vel, active, self.destination, c.delta_obs, self.n_max,
                                 messages=messages)
-        metric, hd, centroid_dist, collisions, shaped, nearest, contacts = self._metrics(new_pos, active, obs)
+        metric, hd, centroid_dist, collisions, shaped, nearest, charge = self._metrics(new_pos, active, obs)
         r_f = -shaped - c.omega_1 * r_f  # eq. (1)
         r_v = -centroid_dist - c.omega_2 * r_v  # eq. (2)
         reward = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * collisions  # eq. (4)
@@ -238,7 +238,7 @@ class FormationEnv:
         if self.per_agent_reward:  # per-agent rewards (B, N): the shared one plus the own terms
             own = reward.unsqueeze(-1)
             if c.local_collision:
-                own = own - c.local_collision * contacts
+                own = own - c.local_collision * charge
             if c.local_reward:
                 own = own - c.local_reward * nearest
             info["agent_reward"] = own * active.to(pos.dtype)
@@ -295,15 +295,16 @@ class FormationEnv:
         centroid_dist = (centroid - self.destination).norm(dim=-1)
         contacts = ((obs.distance < c.delta_safe) & obs.visible).sum(-1).to(pos.dtype)  # (B, N) per agent
         collisions = contacts.sum(-1)
-        if c.local_collision and c.proximity_radius:  # the own charge ramps from r_p down to delta_safe
+        charge = contacts  # what local_collision charges each agent: its contacts, or with r_p a ramp
+        if c.local_collision and c.proximity_radius:
             ramp = ((c.proximity_radius - obs.distance) / (c.proximity_radius - c.delta_safe)).clamp(0.0, 1.0)
-            contacts = (ramp * obs.visible.to(pos.dtype)).sum(-1)
+            charge = (ramp * obs.visible.to(pos.dtype)).sum(-1)
         # the local reward: under HD each active agent's distance to its nearest formation point,
         # under PTP to its own slot
         nearest = None
         if c.local_reward:
             nearest = own if own is not None else nearest_distances(rel, targets, active, valid)
-        return metric, hd, centroid_dist, collisions, shaped, nearest, contacts
+        return metric, hd, centroid_dist, collisions, shaped, nearest, charge
 
     def _observe(self, messages: torch.Tensor | None = None) -> Observation:
         s = self.state
