@@ -294,7 +294,9 @@ def test_proximity_radius_ramps_the_own_charge_before_contact():
     torch.testing.assert_close(info["agent_reward"][0, :5], expected, atol=1e-5, rtol=0)
     for bad in (0.2, 0.3, 5.0, float("nan")):  # below or at delta_safe, beyond delta_obs, not a number
         with pytest.raises(ValueError, match="proximity_radius"):
-            EnvConfig(proximity_radius=bad)
+            EnvConfig(local_collision=2.0, proximity_radius=bad)
+    with pytest.raises(ValueError, match="local_collision"):  # a ramp with no charge to shape does nothing
+        EnvConfig(proximity_radius=0.6)
 
 
 def test_local_reward_under_ptp_is_the_distance_to_the_own_slot():

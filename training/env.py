@@ -96,6 +96,9 @@ class EnvConfig:
                 r_p != 0 and not self.delta_safe < r_p <= self.delta_obs):
             raise ValueError(f"proximity_radius must be 0 (off) or between delta_safe ({self.delta_safe}) "
                              f"and delta_obs ({self.delta_obs}) m, got {r_p!r}")
+        if r_p and not self.local_collision:
+            raise ValueError(f"proximity_radius {r_p} shapes the local_collision charge, which is 0 (off); "
+                             "set local_collision > 0 or leave proximity_radius at 0")
         if not 2 <= self.dropout_floor:
             raise ValueError(f"dropout_floor must be >= 2, got {self.dropout_floor}")
 
@@ -296,7 +299,7 @@ class FormationEnv:
         contacts = ((obs.distance < c.delta_safe) & obs.visible).sum(-1).to(pos.dtype)  # (B, N) per agent
         collisions = contacts.sum(-1)
         charge = contacts  # what local_collision charges each agent: its contacts, or with r_p a ramp
-        if c.local_collision and c.proximity_radius:
+        if c.proximity_radius:  # validated: only together with local_collision
             ramp = ((c.proximity_radius - obs.distance) / (c.proximity_radius - c.delta_safe)).clamp(0.0, 1.0)
             charge = (ramp * obs.visible.to(pos.dtype)).sum(-1)
         # the local reward: under HD each active agent's distance to its nearest formation point,
