@@ -33,6 +33,34 @@ def nearest_distances(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | N
     return nearest if a_mask is None else nearest.masked_fill(~a_mask, 0.0)
 
 
+def matched_distances(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
+                      b_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Each point's distance to its partner under the min-sum matching of ``A`` to ``B``:
+    ``(..., Na)``, 0 where ``a_mask`` is off (or where a point is left unmatched because ``B`` has
+    fewer points). The matching is solved afresh for every leading index
+    (``scipy.optimize.linear_sum_assignment``), so it follows the geometry: no slot is fixed in
+    advance, and two points of ``A`` never share a partner, unlike :func:`nearest_distances`."""
+    dist = _pairwise(a, b)
+    lead = dist.shape[:-2]
+    flat = dist.detach().reshape(-1, *dist.shape[-2:]).cpu().double().numpy()
+    am = (np.ones(flat.shape[:2], dtype=bool) if a_mask is None
+          else a_mask.detach().reshape(-1, flat.shape[1]).cpu().numpy())
+    bm = (np.ones((len(flat), flat.shape[2]), dtype=bool) if b_mask is None
+          else b_mask.detach().expand(*lead, flat.shape[2]).reshape(-1, flat.shape[2]).cpu().numpy())
+    partner = np.zeros(flat.shape[:2], dtype=np.int64)
+    matched = np.zeros(flat.shape[:2], dtype=bool)
+    for k in range(len(flat)):
+        rows_a, cols_b = np.flatnonzero(am[k]), np.flatnonzero(bm[k])
+        if len(rows_a) == 0 or len(cols_b) == 0:
+            continue
+        r, c = linear_sum_assignment(flat[k][np.ix_(rows_a, cols_b)])
+        partner[k, rows_a[r]] = cols_b[c]
+        matched[k, rows_a[r]] = True
+    partner_t = torch.from_numpy(partner).to(dist.device).reshape(*lead, -1, 1)
+    out = torch.gather(dist, -1, partner_t).squeeze(-1)
+    return out.masked_fill(~torch.from_numpy(matched).to(dist.device).reshape(*lead, -1), 0.0)
+
+
 def directed_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
                        b_mask: torch.Tensor | None = None) -> torch.Tensor:
     """``h(A, B) = max_{x in A} min_{y in B} d(x, y)`` over the masked points; ``(...)`` tensor.
