@@ -359,3 +359,34 @@ def test_matched_distances_follow_the_min_sum_matching_under_masks():
         r, c = linear_sum_assignment(d.numpy())
         torch.testing.assert_close(out[k, ia], d[r, c])
         assert torch.all(out[k, ~a_mask[k]] == 0)
+
+
+def test_spawn_dropout_starts_from_the_bigger_formation_minus_one():
+    env = FormationEnv(num_envs=64, seed=0, agents=7, spawn_dropout=1.0)
+    env.reset()
+    s = env.state
+    assert torch.all(s.active.sum(-1) == 7)
+    assert torch.all(s.vel == 0)
+    shape8 = formation(8)
+    holes = (~s.active).float().argmax(-1)  # the removed slot, the only inactive one of 8
+    for b in range(64):
+        keep = torch.arange(8) != holes[b]
+        offset = s.pos[b, keep] - shape8[keep]  # one translation plus a jitter of at most 0.05 m
+        assert (offset - offset.mean(0)).abs().max() <= 0.1
+    assert len(set(holes.tolist())) > 4  # the removed drone varies
+    mixed = FormationEnv(num_envs=400, seed=0, agents=(5, 8), spawn_dropout=0.5)
+    mixed.reset()
+    holed = (mixed.state.active.long().cumsum(-1) - 1 != torch.arange(8)) & mixed.state.active
+    share = holed.any(-1).float().mean()  # a hole before an active slot: a post-drop-out spawn
+    assert 0.2 < share < 0.5  # half of the 5-7-agent episodes; never the 8-agent ones
+    with pytest.raises(ValueError, match="spawn_dropout"):
+        EnvConfig(spawn_dropout=1.5)
+
+
+def test_evaluation_ignores_spawn_dropout():
+    from consdecaf.models import build_model
+    from training.evaluate import evaluate
+    model = build_model("mappo", 8)
+    a = evaluate(model, EnvConfig(agents=5, episode_length=5), 1.0, episodes=4, seed=1)
+    b = evaluate(model, EnvConfig(agents=5, episode_length=5, spawn_dropout=1.0), 1.0, episodes=4, seed=1)
+    assert a == b

@@ -60,6 +60,7 @@ class EnvConfig:
     local_target: str = "nearest"  #: under HD, what local_reward measures each agent against: "nearest" (its nearest formation point; two agents may share one) or "matched" (its partner in the min-sum matching of agents to points, solved afresh every step, so no slot is fixed and no point is shared). PTP always uses the own slot. Not in the paper, see docs/training.md
     local_collision: float = 0.0  #: ω_lc: each agent's reward also gets -ω_lc x its own contacts (neighbours closer than delta_safe) this step; 0 = collisions only in the shared reward (eq. 4). Not in the paper: per-agent credit for separation, see docs/training.md
     proximity_radius: float = 0.0  #: r_p (m): with local_collision, a neighbour at distance d counts clamp((r_p - d) / (r_p - delta_safe), 0, 1) instead of 1 if d < delta_safe, so the charge ramps up while drones close in; 0 = contacts only. Must lie between delta_safe and delta_obs
+    spawn_dropout: float = 0.0  #: fraction of episodes that start in the state right after a drop-out: the formation of n + 1 agents with one random agent removed (n the episode's agent count; n + 1 <= n_max), centred at a random point between the spawn square and the destination, jittered by up to 0.05 m; the rest spawn uniformly (Table I). Training only: evaluations always use the uniform spawn. Not in the paper, see docs/training.md
     dropout_interval: int = 0  #: deactivate a random active agent every this many steps (0 = off)
     dropout_floor: int = 5  #: never drop below this many active agents
 
@@ -105,6 +106,8 @@ class EnvConfig:
         if r_p and not self.local_collision:
             raise ValueError(f"proximity_radius {r_p} shapes the local_collision charge, which is 0 (off); "
                              "set local_collision > 0 or leave proximity_radius at 0")
+        if not (isinstance(self.spawn_dropout, (int, float)) and 0.0 <= self.spawn_dropout <= 1.0):
+            raise ValueError(f"spawn_dropout must be a fraction in [0, 1], got {self.spawn_dropout!r}")
         if not 2 <= self.dropout_floor:
             raise ValueError(f"dropout_floor must be >= 2, got {self.dropout_floor}")
 
@@ -161,12 +164,35 @@ class FormationEnv:
             n_agents = torch.randint(lo, hi + 1, (count,), generator=g, device=dev)
         active = self._arange.unsqueeze(0) < n_agents.unsqueeze(1)
         pos = (torch.rand(count, c.n_max, 2, generator=g, device=dev) * 2 - 1) * c.spawn_half_width
+        if c.spawn_dropout > 0:
+            pos, active = self._spawn_after_dropout(pos, active, n_agents)
         pos = pos * active.unsqueeze(-1)
         zeros = torch.zeros(count, device=dev)
         return dict(pos=pos, vel=torch.zeros_like(pos), acc=torch.zeros_like(pos), active=active,
                     t=torch.zeros(count, dtype=torch.long, device=dev), r_f=zeros, r_v=zeros.clone(),
                     travelled=torch.zeros(count, c.n_max, device=dev),
                     formed_at=torch.full((count,), -1, dtype=torch.long, device=dev))
+
+    def _spawn_after_dropout(self, pos, active, n_agents):
+        """``spawn_dropout``: replace a random share of the uniform spawns by the (n+1)-formation
+        minus one random agent, the state a swarm is in right after a drop-out."""
+        c, g, dev = self.config, self.generator, self.device
+        count = len(n_agents)
+        pick = (torch.rand(count, generator=g, device=dev) < c.spawn_dropout) & (n_agents < c.n_max)
+        idx = pick.nonzero().squeeze(-1)
+        if len(idx) == 0:
+            return pos, active
+        bigger = n_agents[idx] + 1
+        shape = self.targets[bigger]  # (m, n_max, 2), slots >= bigger are zero
+        removed = (torch.rand(len(idx), generator=g, device=dev) * bigger).long().clamp(max=c.n_max - 1)
+        keep = (self._arange < bigger.unsqueeze(1)) & (self._arange != removed.unsqueeze(1))
+        centre = ((torch.rand(len(idx), 2, generator=g, device=dev) * 2 - 1) * c.spawn_half_width
+                  + torch.rand(len(idx), 1, generator=g, device=dev) * self.destination)
+        jitter = (torch.rand(len(idx), c.n_max, 2, generator=g, device=dev) * 2 - 1) * 0.05
+        pos, active = pos.clone(), active.clone()
+        pos[idx] = shape + centre.unsqueeze(1) + jitter
+        active[idx] = keep
+        return pos, active
 
     def reset(self, n_agents: int | torch.Tensor | None = None, positions: torch.Tensor | None = None
               ) -> Observation:

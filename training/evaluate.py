@@ -35,7 +35,7 @@ def evaluate(model, env_config: EnvConfig | dict, action_scale: float, episodes:
     cfg = env_config if isinstance(env_config, EnvConfig) else EnvConfig(**env_config)
     T = cfg.episode_length
     # one extra step of length so the final state is read before any auto-reset
-    env = FormationEnv(EnvConfig(**{**asdict(cfg), "episode_length": T + 1}), num_envs=episodes,
+    env = FormationEnv(EnvConfig(**{**asdict(cfg), "episode_length": T + 1, "spawn_dropout": 0.0}), num_envs=episodes,
                        seed=seed, device=device)
     if agents is not None:
         env.config.agents = (agents, agents)

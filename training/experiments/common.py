@@ -23,7 +23,7 @@ def run_episodes(policy, env_config: EnvConfig, episodes: int, seed: int, n_agen
     """
     T = env_config.episode_length
     # one extra step of episode length so the last state is read before any auto-reset
-    env = FormationEnv(EnvConfig(**{**asdict(env_config), "episode_length": T + 1}), num_envs=episodes, seed=seed)
+    env = FormationEnv(EnvConfig(**{**asdict(env_config), "episode_length": T + 1, "spawn_dropout": 0.0}), num_envs=episodes, seed=seed)
     obs = env.reset(n_agents=n_agents)
     init_pos, init_active = env.state.pos.clone(), env.state.active.clone()
     keys = ("metric", "hd", "formed", "collisions", "distance_to_destination", "n_active", "travelled", "formed_at")
