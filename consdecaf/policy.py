@@ -162,7 +162,7 @@ BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # distilled with a drop-out replay and three DAgger rounds; model card beside it, teachers in the
 # folder. Not the ConsMAC-based Cons-DecAF student (`consdecaf_5to8.pt`, beside it): that one
 # re-forms more slowly after drop-outs (docs/results/distill_consmac.md).
-BUNDLED_NAME = "student_dagger_5to8.pt"
+BUNDLED_NAME = "student_spawn_5to8.pt"
 MAPPO_AF_NAME = "mappo_af_5to8.pt"   #: the MAPPO-AF baseline student (no messages), for Fig. 5
 
 
