@@ -159,7 +159,8 @@ BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # The policy `load_policy("bundled")` and `consdecaf fly` use: the student distilled from four
 # per-size MAPPO-relay teachers trained with per-agent credit on 200-step episodes (they hold at
 # the destination) and with the simulator's acceleration lag (EnvConfig.accel_lag 0.15 s),
-# distilled with a drop-out replay and three DAgger rounds; model card beside it, teachers in the
+# distilled with a drop-out replay and three DAgger rounds, its 7-drone teacher also trained from
+# the state right after a drop-out (EnvConfig.spawn_dropout); model card beside it, teachers in the
 # folder. Not the ConsMAC-based Cons-DecAF student (`consdecaf_5to8.pt`, beside it): that one
 # re-forms more slowly after drop-outs (docs/results/distill_consmac.md).
 BUNDLED_NAME = "student_spawn_5to8.pt"

@@ -27,6 +27,13 @@ def _contacts(env) -> torch.Tensor:
     return torch.triu(close, diagonal=1)
 
 
+def evaluation_config(cfg: EnvConfig) -> EnvConfig:
+    """The environment of the evaluation protocol for ``cfg``: one extra step of episode length, so
+    the final state is read before any auto-reset, and the uniform spawn of Table I (training-only
+    spawns such as ``spawn_dropout`` are off)."""
+    return EnvConfig(**{**asdict(cfg), "episode_length": cfg.episode_length + 1, "spawn_dropout": 0.0})
+
+
 @torch.no_grad()
 def evaluate(model, env_config: EnvConfig | dict, action_scale: float, episodes: int = 50,
              agents: int | None = None, seed: int = 12345, device: str = "cpu", guard=None) -> dict:
@@ -34,9 +41,7 @@ def evaluate(model, env_config: EnvConfig | dict, action_scale: float, episodes:
     ``guard`` (a ``consdecaf.safety.SeparationGuard``) filters the actions as in flight."""
     cfg = env_config if isinstance(env_config, EnvConfig) else EnvConfig(**env_config)
     T = cfg.episode_length
-    # one extra step of length so the final state is read before any auto-reset
-    env = FormationEnv(EnvConfig(**{**asdict(cfg), "episode_length": T + 1, "spawn_dropout": 0.0}), num_envs=episodes,
-                       seed=seed, device=device)
+    env = FormationEnv(evaluation_config(cfg), num_envs=episodes, seed=seed, device=device)
     if agents is not None:
         env.config.agents = (agents, agents)
     obs = env.reset(n_agents=agents)

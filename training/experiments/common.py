@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import csv
 import os
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
 from training.env import EnvConfig, FormationEnv
-from training.evaluate import _contacts
+from training.evaluate import _contacts, evaluation_config
 
 
 @torch.no_grad()
@@ -22,8 +21,7 @@ def run_episodes(policy, env_config: EnvConfig, episodes: int, seed: int, n_agen
     that came closer than ``delta_safe`` at that step and were not in contact the step before.
     """
     T = env_config.episode_length
-    # one extra step of episode length so the last state is read before any auto-reset
-    env = FormationEnv(EnvConfig(**{**asdict(env_config), "episode_length": T + 1, "spawn_dropout": 0.0}), num_envs=episodes, seed=seed)
+    env = FormationEnv(evaluation_config(env_config), num_envs=episodes, seed=seed)
     obs = env.reset(n_agents=n_agents)
     init_pos, init_active = env.state.pos.clone(), env.state.active.clone()
     keys = ("metric", "hd", "formed", "collisions", "distance_to_destination", "n_active", "travelled", "formed_at")
