@@ -1,0 +1,66 @@
+"""Diagnosis: how a policy's HD evolves over an episode, in `FormationEnv`.
+
+Two views, both over the evaluation protocol's episodes (``training.experiments.common.run_episodes``):
+
+* fixed size (default): median and quartiles of HD at chosen steps, e.g. to see where the time to
+  form goes (docs/results/table2_safe/README.md);
+* ``--dropout``: the drop-out schedule 8 → 5 as `consdecaf experiment adaptive` flies it, and for
+  the first re-form (8 → 7) every failed segment — the HD it reached and when — plus the
+  quantiles of the recovery steps of the others (docs/results/distill_spawn.md).
+
+    python scripts/hd_over_time.py runs/s14/table2_safe/hd_n7/policy.pt --episodes 50 --seed 0
+    python scripts/hd_over_time.py consdecaf/policies/student_dagger_5to8.pt --dropout --episodes 200
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from consdecaf.policy import load_policy
+from training.env import EnvConfig
+from training.experiments.common import run_episodes
+
+STEPS = (5, 10, 15, 20, 25, 30, 40, 50, 60, 80)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("policy", help="policy file")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=None,
+                   help="episode seed (default: 0 fixed size, 2024 with --dropout, as the experiments)")
+    p.add_argument("--dropout", action="store_true", help="fly the 8 → 5 drop-out schedule (every 100 steps)")
+    args = p.parse_args()
+    policy = load_policy(args.policy)
+    if args.dropout:
+        interval = 100
+        cfg = EnvConfig(**{**policy.env_config, "agents": (8, 8), "dropout_interval": interval,
+                           "dropout_floor": 5, "episode_length": 4 * interval})
+        _, _, trace = run_episodes(policy, cfg, args.episodes, 2024 if args.seed is None else args.seed, n_agents=8)
+        hd = trace["hd"]
+        seg = hd[interval:2 * interval]  # the 7-drone segment, after the first drop-out
+        formed = (seg < cfg.formed_tol).any(0)
+        failed = (~formed).nonzero().squeeze(-1).tolist()
+        print(f"8 -> 7: {len(failed)} of {args.episodes} segments did not re-form within {interval} steps")
+        for e in failed:
+            s = seg[:, e]
+            print(f"  episode {e}: HD {float(hd[interval - 1, e]):.2f} m after the drop-out, lowest "
+                  f"{float(s.min()):.2f} m at segment step {int(s.argmin()) + 1}")
+        first = (seg < cfg.formed_tol).float().argmax(0)[formed].float() + 1
+        q = torch.quantile(first, torch.tensor([0.5, 0.75, 0.9, 0.95]))
+        print("recovery steps of the others, median / p75 / p90 / p95: " + " / ".join(f"{v:.1f}" for v in q.tolist()))
+        return 0
+    n = int(policy.env_config["agents"][0])
+    cfg = EnvConfig(**{**policy.env_config, "agents": (n, n)})
+    _, _, trace = run_episodes(policy, cfg, args.episodes, 0 if args.seed is None else args.seed, n_agents=n)
+    q = torch.quantile(trace["hd"], torch.tensor([0.25, 0.5, 0.75]), dim=1)
+    print(f"{n} drones, HD (m) median [quartiles] at step:")
+    print("  " + "  ".join(f"{t}: {q[1, t - 1]:.2f} [{q[0, t - 1]:.2f}-{q[2, t - 1]:.2f}]"
+                           for t in STEPS if t <= q.shape[1]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
