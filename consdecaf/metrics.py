@@ -33,32 +33,53 @@ def nearest_distances(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | N
     return nearest if a_mask is None else nearest.masked_fill(~a_mask, 0.0)
 
 
+def min_sum_assignment(cost: torch.Tensor, row_mask: torch.Tensor | None = None,
+                       col_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Partner column of every row under the min-sum assignment of ``cost (..., R, C)``, solved
+    for each leading index (``scipy.optimize.linear_sum_assignment``): ``(..., R)`` long, -1 for a
+    masked row or one left unmatched because fewer columns than rows exist.
+
+    Masked rows and columns take part as padding: the problem is squared to ``S = max(R, C)`` with a
+    cost ``big`` (above any sum of real costs) between a real and a padding entry and 0 between two
+    padding entries, so every problem of a batch has the same shape (one contiguous array, no
+    per-problem indexing) and the real rows still get exactly the rectangular optimum."""
+    lead, (R, C) = cost.shape[:-2], cost.shape[-2:]
+    S = max(R, C)
+    flat = cost.detach().reshape(-1, R, C).cpu().double().numpy()
+    N = len(flat)
+    rows = (np.ones((N, R), dtype=bool) if row_mask is None
+            else row_mask.detach().expand(*lead, R).reshape(N, R).cpu().numpy())
+    cols = (np.ones((N, C), dtype=bool) if col_mask is None
+            else col_mask.detach().expand(*lead, C).reshape(N, C).cpu().numpy())
+    real_rows = np.zeros((N, S), dtype=bool)
+    real_rows[:, :R] = rows
+    real_cols = np.zeros((N, S), dtype=bool)
+    real_cols[:, :C] = cols
+    both = real_rows[:, :, None] & real_cols[:, None, :]
+    square = np.zeros((N, S, S))
+    square[:, :R, :C] = np.where(both[:, :R, :C], flat, 0.0)
+    big = (np.abs(flat).max() if flat.size else 0.0) * S + 1.0
+    square[real_rows[:, :, None] != real_cols[:, None, :]] = big
+    partner = np.empty((N, S), dtype=np.int64)
+    for k in range(N):
+        partner[k] = linear_sum_assignment(square[k])[1]
+    partner = partner[:, :R]
+    matched = np.take_along_axis(both[:, :R], partner[:, :, None], axis=2)[..., 0]
+    partner = np.where(matched, partner, -1)
+    return torch.from_numpy(partner).to(cost.device).reshape(*lead, R)
+
+
 def matched_distances(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
                       b_mask: torch.Tensor | None = None) -> torch.Tensor:
     """Each point's distance to its partner under the min-sum matching of ``A`` to ``B``:
     ``(..., Na)``, 0 where ``a_mask`` is off (or where a point is left unmatched because ``B`` has
     fewer points). The matching is solved afresh for every leading index
-    (``scipy.optimize.linear_sum_assignment``), so it follows the geometry: no slot is fixed in
-    advance, and two points of ``A`` never share a partner, unlike :func:`nearest_distances`."""
+    (:func:`min_sum_assignment`), so it follows the geometry: no slot is fixed in advance, and two
+    points of ``A`` never share a partner, unlike :func:`nearest_distances`."""
     dist = _pairwise(a, b)
-    lead = dist.shape[:-2]
-    flat = dist.detach().reshape(-1, *dist.shape[-2:]).cpu().double().numpy()
-    am = (np.ones(flat.shape[:2], dtype=bool) if a_mask is None
-          else a_mask.detach().reshape(-1, flat.shape[1]).cpu().numpy())
-    bm = (np.ones((len(flat), flat.shape[2]), dtype=bool) if b_mask is None
-          else b_mask.detach().expand(*lead, flat.shape[2]).reshape(-1, flat.shape[2]).cpu().numpy())
-    partner = np.zeros(flat.shape[:2], dtype=np.int64)
-    matched = np.zeros(flat.shape[:2], dtype=bool)
-    for k in range(len(flat)):
-        rows_a, cols_b = np.flatnonzero(am[k]), np.flatnonzero(bm[k])
-        if len(rows_a) == 0 or len(cols_b) == 0:
-            continue
-        r, c = linear_sum_assignment(flat[k][np.ix_(rows_a, cols_b)])
-        partner[k, rows_a[r]] = cols_b[c]
-        matched[k, rows_a[r]] = True
-    partner_t = torch.from_numpy(partner).to(dist.device).reshape(*lead, -1, 1)
-    out = torch.gather(dist, -1, partner_t).squeeze(-1)
-    return out.masked_fill(~torch.from_numpy(matched).to(dist.device).reshape(*lead, -1), 0.0)
+    partner = min_sum_assignment(dist, a_mask, b_mask)
+    out = torch.gather(dist, -1, partner.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+    return out.masked_fill(partner < 0, 0.0)
 
 
 def directed_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,

@@ -44,6 +44,9 @@ class Observation:
     messages: torch.Tensor | None = None
     own_message: torch.Tensor | None = None
     global_obs: torch.Tensor | None = None
+    #: ``(B, A, 2)`` each drone's own formation point for a model's ``match_hint``, when already
+    #: solved (a rollout stores it so that the update does not solve the same matchings again)
+    own_point: torch.Tensor | None = None
 
     def flat(self) -> torch.Tensor:
         """The observation vector ``o_i`` ``(B, A, 4 + 6K)`` fed to the networks' MLPs."""

@@ -73,9 +73,12 @@ class TrainConfig:
         for name in ("lr", "sigma_start", "sigma_end", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.model.slot_hint and self.model.slot_spacing != self.env.spacing:
+        if self.model.slot_hint and self.model.match_hint:
+            raise ConfigError("model.slot_hint and model.match_hint are two ways to point a drone at its own "
+                              "formation point; choose one")
+        if (self.model.slot_hint or self.model.match_hint) and self.model.slot_spacing != self.env.spacing:
             raise ConfigError(f"model.slot_spacing ({self.model.slot_spacing}) must equal env.spacing "
-                              f"({self.env.spacing}): the slot hint would point at the wrong formation")
+                              f"({self.env.spacing}): the hint would point at the wrong formation")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
             raise ConfigError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
 

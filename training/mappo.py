@@ -111,7 +111,7 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
     else:
         old_values, targets = values, returns
     flat = lambda x: x.flatten(0, 1)  # noqa: E731
-    obs = {k: flat(steps[k]) for k in OBS_FIELDS}
+    obs = {k: flat(steps[k]) for k in (*OBS_FIELDS, "own_point") if k in steps}
     state, actions, old_logprobs = flat(steps["state"]), flat(steps["actions"]), flat(steps["logprobs"])
     advantages, targets, old_values = flat(advantages), flat(targets), flat(old_values)
 

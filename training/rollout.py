@@ -20,7 +20,8 @@ OBS_FIELDS = ("own", "neighbours", "visible", "distance", "neighbour_index", "ac
 
 
 def observation_from(fields: dict[str, torch.Tensor], message_size: int) -> Observation:
-    """Rebuild an ``Observation`` from stored fields (a minibatch of env-steps)."""
+    """Rebuild an ``Observation`` from stored fields (a minibatch of env-steps); ``own_point`` is
+    taken when stored (models with the match hint, see ``collect``)."""
     messages = own_message = None
     if message_size:
         own_message = fields["own_message"]
@@ -28,7 +29,7 @@ def observation_from(fields: dict[str, torch.Tensor], message_size: int) -> Obse
     return Observation(own=fields["own"], neighbours=fields["neighbours"], visible=fields["visible"],
                        distance=fields["distance"], neighbour_index=fields["neighbour_index"],
                        active=fields["active"], messages=messages, own_message=own_message,
-                       global_obs=fields["global_obs"])
+                       global_obs=fields["global_obs"], own_point=fields.get("own_point"))
 
 
 @dataclass
@@ -54,11 +55,16 @@ def collect(env, model, critic, sigma: torch.Tensor, action_scale: float, reward
     B, A = obs.active.shape
     M = model.message_size
     store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "state", "actions", "logprobs", "values", "rewards", "dones")}
+    if model.config.match_hint:  # solve each drone's matching once; the update reads it back
+        store["own_point"] = []
     episode_return = torch.zeros(B, device=env.device)
     final = {}
     for _ in range(T):
         state = env.global_state()
         with torch.no_grad():
+            if "own_point" in store:
+                obs.own_point = model.own_point(obs)
+                store["own_point"].append(obs.own_point)
             mean, message, _, _ = model(obs)
             value = critic(state)
             dist = torch.distributions.Normal(mean, sigma)

@@ -34,7 +34,8 @@ class ModelConfig:
     relay_rank: bool = False  #: messages also carry a rank and swarm-size consensus (``relay_consensus``); o_i gets their one-hots. Models without messages use the local rank instead
     relay_map: bool = False  #: messages carry a map instead: every drone's last known position by id, flooded hop by hop (``relay_map``); rank and size are read off it. Needs each drone's id (its slot; ``agent_index`` in flight)
     slot_hint: bool = False  #: append the offset from the own slot at the destination (slot = rank-th formation point of the estimated size, ``slot_offsets``); a deviation from the paper, see docs/training.md
-    slot_spacing: float = 1.0  #: formation spacing the slot hint assumes (must equal the env's spacing)
+    match_hint: bool = False  #: like ``slot_hint``, but the own point is the drone's partner in the min-sum matching of itself and its visible neighbours to the formation's points at the destination (``matched_point``), computed by each drone from its own view; a deviation from the paper, see docs/training.md
+    slot_spacing: float = 1.0  #: formation spacing the slot or match hint assumes (must equal the env's spacing)
 
 
 def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -72,6 +73,9 @@ class FormationModel(nn.Module):
     def __init__(self, n_max: int, config: ModelConfig | None = None):
         super().__init__()
         self.n_max, self.config = n_max, config or ModelConfig()
+        if self.config.slot_hint and self.config.match_hint:
+            raise ValueError("slot_hint and match_hint are two ways to point a drone at its own formation "
+                             "point; choose one")
         relayed = bool(self.config.relay_rank) or bool(self.config.relay_map)
         self.relay = self.uses_messages and (relayed or self.relay_only)
         self.relay_kind = "map" if self.config.relay_map else "rank"
@@ -85,9 +89,15 @@ class FormationModel(nn.Module):
             (relayed or bool(self.config.slot_hint)) and not self.relay)
         self.obs_size = (observation_size(n_max) + (n_max if self.config.agent_id else 0)
                          + (n_max if self.local_rank_input else 0) + (2 * n_max if self.relay else 0)
-                         + (SLOT_HINT_FEATURES if self.config.slot_hint else 0))
+                         + (SLOT_HINT_FEATURES if self.config.slot_hint or self.config.match_hint else 0))
         if self.config.slot_hint:
             self.register_buffer("slot_table", slot_offsets(n_max, self.config.slot_spacing), persistent=False)
+        if self.config.match_hint:
+            from consdecaf.formations import formation_table
+
+            targets, valid = formation_table(n_max, self.config.slot_spacing)
+            self.register_buffer("match_targets", targets, persistent=False)
+            self.register_buffer("match_valid", valid, persistent=False)
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
         self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
@@ -116,7 +126,21 @@ class FormationModel(nn.Module):
                 size = obs.visible.sum(-1) + 1
             error = obs.own[..., :2] - self.slot_table[size, rank]  # own position - own slot at the destination
             parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
+        if self.config.match_hint:
+            point = obs.own_point if obs.own_point is not None else self.own_point(obs, agent_index)
+            error = obs.own[..., :2] - point
+            parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
         return torch.cat(parts, dim=-1)
+
+    def own_point(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
+        """``match_hint``: each drone's own formation point ``(B, A, 2)`` relative to the destination
+        (``matched_point``) for the swarm size it estimates — the relayed size with the relay,
+        else itself plus its visible neighbours."""
+        if self.relay:
+            size = self._relayed(obs, agent_index)[1]
+        else:
+            size = (obs.visible.sum(-1) + 1).clamp(max=self.n_max)
+        return matched_point(obs, self.match_targets[size], self.match_valid[size])
 
     def _relayed(self, obs: Observation, agent_index: torch.Tensor | None = None):
         """``(rank, size, relayed channels to send)`` of ``obs`` (``relay_consensus`` or
@@ -255,6 +279,29 @@ def slot_offsets(n_max: int, spacing: float = 1.0) -> torch.Tensor:
         table[n, :n] = points
         table[n, n:] = points[-1]
     return table
+
+
+def matched_point(obs: Observation, points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``(B, A, 2)``: each drone's own formation point (relative to the destination) under the
+    min-sum matching of the drones it knows of — itself and its visible neighbours, placed by its
+    own observation — to ``points (B, A, P, 2)`` (the formation at the destination, ``valid
+    (B, A, P)`` marking its points), solved by every drone for itself
+    (``consdecaf.metrics.min_sum_assignment``).
+
+    Drones that see one another solve the same problem, so they pick distinct points without
+    exchanging a word; and the matching is stable while drones fly straight at their points (each
+    such move shortens the chosen matching by its length and any other by at most that). A drone
+    left without a point (it sees more drones than the formation has points) takes its nearest."""
+    from consdecaf.metrics import _pairwise, min_sum_assignment
+
+    own = obs.own[..., :2]
+    drones = torch.cat([own.unsqueeze(-2), own.unsqueeze(-2) + obs.neighbours[..., :2]], dim=-2)
+    known = torch.cat([torch.ones_like(obs.visible[..., :1]), obs.visible], dim=-1)
+    cost = _pairwise(drones, points)  # (B, A, 1 + K, P)
+    mine = min_sum_assignment(cost, known, valid)[..., 0]
+    nearest = cost[..., 0, :].masked_fill(~valid, float("inf")).argmin(-1)
+    pick = torch.where(mine >= 0, mine, nearest)
+    return torch.gather(points, -2, pick[..., None, None].expand(*pick.shape, 1, 2)).squeeze(-2)
 
 
 RELAY_CHANNELS = 2  # relayed numbers at the end of a message: rank estimate, swarm-size estimate
