@@ -61,8 +61,16 @@ def test_table2_smoke(tmp_path):
     row = (out / "table2.csv").read_text().splitlines()
     assert row[0].startswith("n,") and row[1].startswith("5,")
     assert (runs / "hd_n5" / "policy.pt").exists() and (runs / "ptp_n5" / "policy.pt").exists()
-    # a second run reuses the trained policies
-    assert main(args[:-8] + ["--no-train"]) == 0
+    assert "New contacts per episode" in text and "hd_contacts" in row[0]
+    # a second run reuses the trained policies, here behind the separation guard
+    assert main(args[:-8] + ["--no-train", "--guard", "0.4"]) == 0
+
+
+def test_table2_bad_guard_is_one_line(tmp_path, capsys):
+    assert main(["experiment", "table2", "--sizes", "5", "--runs-dir", str(tmp_path), "--no-train",
+                 "--out", str(tmp_path), "--guard", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--guard" in err[0]
 
 
 def test_table2_missing_runs_is_one_line(tmp_path, capsys):

@@ -16,6 +16,9 @@ def register(sub) -> None:
     t2.add_argument("--episodes", type=int, default=50, help="evaluation episodes (paper: 50)")
     t2.add_argument("--seed", type=int, default=0)
     t2.add_argument("--no-train", action="store_true", help="only evaluate existing runs")
+    t2.add_argument("--guard", type=float, default=0.0, metavar="M",
+                    help="evaluate every policy behind the separation guard keeping M metres, as `consdecaf fly "
+                         "--guard M` flies (default 0: off)")
     t2.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a training setting, e.g. env.accel_limit=2.0 or num_envs=128 (repeatable)")
     t2.set_defaults(func=_table2)
@@ -63,9 +66,13 @@ def _table2(args) -> int:
         sizes = tuple(int(s) for s in args.sizes.split(","))
     except ValueError:
         raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
+    from consdecaf.safety import guard_option
+
+    guard = guard_option(args.guard)
     try:
         run_table2(args.runs_dir, args.out, sizes, updates=args.updates, time_budget_s=args.time_budget,
-                   episodes=args.episodes, seed=args.seed, train=not args.no_train, overrides=_parse_set(args.set))
+                   episodes=args.episodes, seed=args.seed, train=not args.no_train, overrides=_parse_set(args.set),
+                   guard=guard)
     except (ConfigError, PolicyError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     print(f"wrote {args.out}/table2.csv and {args.out}/table2.md")

@@ -19,6 +19,10 @@ Scenario choices (ours, documented in docs/results/table2.md):
 * Distance and time are averaged over the episodes that formed (HD or PTP under ``formed_tol``);
   the share that formed is reported beside them, and each ratio to the oracle uses the oracle on
   those same episodes.
+* New contacts per episode (pairs of drones coming closer than ``delta_safe``, whole episode) are
+  reported beside them, and ``guard`` flies every policy behind the separation guard
+  (``consdecaf.safety``), as ``consdecaf fly --guard`` does, so both metrics can be compared at the
+  same safety.
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ def formation_cost(policy, env_config: EnvConfig, n: int, episodes: int, seed: i
     mean = lambda x: x[formed].mean() if bool(formed.any()) else nan  # noqa: E731
     return {"distance": float(mean(travelled)), "time_steps": float(mean(steps.float())),
             "formed_rate": float(formed.float().mean()),
+            "contacts": float(trace["new_contacts"].sum(0).float().mean()),
             "distance_vs_oracle": float(mean(travelled) / mean(o_dist)),
             "time_vs_oracle": float(mean(steps.float()) / mean(o_time)),
             "oracle_distance": float(o_dist.mean()), "oracle_time_steps": float(o_time.mean()),
@@ -77,8 +82,9 @@ def formation_cost(policy, env_config: EnvConfig, n: int, episodes: int, seed: i
 
 def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "ptp"), updates: int = 400,
                time_budget_s: float = 300.0, episodes: int = 50, seed: int = 0, train: bool = True,
-               overrides: dict | None = None, progress_bar: bool = True, log=print) -> list[dict]:
-    """Train (or reuse) one MAPPO policy per (n, metric), evaluate, write CSV + Markdown."""
+               overrides: dict | None = None, progress_bar: bool = True, log=print, guard=None) -> list[dict]:
+    """Train (or reuse) one MAPPO policy per (n, metric), evaluate (behind ``guard``, a
+    ``consdecaf.safety.SeparationGuard``, when given), write CSV + Markdown."""
     from training.train import train as train_run
 
     rows = []
@@ -94,10 +100,11 @@ def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "
                 log(f"training MAPPO with the {metric.upper()} reward for n={n} -> {run_dir}")
                 train_run(cfg, progress_bar=progress_bar, command=f"consdecaf experiment table2 (n={n}, {metric})")
             policy = load_policy(policy_path)
+            policy.guard = guard
             env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n)})
             cost = formation_cost(policy, env_cfg, n, episodes, seed=seed + 777)
             row.update({f"{metric}_distance": cost["distance"], f"{metric}_time": cost["time_steps"],
-                        f"{metric}_formed_rate": cost["formed_rate"],
+                        f"{metric}_formed_rate": cost["formed_rate"], f"{metric}_contacts": cost["contacts"],
                         f"{metric}_distance_vs_oracle": cost["distance_vs_oracle"],
                         f"{metric}_time_vs_oracle": cost["time_vs_oracle"],
                         f"{metric}_train_wall_s": policy.provenance.get("wall_s", math.nan)})
@@ -134,4 +141,7 @@ def markdown(rows: list[dict], metrics=("hd", "ptp")) -> str:
     lines += ["\n**Episodes that formed at all**\n\n", head]
     for metric in metrics:
         lines.append(f"| {metric.upper()} | " + " | ".join(f"{r[f'{metric}_formed_rate']:.0%}" for r in rows) + " |\n")
+    lines += ["\n**New contacts per episode** (closer than delta_safe, whole episode)\n\n", head]
+    for metric in metrics:
+        lines.append(f"| {metric.upper()} | " + " | ".join(f"{r[f'{metric}_contacts']:.2f}" for r in rows) + " |\n")
     return "".join(lines).lstrip("\n")
