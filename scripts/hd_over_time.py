@@ -9,6 +9,7 @@ Two views, both over the evaluation protocol's episodes (``training.experiments.
   quantiles of the recovery steps of the others (docs/results/distill_spawn.md).
 
     python scripts/hd_over_time.py runs/s14/table2_safe/hd_n7/policy.pt --episodes 50 --seed 0
+    python scripts/hd_over_time.py runs/s16/table2_match/hd_n7/policy.pt --match-step 40
     python scripts/hd_over_time.py consdecaf/policies/student_dagger_5to8.pt --dropout --episodes 200
 """
 
@@ -32,6 +33,9 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=None,
                    help="episode seed (default: 0 fixed size, 2024 with --dropout, as the experiments)")
     p.add_argument("--dropout", action="store_true", help="fly the 8 → 5 drop-out schedule (every 100 steps)")
+    p.add_argument("--match-step", type=int, default=0, metavar="T",
+                   help="policies with the match hint: at step T, in the episodes not formed by then, do the drones "
+                        "hold distinct points, and how far are the two farthest from theirs")
     args = p.parse_args()
     policy = load_policy(args.policy)
     if args.dropout:
@@ -59,7 +63,38 @@ def main() -> int:
     print(f"{n} drones, HD (m) median [quartiles] at step:")
     print("  " + "  ".join(f"{t}: {q[1, t - 1]:.2f} [{q[0, t - 1]:.2f}-{q[2, t - 1]:.2f}]"
                            for t in STEPS if t <= q.shape[1]))
+    formed_at = trace["formed_at"][-1]
+    done = formed_at > 0
+    if bool(done.any()):
+        fq = torch.quantile(formed_at[done].float(), torch.tensor([0.1, 0.25, 0.5, 0.75, 0.9]))
+        print(f"formed in {int(done.sum())} of {args.episodes}; step formed p10 / p25 / median / p75 / p90: "
+              + " / ".join(f"{v:.1f}" for v in fq.tolist()))
+    if args.match_step:
+        match_points(policy, cfg, args.episodes, 0 if args.seed is None else args.seed, n, args.match_step, formed_at)
     return 0
+
+
+def match_points(policy, cfg, episodes, seed, n, step, formed_at) -> None:
+    """The match-hint diagnosis of ``--match-step`` (the same episodes as ``run_episodes``)."""
+    from training.env import FormationEnv
+    from training.evaluate import evaluation_config
+
+    if not policy.model.config.match_hint:
+        raise SystemExit("--match-step: this policy has no match hint")
+    env = FormationEnv(evaluation_config(cfg), num_envs=episodes, seed=seed)
+    obs = env.reset(n_agents=n)
+    for _ in range(step):
+        accel, message, _, _ = policy.forward(obs)
+        obs, *_ = env.step(accel, message)
+    with torch.no_grad():
+        points = policy.model.own_point(obs)[:, :n]
+    late = (formed_at < 0) | (formed_at > step)
+    distinct = torch.tensor([len(torch.unique(points[e].round(decimals=3), dim=0)) == n for e in range(episodes)])
+    error = (env.state.pos[:, :n] - env.destination - points).norm(dim=-1).sort(-1, descending=True).values
+    print(f"step {step}: {int(late.sum())} episodes not formed yet; {int(distinct[late].sum())} of them with "
+          f"distinct points; farthest / second farthest drone from its point, median: "
+          f"{float(error[late, 0].median()):.2f} / {float(error[late, 1].median()):.2f} m "
+          f"(formed episodes: {float(error[~late, 0].median()):.2f} / {float(error[~late, 1].median()):.2f} m)")
 
 
 if __name__ == "__main__":

@@ -64,6 +64,7 @@ def test_table2_smoke(tmp_path):
     assert "New contacts per episode" in text and "hd_contacts" in row[0]
     # a second run reuses the trained policies, here behind the separation guard
     assert main(args[:-8] + ["--no-train", "--guard", "0.4"]) == 0
+    assert (out / "table2.md").read_text().startswith("Every policy flown behind the separation guard keeping 0.4 m")
 
 
 def test_table2_bad_guard_is_one_line(tmp_path, capsys):

@@ -113,7 +113,9 @@ def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "
         log(f"n={n}: " + ", ".join(f"{k}={v:.3g}" for k, v in row.items() if k != "n"))
     out = Path(out_dir)
     write_csv(out / "table2.csv", rows)
-    write_text(out / "table2.md", markdown(rows, metrics))
+    note = (f"Every policy flown behind the separation guard keeping {guard.min_separation:g} m "
+            f"(`consdecaf.safety`).\n\n" if guard is not None else "")
+    write_text(out / "table2.md", note + markdown(rows, metrics))
     return rows
 
 
