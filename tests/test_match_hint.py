@@ -104,6 +104,8 @@ def test_a_stored_point_gives_the_same_input_as_solving_it_and_bad_configs_are_r
         TrainConfig(model=dict(slot_hint=True, match_hint=True))
     with pytest.raises(ConfigError, match="slot_spacing"):
         TrainConfig(model=dict(match_hint=True), env=dict(spacing=1.5))
+    with pytest.raises(ConfigError, match="match_frame"):
+        TrainConfig(model=dict(match_hint=True, match_frame="world"))
 
 
 def test_training_with_the_match_hint_stores_the_points_it_solved():

@@ -73,6 +73,8 @@ class TrainConfig:
         for name in ("lr", "sigma_start", "sigma_end", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.model.match_frame not in ("destination", "centroid"):
+            raise ConfigError(f"model.match_frame must be 'destination' or 'centroid', got {self.model.match_frame!r}")
         if self.model.slot_hint and self.model.match_hint:
             raise ConfigError("model.slot_hint and model.match_hint are two ways to point a drone at its own "
                               "formation point; choose one")
