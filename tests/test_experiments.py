@@ -103,5 +103,12 @@ def test_bundled_policy_reproduces_its_recorded_evaluation(name):
     recorded = policy.metrics
     env = EnvConfig(**policy.env_config)
     now = evaluate(policy.model, env, policy.action_scale, episodes=recorded["episodes"])
-    for key in ("success_rate", "final_hd", "collisions", "return"):
-        assert math.isclose(now[key], recorded[key], rel_tol=1e-3, abs_tol=1e-3), key
+    # Deterministic on one machine, but another CPU's float kernels differ in the last bits and the
+    # closed-loop episodes amplify that (one episode of 50 and a few % of HD between two CPUs), so
+    # "reproduced" means within that noise: two episodes of success, 10 % of HD, 0.1 contacts and
+    # 1 % of the return. A different or damaged policy misses these by far.
+    episodes = recorded["episodes"]
+    assert abs(now["success_rate"] - recorded["success_rate"]) <= 2 / episodes + 1e-6
+    assert math.isclose(now["final_hd"], recorded["final_hd"], rel_tol=0.1)
+    assert abs(now["collisions"] - recorded["collisions"]) <= 0.1 + 1e-6
+    assert math.isclose(now["return"], recorded["return"], rel_tol=0.01)
