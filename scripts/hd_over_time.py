@@ -58,7 +58,8 @@ def main() -> int:
         return 0
     n = int(policy.env_config["agents"][0])
     cfg = EnvConfig(**{**policy.env_config, "agents": (n, n)})
-    _, _, trace = run_episodes(policy, cfg, args.episodes, 0 if args.seed is None else args.seed, n_agents=n)
+    seed = 0 if args.seed is None else args.seed
+    _, _, trace = run_episodes(policy, cfg, args.episodes, seed, n_agents=n)
     q = torch.quantile(trace["hd"], torch.tensor([0.25, 0.5, 0.75]), dim=1)
     print(f"{n} drones, HD (m) median [quartiles] at step:")
     print("  " + "  ".join(f"{t}: {q[1, t - 1]:.2f} [{q[0, t - 1]:.2f}-{q[2, t - 1]:.2f}]"
@@ -70,7 +71,7 @@ def main() -> int:
         print(f"formed in {int(done.sum())} of {args.episodes}; step formed p10 / p25 / median / p75 / p90: "
               + " / ".join(f"{v:.1f}" for v in fq.tolist()))
     if args.match_step:
-        match_points(policy, cfg, args.episodes, 0 if args.seed is None else args.seed, n, args.match_step, formed_at)
+        match_points(policy, cfg, args.episodes, seed, n, args.match_step, formed_at)
     return 0
 
 

@@ -73,11 +73,6 @@ class TrainConfig:
         for name in ("lr", "sigma_start", "sigma_end", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.model.match_frame not in ("destination", "centroid"):
-            raise ConfigError(f"model.match_frame must be 'destination' or 'centroid', got {self.model.match_frame!r}")
-        if self.model.slot_hint and self.model.match_hint:
-            raise ConfigError("model.slot_hint and model.match_hint are two ways to point a drone at its own "
-                              "formation point; choose one")
         if (self.model.slot_hint or self.model.match_hint) and self.model.slot_spacing != self.env.spacing:
             raise ConfigError(f"model.slot_spacing ({self.model.slot_spacing}) must equal env.spacing "
                               f"({self.env.spacing}): the hint would point at the wrong formation")

@@ -38,6 +38,13 @@ class ModelConfig:
     match_frame: str = "destination"  #: where ``match_hint`` places the formation: "destination" (at the destination) or "centroid" (at the centroid of the drones the drone knows of: itself and its visible neighbours, the frame the Hausdorff metric is measured in)
     slot_spacing: float = 1.0  #: formation spacing the slot or match hint assumes (must equal the env's spacing)
 
+    def __post_init__(self):
+        if self.match_frame not in ("destination", "centroid"):
+            raise ValueError(f"match_frame must be 'destination' or 'centroid', got {self.match_frame!r}")
+        if self.slot_hint and self.match_hint:
+            raise ValueError("slot_hint and match_hint are two ways to point a drone at its own formation "
+                             "point; choose one")
+
 
 def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
     """Orthogonal weights with an explicit gain, zero bias — the ONE init helper (CleanRL style).
@@ -74,11 +81,6 @@ class FormationModel(nn.Module):
     def __init__(self, n_max: int, config: ModelConfig | None = None):
         super().__init__()
         self.n_max, self.config = n_max, config or ModelConfig()
-        if self.config.match_frame not in ("destination", "centroid"):
-            raise ValueError(f"match_frame must be 'destination' or 'centroid', got {self.config.match_frame!r}")
-        if self.config.slot_hint and self.config.match_hint:
-            raise ValueError("slot_hint and match_hint are two ways to point a drone at its own formation "
-                             "point; choose one")
         relayed = bool(self.config.relay_rank) or bool(self.config.relay_map)
         self.relay = self.uses_messages and (relayed or self.relay_only)
         self.relay_kind = "map" if self.config.relay_map else "rank"
@@ -124,25 +126,26 @@ class FormationModel(nn.Module):
             rank, size, _ = self._relayed(obs, agent_index)
             parts += [nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act,
                       nn.functional.one_hot(size - 1, self.n_max).to(own.dtype) * act]
-        if self.config.slot_hint:
-            if not self.relay:  # without messages: the local rank (above) and the visible count
-                size = obs.visible.sum(-1) + 1
-            error = obs.own[..., :2] - self.slot_table[size, rank]  # own position - own slot at the destination
-            parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
-        if self.config.match_hint:
-            point = obs.own_point if obs.own_point is not None else self.own_point(obs, agent_index)
-            error = obs.own[..., :2] - point
+        if self.config.slot_hint or self.config.match_hint:
+            if self.config.slot_hint:  # the rank above: relayed, or the local one without messages
+                point = self.slot_table[self._swarm_size(obs, agent_index), rank]
+            else:
+                point = obs.own_point if obs.own_point is not None else self.own_point(obs, agent_index)
+            error = obs.own[..., :2] - point  # own position - own point at the destination
             parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
         return torch.cat(parts, dim=-1)
 
+    def _swarm_size(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, A)`` the swarm size a drone estimates: relayed with the relay, else itself plus its
+        visible neighbours."""
+        if self.relay:
+            return self._relayed(obs, agent_index)[1]
+        return (obs.visible.sum(-1) + 1).clamp(max=self.n_max)
+
     def own_point(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
         """``match_hint``: each drone's own formation point ``(B, A, 2)`` relative to the destination
-        (``matched_point``) for the swarm size it estimates — the relayed size with the relay,
-        else itself plus its visible neighbours."""
-        if self.relay:
-            size = self._relayed(obs, agent_index)[1]
-        else:
-            size = (obs.visible.sum(-1) + 1).clamp(max=self.n_max)
+        (``matched_point``) for the swarm size it estimates."""
+        size = self._swarm_size(obs, agent_index)
         return matched_point(obs, self.match_targets[size], self.match_valid[size],
                              centroid=self.config.match_frame == "centroid")
 
