@@ -62,9 +62,22 @@ def test_table2_smoke(tmp_path):
     assert row[0].startswith("n,") and row[1].startswith("5,")
     assert (runs / "hd_n5" / "policy.pt").exists() and (runs / "ptp_n5" / "policy.pt").exists()
     assert "New contacts per episode" in text and "hd_contacts" in row[0]
+    # each metric trained with its model of the recipe (presets/table2.toml)
+    from consdecaf.policy import load_policy
+    hd, ptp = load_policy(runs / "hd_n5" / "policy.pt"), load_policy(runs / "ptp_n5" / "policy.pt")
+    assert hd.model.config.match_hint and hd.model.config.relay_map and not hd.model.config.agent_id
+    assert ptp.model.config.agent_id and not ptp.model.config.match_hint
+    assert hd.env_config["local_collision"] == ptp.env_config["local_collision"] == 4.0
     # a second run reuses the trained policies, here behind the separation guard
     assert main(args[:-8] + ["--no-train", "--guard", "0.4"]) == 0
     assert (out / "table2.md").read_text().startswith("Every policy flown behind the separation guard keeping 0.4 m")
+
+
+def test_table2_bad_metrics_is_one_line(tmp_path, capsys):
+    assert main(["experiment", "table2", "--metrics", "hd,slots", "--runs-dir", str(tmp_path), "--no-train",
+                 "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--metrics must be" in err[0] and not (tmp_path / "out").exists()
 
 
 def test_table2_bad_guard_is_one_line(tmp_path, capsys):

@@ -243,3 +243,32 @@ def test_relay_map_model_in_flight_matches_the_swarm_batch():
                 single = model(obs.select((slice(1, 2), slice(i, i + 1))), torch.tensor([[i]]))
                 torch.testing.assert_close(single[1][0, 0], message[1, i], atol=1e-5, rtol=1e-5)
                 torch.testing.assert_close(single[0][0, 0], mean[1, i], atol=1e-5, rtol=1e-5)
+
+
+def test_size_from_the_map_never_overcounts_a_moving_swarm_where_the_rank_relay_does():
+    """Drones flying from their spawn to the shape reorder along x + 0.3 y every step; the rank relay
+    orders by stale ranks and then overcounts the swarm (so a match hint would target the wrong
+    shape), the flooded map counts ids and cannot (docs/results/table2_map/README.md)."""
+    from consdecaf.formations import formation
+    from consdecaf.models.base import map_channels, relay_consensus, relay_map
+
+    gen = torch.Generator().manual_seed(3)
+    B, n, steps = 200, 7, 30
+    start = (torch.rand(B, n, 2, generator=gen) * 2 - 1) * 2.0
+    goal = formation(n)[torch.argsort(torch.rand(B, n, generator=gen), dim=-1)]
+    active = torch.ones(B, n, dtype=torch.bool)
+    ids = torch.arange(n).expand(B, n)
+    sent_map, sent_rank = torch.zeros(B, n, map_channels(8)), torch.zeros(B, n, 2)
+    over_map = over_rank = 0
+    for t in range(steps):
+        pos = start + (goal - start) * min(1.0, (t + 1) / 20)
+        obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 3.0, n_max=8, messages=sent_map)
+        _, size, table = relay_map(obs, 0, 8, ids)
+        sent_map = table.flatten(-2)
+        over_map += int((size > n).sum())
+        obs = build_observation(pos, torch.zeros_like(pos), active, DEST, 3.0, n_max=8, messages=sent_rank)
+        r, s = relay_consensus(obs, 0, 8)
+        sent_rank = torch.stack([r, s], dim=-1).float()
+        over_rank += int((s > n).sum())
+    assert over_map == 0 and torch.all(size == n)  # formed at the end: every drone counts all seven
+    assert over_rank > 0

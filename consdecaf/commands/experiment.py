@@ -11,8 +11,12 @@ def register(sub) -> None:
     t2.add_argument("--sizes", default="5,6,7,8", help="swarm sizes (default 5,6,7,8)")
     t2.add_argument("--runs-dir", default="runs/table2", help="where training runs live (reused if present)")
     t2.add_argument("--out", default="docs/results", help="where table2.csv and table2.md go")
-    t2.add_argument("--updates", type=int, default=400, help="PPO updates per training run")
-    t2.add_argument("--time-budget", type=float, default=300.0, help="wall-clock seconds per training run (0 = none)")
+    t2.add_argument("--metrics", default="hd,ptp", help="formation metrics (default hd,ptp; one at a time lets two "
+                    "processes train side by side into the same --runs-dir)")
+    t2.add_argument("--updates", type=int, default=None,
+                    help="PPO updates per training run (default: the recipe's, training/experiments/presets/table2.toml)")
+    t2.add_argument("--time-budget", type=float, default=None,
+                    help="wall-clock seconds per training run, 0 = none (default: the recipe's 600)")
     t2.add_argument("--episodes", type=int, default=50, help="evaluation episodes (paper: 50)")
     t2.add_argument("--seed", type=int, default=0)
     t2.add_argument("--no-train", action="store_true", help="only evaluate existing runs")
@@ -66,11 +70,14 @@ def _table2(args) -> int:
         sizes = tuple(int(s) for s in args.sizes.split(","))
     except ValueError:
         raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
+    metrics = tuple(m.strip() for m in args.metrics.split(","))
+    if not metrics or any(m not in ("hd", "ptp") for m in metrics):
+        raise CliError(f"--metrics must be hd, ptp or hd,ptp, got {args.metrics!r}")
     from consdecaf.safety import guard_option
 
     guard = guard_option(args.guard)
     try:
-        run_table2(args.runs_dir, args.out, sizes, updates=args.updates, time_budget_s=args.time_budget,
+        run_table2(args.runs_dir, args.out, sizes, metrics, updates=args.updates, time_budget_s=args.time_budget,
                    episodes=args.episodes, seed=args.seed, train=not args.no_train, overrides=_parse_set(args.set),
                    guard=guard)
     except (ConfigError, PolicyError, FileNotFoundError) as exc:

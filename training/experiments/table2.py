@@ -1,21 +1,24 @@
 """Table II: formation cost of Hausdorff (HD) vs point-to-point (PTP) rewards, with the oracle bound.
 
-For each swarm size n and formation metric, a plain MAPPO policy is trained (or loaded from an
-earlier run of this experiment) at ``delta_obs`` = 3 m and flown for 50 evaluation episodes. We
-report, as the paper does, the average moving distance per agent and the time steps until the
-formation is formed, and add a third row the paper lacks: the centralized oracle bound
-(``consdecaf.metrics.oracle_bound``) on the same initial positions — the mean move per drone of the
-assignment that minimises the largest move, and the rest-to-rest steps of that move under the
-acceleration limit — so each learned number has a "how far from perfect" ratio beside it.
+For each swarm size n and formation metric, a policy is trained (or loaded from an earlier run of
+this experiment) at ``delta_obs`` = 3 m with the recipe of ``presets/table2.toml`` and flown for 50
+evaluation episodes. We report, as the paper does, the average moving distance per agent and the
+time steps until the formation is formed, and add a third row the paper lacks: the centralized
+oracle bound (``consdecaf.metrics.oracle_bound``) on the same initial positions — the mean move per
+drone of the assignment that minimises the largest move, and the rest-to-rest steps of that move
+under the acceleration limit — so each learned number has a "how far from perfect" ratio beside it.
 
-Scenario choices (ours, documented in docs/results/table2.md):
+Scenario choices (ours; how they came about: docs/results/table2*.md and table2*/README.md):
 * The table measures forming, not travelling: the destination is the spawn centre (0, 0), so the
   distance flown is formation cost only and comparable with the oracle's pure formation move.
-* Each metric gets the symmetry breaker it needs. Under PTP an agent must know which slot is its
-  own, so it gets its one-hot slot index (``ModelConfig.agent_id``; slot k of the shape is drone
-  k's). Under HD no slot is assigned; agents only need to agree, and they get the one-hot of their
-  local rank (``ModelConfig.rank_feature``). With the slot index instead, HD policies did not
-  form within the same budget (final HD 0.84 / 0.91 / 1.38 m for n = 5 / 6 / 7 after 5 minutes).
+* Both metrics get per-agent credit (``EnvConfig.local_reward``: HD, each drone's distance to its
+  nearest point; PTP, to its own slot) and the separation charge (``local_collision``,
+  ``proximity_radius``), so neither learns by flying through the other drones.
+* Each metric gets the symmetry breaker it needs (``METRIC_MODEL``). Under PTP an agent must know
+  which slot is its own, so it gets its one-hot slot index (``ModelConfig.agent_id``). Under HD no
+  slot is assigned: each drone solves the min-sum matching of itself and the drones it sees to the
+  shape's points (``ModelConfig.match_hint``) for the swarm size it counts on the flooded map its
+  messages carry (``ModelConfig.relay_map``).
 * Distance and time are averaged over the episodes that formed (HD or PTP under ``formed_tol``);
   the share that formed is reported beside them, and each ratio to the oracle uses the oracle on
   those same episodes.
@@ -43,16 +46,34 @@ PAPER = {  # paper Table II: (distance, time) for PTP and HD, n = 5..8
 }
 
 
-def train_config(n: int, metric: str, run_dir: Path, updates: int, time_budget_s: float, seed: int,
-                 overrides: dict | None = None):
-    from training.config import config_from_dict
+PRESET = Path(__file__).parent / "presets" / "table2.toml"
 
-    data = {"algo": "mappo", "seed": seed, "updates": updates, "time_budget_s": time_budget_s,
-            "out": str(run_dir), "eval_every": 10, "eval_episodes": 50,
-            "env": {"agents": [n, n], "metric": metric, "delta_obs": 3.0, "destination": [0.0, 0.0]},
-            # each metric's symmetry breaker: PTP needs the drone's slot index (its assignment);
-            # HD needs only agreement on who goes where: the local rank (no index, no assignment)
-            "model": {"agent_id": metric == "ptp", "rank_feature": metric == "hd"}}
+#: each metric's model: the symmetry breaker it needs (docs/results/table2_map/README.md)
+METRIC_MODEL = {
+    # HD: no slot is assigned; each drone solves the matching of what it sees to the shape's
+    # points for the swarm size its flooded map counts (match hint + relay_map)
+    "hd": ("mappo_relay", {"relay_map": True, "relay_rank": False, "match_hint": True}),
+    # PTP: a drone must know its slot: its one-hot slot index (slot k of the shape is drone k's)
+    "ptp": ("mappo", {"agent_id": True, "relay_rank": False}),
+}
+
+
+def train_config(n: int, metric: str, run_dir: Path, updates: int | None, time_budget_s: float | None,
+                 seed: int, overrides: dict | None = None):
+    """The training config of one Table II run: ``presets/table2.toml`` with the swarm size,
+    ``metric``'s model (``METRIC_MODEL``), the seed and ``overrides`` (``section.field`` keys);
+    ``updates`` / ``time_budget_s`` of None keep the preset's."""
+    from training.config import config_from_dict, load_toml
+
+    data = load_toml(PRESET)
+    algo, model = METRIC_MODEL[metric]
+    data.update({"algo": algo, "seed": seed, "out": str(run_dir)})
+    data["env"].update({"agents": [n, n], "metric": metric})
+    data["model"].update(model)
+    if updates is not None:
+        data["updates"] = updates
+    if time_budget_s is not None:
+        data["time_budget_s"] = time_budget_s
     for key, value in (overrides or {}).items():
         section, _, name = key.rpartition(".")
         (data.setdefault(section, {}) if section else data)[name] = value
@@ -80,10 +101,10 @@ def formation_cost(policy, env_config: EnvConfig, n: int, episodes: int, seed: i
             "oracle_largest_move": float(oracle["distance"].mean())}
 
 
-def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "ptp"), updates: int = 400,
-               time_budget_s: float = 300.0, episodes: int = 50, seed: int = 0, train: bool = True,
+def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "ptp"), updates: int | None = None,
+               time_budget_s: float | None = None, episodes: int = 50, seed: int = 0, train: bool = True,
                overrides: dict | None = None, progress_bar: bool = True, log=print, guard=None) -> list[dict]:
-    """Train (or reuse) one MAPPO policy per (n, metric), evaluate (behind ``guard``, a
+    """Train (or reuse) one policy per (n, metric) (``train_config``), evaluate (behind ``guard``, a
     ``consdecaf.safety.SeparationGuard``, when given), write CSV + Markdown."""
     from training.train import train as train_run
 
@@ -97,7 +118,7 @@ def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "
                 if not train:
                     raise FileNotFoundError(f"{policy_path} missing (run without --no-train to train it)")
                 cfg = train_config(n, metric, run_dir, updates, time_budget_s, seed, overrides)
-                log(f"training MAPPO with the {metric.upper()} reward for n={n} -> {run_dir}")
+                log(f"training {cfg.algo} with the {metric.upper()} reward for n={n} -> {run_dir}")
                 train_run(cfg, progress_bar=progress_bar, command=f"consdecaf experiment table2 (n={n}, {metric})")
             policy = load_policy(policy_path)
             policy.guard = guard
