@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from consdecaf.models import ModelConfig, build_model
@@ -160,8 +161,6 @@ def test_slot_hint_is_zero_exactly_when_every_drone_is_at_its_slot():
 
 
 def test_slot_hint_without_messages_uses_the_local_rank_and_a_mismatched_spacing_is_refused():
-    import pytest
-
     from consdecaf.formations import formation
     from training.config import ConfigError, TrainConfig
 
@@ -225,12 +224,14 @@ def test_relay_map_forgets_a_dropped_drone_and_silence_knows_only_itself():
     assert torch.equal(rank[0, keep], _global_rank(pos[:, keep])[0])
 
 
-def test_relay_map_model_in_flight_matches_the_swarm_batch():
+@pytest.mark.parametrize("hint", ["slot_hint", "match_hint"])
+def test_relay_map_model_in_flight_matches_the_swarm_batch(hint):
     """A drone in flight passes its own id (``agent_index``); with it, one drone's forward equals its
-    row of the swarm batch, message (the map) included."""
+    row of the swarm batch, message (the map) included — with either hint (Table II's HD policies
+    relay the map and use the match hint)."""
     from consdecaf.formations import formation
 
-    cfg = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2, relay_map=True, slot_hint=True)
+    cfg = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2, relay_map=True, **{hint: True})
     for name in ("consmac", "mappo_relay"):
         model = build_model(name, 8, cfg)
         assert model.message_size == model.learned_size + 24
