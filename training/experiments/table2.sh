@@ -2,7 +2,7 @@
 # Table II as recorded in docs/results/table2.md (one core, ~45 min), with the experiment's recipe of
 # that time (plain MAPPO, local rank for HD): run it from commit 5d06f58 or earlier. Since then
 # `consdecaf experiment table2` trains presets/table2.toml (docs/results/table2_map/README.md).
-cd /work/main
+cd "$(dirname "$0")/../.."  # the repository root
 consdecaf experiment table2 --runs-dir runs/table2 --out docs/results --time-budget 300 --updates 100000 \
   --set env.accel_limit=2.0 --set model.hidden=128 --set lr=3e-4 --set epochs=5 --set minibatches=4 \
   --set sigma_mode='"learned"' --set sigma_start=0.5 --set num_envs=64
