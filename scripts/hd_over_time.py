@@ -9,7 +9,7 @@ Two views, both over the evaluation protocol's episodes (``training.experiments.
   quantiles of the recovery steps of the others (docs/results/distill_spawn.md).
 
     python scripts/hd_over_time.py runs/s14/table2_safe/hd_n7/policy.pt --episodes 50 --seed 0
-    python scripts/hd_over_time.py runs/s16/table2_match/hd_n7/policy.pt --match-step 40
+    python scripts/hd_over_time.py runs/s16/table2_match/hd_n7/policy.pt --match-step 40 --size
     python scripts/hd_over_time.py consdecaf/policies/student_dagger_5to8.pt --dropout --episodes 200
 """
 
@@ -36,6 +36,9 @@ def main() -> int:
     p.add_argument("--match-step", type=int, default=0, metavar="T",
                    help="policies with the match hint: at step T, in the episodes not formed by then, do the drones "
                         "hold distinct points, and how far are the two farthest from theirs")
+    p.add_argument("--size", action="store_true",
+                   help="at each step above, the share of drones whose swarm-size estimate (the one the slot and match "
+                        "hints use) is over or under the true size (docs/results/table2_map/README.md)")
     args = p.parse_args()
     policy = load_policy(args.policy)
     if args.dropout:
@@ -72,21 +75,48 @@ def main() -> int:
               + " / ".join(f"{v:.1f}" for v in fq.tolist()))
     if args.match_step:
         match_points(policy, cfg, args.episodes, seed, n, args.match_step, formed_at)
+    if args.size:
+        size_estimates(policy, cfg, args.episodes, seed, n)
     return 0
+
+
+def fly(policy, cfg, episodes, seed, n, steps, each=None):
+    """The evaluation protocol's episodes (as ``run_episodes``) flown for ``steps`` steps, calling
+    ``each(t, obs)`` on the observation of every step t = 0 .. steps - 1; returns ``(env, obs)``
+    after the last."""
+    from training.env import FormationEnv
+    from training.evaluate import evaluation_config
+
+    env = FormationEnv(evaluation_config(cfg), num_envs=episodes, seed=seed)
+    obs = env.reset(n_agents=n)
+    for t in range(steps):
+        if each is not None:
+            each(t, obs)
+        accel, message, _, _ = policy.forward(obs)
+        obs, *_ = env.step(accel, message)
+    return env, obs
+
+
+def size_estimates(policy, cfg, episodes, seed, n) -> None:
+    """``--size``: how often the drones' swarm-size estimate is wrong, step by step."""
+    steps = [t for t in (0,) + STEPS if t < cfg.episode_length]
+    rows = []
+
+    def count(t, obs):
+        if t in steps:
+            with torch.no_grad():
+                size = policy.model._swarm_size(obs)[:, :n]
+            rows.append(f"{t}: {float((size > n).float().mean()):.0%} over / {float((size < n).float().mean()):.0%} under")
+
+    fly(policy, cfg, episodes, seed, n, steps[-1] + 1, count)
+    print(f"swarm-size estimate of the {n} drones, share over / under {n} at step:\n  " + "  ".join(rows))
 
 
 def match_points(policy, cfg, episodes, seed, n, step, formed_at) -> None:
     """The match-hint diagnosis of ``--match-step`` (the same episodes as ``run_episodes``)."""
-    from training.env import FormationEnv
-    from training.evaluate import evaluation_config
-
     if not policy.model.config.match_hint:
         raise SystemExit("--match-step: this policy has no match hint")
-    env = FormationEnv(evaluation_config(cfg), num_envs=episodes, seed=seed)
-    obs = env.reset(n_agents=n)
-    for _ in range(step):
-        accel, message, _, _ = policy.forward(obs)
-        obs, *_ = env.step(accel, message)
+    env, obs = fly(policy, cfg, episodes, seed, n, step)
     with torch.no_grad():
         points = policy.model.own_point(obs)[:, :n]
     late = (formed_at < 0) | (formed_at > step)

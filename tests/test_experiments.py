@@ -125,3 +125,25 @@ def test_bundled_policy_reproduces_its_recorded_evaluation(name):
     assert math.isclose(now["final_hd"], recorded["final_hd"], rel_tol=0.1)
     assert abs(now["collisions"] - recorded["collisions"]) <= 0.1 + 1e-6
     assert math.isclose(now["return"], recorded["return"], rel_tol=0.01)
+
+
+def test_hd_over_time_size_and_match_diagnosis_run_on_a_map_policy(tmp_path, capsys, monkeypatch):
+    """`scripts/hd_over_time.py --size --match-step` (the Table II diagnosis): a map-relaying policy
+    with the match hint never overcounts the swarm, and the match report prints."""
+    import runpy
+    import sys
+
+    cfg = ModelConfig(hidden=16, message_size=8, distance_code=4, heads=2, relay_map=True, match_hint=True)
+    torch.manual_seed(0)
+    path = tmp_path / "map.pt"
+    save_policy(path, build_model("mappo_relay", 8, cfg), "mappo_relay",
+                asdict(EnvConfig(agents=(7, 7), delta_obs=3.0, episode_length=30)), action_scale=2.0)
+    monkeypatch.setattr(sys, "argv", ["hd_over_time.py", str(path), "--episodes", "3", "--size", "--match-step", "5"])
+    with pytest.raises(SystemExit) as done:
+        runpy.run_path("scripts/hd_over_time.py", run_name="__main__")
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert "step 5:" in out and "swarm-size estimate of the 7 drones" in out
+    sizes = out.split("share over / under 7 at step:")[1].split()
+    assert sizes[sizes.index("5:") + 1] == "0%"  # over, at step 5 and after
+    assert all(sizes[i + 1] == "0%" for i, w in enumerate(sizes) if w.endswith(":") and w != "0:")

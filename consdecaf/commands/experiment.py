@@ -71,7 +71,7 @@ def _table2(args) -> int:
     except ValueError:
         raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
     metrics = tuple(m.strip() for m in args.metrics.split(","))
-    if not metrics or any(m not in ("hd", "ptp") for m in metrics):
+    if any(m not in ("hd", "ptp") for m in metrics):
         raise CliError(f"--metrics must be hd, ptp or hd,ptp, got {args.metrics!r}")
     from consdecaf.safety import guard_option
 
