@@ -47,6 +47,10 @@ class Observation:
     #: ``(B, A, 2)`` each drone's own formation point for a model's ``match_hint``, when already
     #: solved (a rollout stores it so that the update does not solve the same matchings again)
     own_point: torch.Tensor | None = None
+    #: what a model computes from this observation alone, before any weight, keyed by name
+    #: (``FormationModel.precompute``: the encoded ``o_i`` and the relayed rank, size and channels),
+    #: when a training update has computed it once for a whole batch; it is the model's, not the drone's
+    derived: dict[str, torch.Tensor] | None = None
 
     def flat(self) -> torch.Tensor:
         """The observation vector ``o_i`` ``(B, A, 4 + 6K)`` fed to the networks' MLPs."""
@@ -57,7 +61,21 @@ class Observation:
         out = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            out[f.name] = None if value is None or f.name == "global_obs" else value[index]
+            if f.name == "derived":
+                out[f.name] = None if value is None else {k: v[index] for k, v in value.items()}
+            else:
+                out[f.name] = None if value is None or f.name == "global_obs" else value[index]
+        return Observation(**out)
+
+    def rows(self, index: torch.Tensor) -> "Observation":
+        """The batch rows ``index`` (whole swarms, so ``global_obs`` too): a training minibatch."""
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, dict):
+                out[f.name] = {k: v[index] for k, v in value.items()}
+            else:
+                out[f.name] = None if value is None else value[index]
         return Observation(**out)
 
 

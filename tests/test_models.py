@@ -145,3 +145,50 @@ def test_float16_policy_file_loads_close(tmp_path):
     policy = load_policy(tmp_path / "p16.pt")
     with torch.no_grad():
         torch.testing.assert_close(model(obs)[0], policy.model(obs)[0], atol=2e-3, rtol=1e-2)
+
+
+@pytest.mark.parametrize("extra", [{}, {"relay_rank": True}, {"relay_map": True, "match_hint": True}],
+                         ids=["plain", "relay_rank", "relay_map_match_hint"])
+@pytest.mark.parametrize("name", list(MODELS))
+def test_precomputed_inputs_give_the_same_outputs(name, extra):
+    """The PPO update precomputes the weight-free inputs of a whole batch once (``precompute``) and
+    slices minibatches off it (``Observation.rows``); the forward must not see the difference."""
+    model = _fresh(name, **extra)
+    obs = swarm_obs(model, num_envs=4, delta_obs=1.5)
+    pre = model.precompute(obs)
+    assert pre.derived is not None and "features" in pre.derived
+    rows = torch.tensor([3, 1])
+    with torch.no_grad():
+        for whole, part in ((model(obs), model(pre)), (model(obs.rows(rows)), model(pre.rows(rows)))):
+            for a, b in zip(whole, part):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_swarm_attention_equals_the_per_receiver_attention():
+    """ConsMAC attends over whole swarms with batched matmuls in training (``_attend_swarms``); the
+    per-receiver form over each agent's K neighbour tokens must give the same ``h``, gradients too."""
+    import consdecaf.models.consmac as consmac
+
+    model = _fresh("consmac")
+    obs = swarm_obs(model, n_agents=5, num_envs=3, delta_obs=1.5)
+    assert consmac.whole_swarms(obs) and (~obs.visible & obs.active.unsqueeze(-1)).any()
+    outputs = []
+    for swarm_path in (True, False):
+        model.zero_grad()
+        mem = torch.randn(3, N_MAX, model.learned_size, generator=torch.Generator().manual_seed(2))
+        original = consmac.whole_swarms
+        consmac.whole_swarms = lambda o: swarm_path  # noqa: E731
+        try:
+            h = model._attend(obs, mem)
+        finally:
+            consmac.whole_swarms = original
+        (h * torch.arange(h.numel()).view_as(h).sin()).sum().backward()
+        params = [*model.attention.parameters(), *model.distance_encoder.parameters()]
+        outputs.append((h.detach(), [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in params]))
+    (h1, g1), (h2, g2) = outputs
+    active = obs.active.flatten()
+    torch.testing.assert_close(h1[active], h2[active], atol=1e-5, rtol=1e-5)
+    for a, b in zip(g1, g2):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

@@ -111,7 +111,9 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
     else:
         old_values, targets = values, returns
     flat = lambda x: x.flatten(0, 1)  # noqa: E731
-    obs = {k: flat(steps[k]) for k in (*OBS_FIELDS, "own_point") if k in steps}
+    # the whole batch's messages gathered and its weight-free inputs computed once, not per minibatch
+    obs = model.precompute(observation_from({k: flat(steps[k]) for k in (*OBS_FIELDS, "own_point") if k in steps},
+                                            model.message_size))
     state, actions, old_logprobs = flat(steps["state"]), flat(steps["actions"]), flat(steps["logprobs"])
     advantages, targets, old_values = flat(advantages), flat(targets), flat(old_values)
 
@@ -124,7 +126,7 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
         order = torch.randperm(N, generator=generator, device="cpu").to(state.device)
         for start in range(0, N - size + 1, size):
             idx = order[start:start + size]
-            mb_obs = observation_from({k: v[idx] for k, v in obs.items()}, model.message_size)
+            mb_obs = obs.rows(idx)
             active = mb_obs.active
             mean, _, _, estimate = model(mb_obs)
             dist = torch.distributions.Normal(mean, sigma_fn())

@@ -9,7 +9,7 @@ also exactly what a single drone in flight runs with ``B = A = 1``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -106,10 +106,35 @@ class FormationModel(nn.Module):
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
         self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
+    def precompute(self, obs: Observation) -> Observation:
+        """``obs`` with ``derived`` filled: everything the forward computes from the observation
+        alone — the encoded ``o_i`` and, with a relay, the rank, size and channels to send — so that
+        a PPO update, which runs the same batch through the network ``epochs x minibatches`` times,
+        computes it once (``Observation.rows`` slices it with the minibatch). The forward's outputs
+        are the same with or without it; ``agent_index`` is the slot, as in training.
+
+        A batch of whole swarms (``whole_swarms``) also drops ``messages``, the copies each agent
+        received: the models read them off their senders' ``own_message`` rows, and what else
+        needs them (the relay) is in ``derived``, so a minibatch need not slice them."""
+        with torch.no_grad():
+            derived = {}
+            if self.relay:
+                rank, size, channels = self._relayed(obs)
+                self._relay_cache = None
+                derived.update(rank=rank, size=size, channels=channels)
+            derived["features"] = self.encode_observation(replace(obs, derived=derived or None))
+            if whole_swarms(obs):
+                if self.learned_size:
+                    derived["sees"], derived["pair_distance"] = self.swarm_pairs(obs)
+                return replace(obs, derived=derived, messages=None)
+        return replace(obs, derived=derived)
+
     def encode_observation(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
         """``o_i (B, A, obs_size)``: own state and visible neighbours (padding rows forced to zero so
         what is not visible cannot leak in), scaled; plus the one-hot slot index when configured.
         ``agent_index (B, A)`` overrides the slot index (a single drone in flight passes its own)."""
+        if agent_index is None and obs.derived is not None and "features" in obs.derived:
+            return obs.derived["features"]
         act = obs.active.unsqueeze(-1).to(obs.own.dtype)
         own = obs.own * self.own_scale * act
         nbr = obs.neighbours * self.neighbour_scale * obs.visible.unsqueeze(-1).to(obs.own.dtype)
@@ -154,6 +179,8 @@ class FormationModel(nn.Module):
         ``relay_map``), computed once per forward: ``encode_observation`` needs rank and size for
         the one-hots and ``finish`` the channels to send. The cache is matched by the identity of
         ``obs`` and dropped by ``finish``, so it never outlives one forward."""
+        if agent_index is None and obs.derived is not None and "channels" in obs.derived:
+            return obs.derived["rank"], obs.derived["size"], obs.derived["channels"]
         cached = getattr(self, "_relay_cache", None)
         if cached is not None and cached[0] is obs:
             return cached[1]
@@ -173,12 +200,12 @@ class FormationModel(nn.Module):
         """``(own_message (B, A, M), neighbour messages (B, A, K, M))``, invisible rows zeroed."""
         B, A = obs.active.shape
         K, M = self.n_max - 1, self.learned_size
-        if obs.messages is None:  # first step, or a caller that sends none: silence
-            zeros = obs.own.new_zeros(B, A, M)
-            return zeros, obs.own.new_zeros(B, A, K, M)
-        vis = obs.visible.unsqueeze(-1).to(obs.messages.dtype)
+        # None: the first step, or a caller that sends none: silence
         own = obs.own_message[..., :M] if obs.own_message is not None else obs.own.new_zeros(B, A, M)
-        return own * obs.active.unsqueeze(-1).to(obs.own.dtype), obs.messages[..., :M] * vis
+        own = own * obs.active.unsqueeze(-1).to(obs.own.dtype)
+        if obs.messages is None:
+            return own, obs.own.new_zeros(B, A, K, M)
+        return own, obs.messages[..., :M] * obs.visible.unsqueeze(-1).to(obs.messages.dtype)
 
     def project_received(self, obs: Observation, weight: torch.Tensor) -> torch.Tensor:
         """``F.linear(received neighbour messages, weight)`` ``(B, A, K, out)``.
@@ -187,14 +214,27 @@ class FormationModel(nn.Module):
         gathered for its receivers — the same numbers as projecting each received copy, K times
         cheaper. A single drone (flight) projects the copies it received."""
         B, A = obs.active.shape
-        if obs.messages is None:
-            return obs.own.new_zeros(B, A, self.n_max - 1, weight.shape[0])
-        if obs.own_message is not None and A > 1 and int(obs.neighbour_index.max()) < A:
+        if whole_swarms(obs):
             # no visibility multiply: the attention mask gives invisible keys exactly zero weight
             sent = nn.functional.linear(obs.own_message[..., :self.learned_size], weight)
             batch = torch.arange(B, device=sent.device).view(B, 1, 1)
             return sent[batch, obs.neighbour_index.clamp(min=0)]
+        if obs.messages is None:
+            return obs.own.new_zeros(B, A, self.n_max - 1, weight.shape[0])
         return nn.functional.linear(self.received_messages(obs)[1], weight)
+
+    def swarm_pairs(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(sees (B, A, A) bool, distance (B, A, A))`` over agent slots: ``sees[b, i, j]`` when
+        ``i`` sees neighbour ``j`` (never itself), at ``distance[b, i, j]`` (0 where not seen). The
+        neighbour lists of ``obs`` laid out by sender slot, for attention over whole swarms
+        (``whole_swarms``); from ``derived`` when precomputed."""
+        if obs.derived is not None and "sees" in obs.derived:
+            return obs.derived["sees"], obs.derived["pair_distance"]
+        B, A = obs.active.shape
+        index = torch.where(obs.visible, obs.neighbour_index, A)  # padding rows go to a spare column
+        sees = obs.visible.new_zeros(B, A, A + 1).scatter_(2, index, obs.visible)[..., :A]
+        distance = obs.distance.new_zeros(B, A, A + 1).scatter_(2, index, obs.distance)[..., :A]
+        return sees, distance
 
     def token_mask(self, obs: Observation) -> torch.Tensor:
         """``(B, A, 1 + K)`` keys the attention may look at: the agent itself and visible neighbours."""
@@ -402,6 +442,13 @@ def relay_map(obs: Observation, offset: int, n_max: int, agent_index: torch.Tens
     rank = (known & before & ~mine).sum(-1).clamp(0, n_max - 1)
     size = known.sum(-1).clamp(1, n_max)
     return rank, size, table
+
+
+def whole_swarms(obs: Observation) -> bool:
+    """Whether ``obs`` holds whole swarms (a training batch), every neighbour's message being its
+    sender's ``own_message`` row, rather than one drone and the copies it received (flight)."""
+    return (obs.own_message is not None and obs.active.shape[1] > 1
+            and int(obs.neighbour_index.max()) < obs.active.shape[1])
 
 
 def gather_senders(sent: torch.Tensor, neighbour_index: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,8 @@ from torch import nn
 
 from consdecaf.observation import Observation
 
-from .base import POLICY_GAIN, FormationModel, MaskedAttention, ModelConfig, consensus_loss, layer_init, mlp
+from .base import (POLICY_GAIN, FormationModel, MaskedAttention, ModelConfig, consensus_loss, layer_init, mlp,
+                   whole_swarms)
 
 
 class ConsMAC(FormationModel):
@@ -83,6 +84,8 @@ class ConsMAC(FormationModel):
             return w_m, (w_phi @ de.weight).squeeze(-1), w_phi @ de.bias + layer.bias  # W_m, s, c
 
         (qm, _, qc), (km, ks, _), (vm, vs, vc) = split(att.w_q), split(att.w_k), split(att.w_v)
+        if whole_swarms(obs):
+            return self._attend_swarms(obs, mem, qm, qc, km, ks, vm, vs, vc)
         q = (nn.functional.linear(mem, qm) + qc).view(N, 1, H, dh)  # own token, d = 0
         k = torch.cat([nn.functional.linear(mem, km).unsqueeze(2), self.project_received(obs, km)], dim=2)
         v = torch.cat([nn.functional.linear(mem, vm).unsqueeze(2), self.project_received(obs, vm)], dim=2)
@@ -93,6 +96,27 @@ class ConsMAC(FormationModel):
         out = (weights.unsqueeze(-1) * v.view(N, 1 + K, H, dh)).sum(1)  # (N, H, dh)
         out = out + (weights * d).sum(1).unsqueeze(-1) * vs.view(H, dh) + vc.view(H, dh)
         return att.w_o(out.reshape(N, H * dh))
+
+    def _attend_swarms(self, obs, mem, qm, qc, km, ks, vm, vs, vc) -> torch.Tensor:
+        """``_attend`` for a batch of whole swarms (training): the same numbers, computed as each
+        agent's own token plus a masked attention over every agent slot of its swarm
+        (``swarm_pairs``), with batched matmuls over ``(B, heads, A, A)`` instead of a gather of
+        every receiver's ``K`` neighbour keys and values."""
+        B, A, M = mem.shape
+        H, dh = self.attention.heads, self.attention.head_dim
+        sees, dist = self.swarm_pairs(obs)
+        heads = lambda x: x.view(B, A, H, dh).transpose(1, 2)  # noqa: E731  (B, H, A, dh)
+        q = heads(nn.functional.linear(mem, qm) + qc)
+        sent = obs.own_message[..., :M]  # what every sender sent: the neighbour tokens' messages
+        own_score = (q * heads(nn.functional.linear(mem, km))).sum(-1, keepdim=True)  # (B, H, A, 1), d = 0
+        dist = dist.unsqueeze(1)  # (B, 1, A, A)
+        scores = q @ heads(nn.functional.linear(sent, km)).transpose(-1, -2) + dist * (q @ ks.view(H, dh, 1))
+        scores = scores.masked_fill(~sees.unsqueeze(1), float("-inf"))
+        weights = torch.softmax(torch.cat([own_score, scores], dim=-1) / dh ** 0.5, dim=-1)  # (B, H, A, 1 + A)
+        own_w, nbr_w = weights[..., :1], weights[..., 1:]
+        out = own_w * heads(nn.functional.linear(mem, vm)) + nbr_w @ heads(nn.functional.linear(sent, vm))
+        out = out + (nbr_w * dist).sum(-1, keepdim=True) * vs.view(H, 1, dh) + vc.view(H, 1, dh)
+        return self.attention.w_o(out.transpose(1, 2).reshape(B * A, H * dh))
 
     def auxiliary_loss(self, global_estimate, obs):
         return None if global_estimate is None else consensus_loss(global_estimate, obs)
