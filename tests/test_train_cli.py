@@ -94,6 +94,25 @@ def test_plot_curves_writes_png(run_dir, tmp_path):
     assert out.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_plot_summary_reads_the_first_evaluation_at_the_threshold(tmp_path, capsys):
+    run = tmp_path / "consmac_s3"
+    run.mkdir()
+    (run / "config.toml").write_text('algo = "consmac"\nseed = 3\n')
+    rows = ["update,wall_s,return,eval_success,eval_collisions",
+            "10,60,-5,0.0,0.5", "15,90,-4,,", "20,120,-3,0.92,0.25", "30,180,-2,0.88,0.1", "35,210,-1,,"]
+    (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+    capsys.readouterr()
+    assert main(["plot", "summary", str(run)]) == 0
+    row = capsys.readouterr().out.strip().splitlines()[-1]
+    assert row == "| consmac_s3 | consmac | 3 | 35 | 3.5 | 20, 2.0 | 88%, 0.10 (update 30) |"
+    assert main(["plot", "summary", str(run), "--threshold", "0.95"]) == 0
+    assert "| never |" in capsys.readouterr().out
+    code = main(["plot", "summary", str(run), "--threshold", "90"])
+    assert "--threshold must be a success rate between 0 and 1" in one_error_line(capsys, code)
+    code = main(["plot", "summary", str(tmp_path / "missing")])
+    assert "no metrics.csv" in one_error_line(capsys, code)
+
+
 def test_policy_step_for_a_single_drone(run_dir):
     policy = load_policy(run_dir / "policy.pt")
     policy.reset()

@@ -100,3 +100,37 @@ def plot_curves(runs, out: str, metric: str = "eval_success", x: str = "wall_s",
         fig.savefig(out, dpi=120)
         plt.close(fig)
     return {k: len(v) for k, v in groups.items()}
+
+
+def run_summary(run: str | Path, threshold: float = 0.9) -> dict:
+    """What a results table reads off one run's ``metrics.csv``: updates and wall clock done, the
+    first evaluation at or above ``threshold`` success (update, minutes; None if never), and the
+    last evaluation's success and collisions."""
+    config, cols = read_run(run)
+    done = ~np.isnan(cols["eval_success"]) if "eval_success" in cols else np.zeros(len(cols["update"]), bool)
+    first = None
+    if done.any():
+        hit = np.flatnonzero(done & (np.nan_to_num(cols["eval_success"], nan=-1.0) >= threshold))
+        if hit.size:
+            first = {"update": int(cols["update"][hit[0]]), "minutes": float(cols["wall_s"][hit[0]] / 60.0)}
+    last = int(np.flatnonzero(done)[-1]) if done.any() else None
+    return {"run": str(run), "algo": config.get("algo", "?"), "seed": config.get("seed", "?"),
+            "updates": int(cols["update"][-1]), "minutes": float(cols["wall_s"][-1] / 60.0),
+            "first_at_threshold": first,
+            "last_eval": None if last is None else {"update": int(cols["update"][last]),
+                                                    "success": float(cols["eval_success"][last]),
+                                                    "collisions": float(cols["eval_collisions"][last])}}
+
+
+def summary_table(runs, threshold: float = 0.9) -> str:
+    """A markdown table of ``run_summary`` for every run."""
+    pct = f"{threshold:.0%}"
+    lines = [f"| run | algo | seed | updates | minutes | first eval ≥ {pct} (update, min) | last eval: success, collisions |",
+             "|---|---|---:|---:|---:|---|---|"]
+    for run in runs:
+        r = run_summary(run, threshold)
+        first = f"{r['first_at_threshold']['update']}, {r['first_at_threshold']['minutes']:.1f}" if r["first_at_threshold"] else "never"
+        last = (f"{r['last_eval']['success']:.0%}, {r['last_eval']['collisions']:.2f} (update {r['last_eval']['update']})"
+                if r["last_eval"] else "none")
+        lines.append(f"| {Path(run).name} | {r['algo']} | {r['seed']} | {r['updates']} | {r['minutes']:.1f} | {first} | {last} |")
+    return "\n".join(lines)

@@ -1,4 +1,5 @@
-"""``consdecaf plot curves RUN_DIR...``: learning curves, mean and spread over seeds, as PNG."""
+"""``consdecaf plot curves RUN_DIR...``: learning curves, mean and spread over seeds, as PNG;
+``consdecaf plot summary RUN_DIR...``: what a results table reads off the runs' metrics.csv."""
 
 from __future__ import annotations
 
@@ -18,6 +19,10 @@ def register(sub) -> None:
                         help="group runs by this config field, or several joined by commas (e.g. algo,local_reward); default algo; runs of one group are seeds")
     curves.add_argument("--title", default=None, help="figure title")
     curves.set_defaults(func=_run)
+    summary = what.add_parser("summary", help="a markdown table per run: updates, wall clock, first evaluation at a success threshold, last evaluation")
+    summary.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories written by `consdecaf train`")
+    summary.add_argument("--threshold", type=float, default=0.9, help="evaluation success to report the first hit of (default 0.9)")
+    summary.set_defaults(func=_summary)
 
 
 def _run(args) -> int:
@@ -28,4 +33,16 @@ def _run(args) -> int:
     except PlotError as exc:
         raise CliError(str(exc)) from None
     print(f"wrote {args.out}: " + ", ".join(f"{k} ({n} runs)" for k, n in groups.items()))
+    return 0
+
+
+def _summary(args) -> int:
+    from training.plots import PlotError, summary_table
+
+    if not 0.0 <= args.threshold <= 1.0:
+        raise CliError(f"--threshold must be a success rate between 0 and 1, got {args.threshold}")
+    try:
+        print(summary_table(args.runs, args.threshold))
+    except PlotError as exc:
+        raise CliError(str(exc)) from None
     return 0
