@@ -58,24 +58,22 @@ class Observation:
 
     def select(self, index) -> "Observation":
         """Index every per-agent field the same way (e.g. ``obs.select((0, 0))``)."""
-        out = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "derived":
-                out[f.name] = None if value is None else {k: v[index] for k, v in value.items()}
-            else:
-                out[f.name] = None if value is None or f.name == "global_obs" else value[index]
-        return Observation(**out)
+        return self._index(index, per_swarm=False)
 
     def rows(self, index: torch.Tensor) -> "Observation":
         """The batch rows ``index`` (whole swarms, so ``global_obs`` too): a training minibatch."""
+        return self._index(index, per_swarm=True)
+
+    def _index(self, index, per_swarm: bool) -> "Observation":
         out = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, dict):
+            if value is None or (f.name == "global_obs" and not per_swarm):
+                out[f.name] = None
+            elif isinstance(value, dict):
                 out[f.name] = {k: v[index] for k, v in value.items()}
             else:
-                out[f.name] = None if value is None else value[index]
+                out[f.name] = value[index]
         return Observation(**out)
 
 

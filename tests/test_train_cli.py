@@ -105,6 +105,9 @@ def test_plot_summary_reads_the_first_evaluation_at_the_threshold(tmp_path, caps
     assert main(["plot", "summary", str(run)]) == 0
     row = capsys.readouterr().out.strip().splitlines()[-1]
     assert row == "| consmac_s3 | consmac | 3 | 35 | 3.5 | 20, 2.0 | 88%, 0.10 (update 30) |"
+    (tmp_path / "kept_metrics.csv").write_text((run / "metrics.csv").read_text())  # a copy kept under docs/
+    assert main(["plot", "summary", str(tmp_path / "kept_metrics.csv")]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == "| kept | ? | ? | 35 | 3.5 | 20, 2.0 | 88%, 0.10 (update 30) |"
     assert main(["plot", "summary", str(run), "--threshold", "0.95"]) == 0
     assert "| never |" in capsys.readouterr().out
     code = main(["plot", "summary", str(run), "--threshold", "90"])

@@ -17,14 +17,16 @@ class PlotError(ValueError):
 
 
 def read_run(run: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
-    """``(config dict, {column: array})`` of one run directory."""
+    """``(config dict, {column: array})`` of one run directory, or of a bare ``metrics.csv`` copy
+    (e.g. one kept under docs/results; its config is then empty)."""
     run = Path(run)
-    if not (run / "metrics.csv").is_file():
+    csv_path = run if run.suffix == ".csv" else run / "metrics.csv"
+    if not csv_path.is_file():
         raise PlotError(f"{run}: no metrics.csv (is it a `consdecaf train --out` directory?)")
     config = {}
-    if (run / "config.toml").is_file():
-        config = tomllib.loads((run / "config.toml").read_text())
-    with open(run / "metrics.csv", newline="") as fh:
+    if (csv_path.parent / "config.toml").is_file() and csv_path.name == "metrics.csv":
+        config = tomllib.loads((csv_path.parent / "config.toml").read_text())
+    with open(csv_path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     if not rows:
         raise PlotError(f"{run}: metrics.csv has no rows yet")
@@ -107,13 +109,11 @@ def run_summary(run: str | Path, threshold: float = 0.9) -> dict:
     first evaluation at or above ``threshold`` success (update, minutes; None if never), and the
     last evaluation's success and collisions."""
     config, cols = read_run(run)
-    done = ~np.isnan(cols["eval_success"]) if "eval_success" in cols else np.zeros(len(cols["update"]), bool)
-    first = None
-    if done.any():
-        hit = np.flatnonzero(done & (np.nan_to_num(cols["eval_success"], nan=-1.0) >= threshold))
-        if hit.size:
-            first = {"update": int(cols["update"][hit[0]]), "minutes": float(cols["wall_s"][hit[0]] / 60.0)}
-    last = int(np.flatnonzero(done)[-1]) if done.any() else None
+    success = cols.get("eval_success", np.full(len(cols["update"]), np.nan))
+    hit = np.flatnonzero(success >= threshold)  # NaN (no evaluation that update) compares False
+    first = {"update": int(cols["update"][hit[0]]), "minutes": float(cols["wall_s"][hit[0]] / 60.0)} if hit.size else None
+    evaluated = np.flatnonzero(~np.isnan(success))
+    last = int(evaluated[-1]) if evaluated.size else None
     return {"run": str(run), "algo": config.get("algo", "?"), "seed": config.get("seed", "?"),
             "updates": int(cols["update"][-1]), "minutes": float(cols["wall_s"][-1] / 60.0),
             "first_at_threshold": first,
@@ -132,5 +132,6 @@ def summary_table(runs, threshold: float = 0.9) -> str:
         first = f"{r['first_at_threshold']['update']}, {r['first_at_threshold']['minutes']:.1f}" if r["first_at_threshold"] else "never"
         last = (f"{r['last_eval']['success']:.0%}, {r['last_eval']['collisions']:.2f} (update {r['last_eval']['update']})"
                 if r["last_eval"] else "none")
-        lines.append(f"| {Path(run).name} | {r['algo']} | {r['seed']} | {r['updates']} | {r['minutes']:.1f} | {first} | {last} |")
+        name = Path(run).name if Path(run).suffix != ".csv" else Path(run).name.removesuffix("_metrics.csv")
+        lines.append(f"| {name} | {r['algo']} | {r['seed']} | {r['updates']} | {r['minutes']:.1f} | {first} | {last} |")
     return "\n".join(lines)

@@ -1,0 +1,42 @@
+"""The results table of docs/results/n7_map.md ("After the update speed-up") from the files kept
+beside it: per run NAME, ``DIR/NAME_metrics.csv`` (``consdecaf train``) and
+``DIR/NAME_eval{,200,200_guard}.json`` (``consdecaf eval [--episodes 200] [--guard 0.4] --json``).
+
+    python scripts/results_table.py docs/results/n7_map/s18 consmac_map_s0 consmac_map_s1 ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from training.plots import run_summary
+
+
+def row(folder: Path, name: str) -> str:
+    e50, e200 = (json.loads((folder / f"{name}_eval{s}.json").read_text()) for s in ("", "200"))
+    guard_file = folder / f"{name}_eval200_guard.json"
+    guard = json.loads(guard_file.read_text()) if guard_file.is_file() else None
+    s = run_summary(folder / f"{name}_metrics.csv")
+    first = f"{s['first_at_threshold']['update']}, {s['first_at_threshold']['minutes']:.1f}" if s["first_at_threshold"] else "never"
+    g = f"{guard['success_rate']:.1%} / {guard['collisions']:.3f}" if guard else "–"
+    return (f"| {name} | {s['updates']:,} | {first} | {e50['success_rate']:.0%} / {e200['success_rate']:.1%} | "
+            f"{e50['collisions']:.2f} / {e200['collisions']:.3f} | {e200['time_to_form_s']:.1f} | "
+            f"{e200['distance_per_agent_m']:.1f} | {g} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("folder", type=Path)
+    parser.add_argument("names", nargs="+")
+    args = parser.parse_args()
+    print("| run (30 min) | updates | first eval ≥ 90 % (update, min) | success, 50 / 200 | contacts per episode, 50 / 200 "
+          "| time to form (s, 200) | distance per drone (m, 200) | guard 0.4 m, 200: success / contacts |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    for name in args.names:
+        print(row(args.folder, name))
+
+
+if __name__ == "__main__":
+    main()
