@@ -1,8 +1,9 @@
-"""The results table of docs/results/n7_map.md ("After the update speed-up") from the files kept
-beside it: per run NAME, ``DIR/NAME_metrics.csv`` (``consdecaf train``) and
+"""The results tables of docs/results/n7_map.md (stops 18 and 19) from the files kept beside
+them: per run NAME, ``DIR/NAME_metrics.csv`` (``consdecaf train``) and
 ``DIR/NAME_eval{,200,200_guard}.json`` (``consdecaf eval [--episodes 200] [--guard 0.4] --json``).
 
     python scripts/results_table.py docs/results/n7_map/s18 consmac_map_s0 consmac_map_s1 ...
+    python scripts/results_table.py docs/results/n7_map/s19 consmac_rp08_s0 mappo_rp08_s0 ...
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from training.plots import run_summary
+from training.plots import format_first, run_summary
 
 
 def row(folder: Path, name: str) -> str:
@@ -19,7 +20,7 @@ def row(folder: Path, name: str) -> str:
     guard_file = folder / f"{name}_eval200_guard.json"
     guard = json.loads(guard_file.read_text()) if guard_file.is_file() else None
     s = run_summary(folder / f"{name}_metrics.csv")
-    first = f"{s['first_at_threshold']['update']}, {s['first_at_threshold']['minutes']:.1f}" if s["first_at_threshold"] else "never"
+    first = format_first(s)
     g = f"{guard['success_rate']:.1%} / {guard['collisions']:.3f}" if guard else "–"
     return (f"| {name} | {s['updates']:,} | {first} | {e50['success_rate']:.0%} / {e200['success_rate']:.1%} | "
             f"{e50['collisions']:.2f} / {e200['collisions']:.3f} | {e200['time_to_form_s']:.1f} | "

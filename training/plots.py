@@ -122,6 +122,12 @@ def run_summary(run: str | Path, threshold: float = 0.9) -> dict:
                                                     "collisions": float(cols["eval_collisions"][last])}}
 
 
+def format_first(summary: dict) -> str:
+    """A ``run_summary``'s first evaluation at the threshold as "update, minutes", or "never"."""
+    hit = summary["first_at_threshold"]
+    return f"{hit['update']}, {hit['minutes']:.1f}" if hit else "never"
+
+
 def summary_table(runs, threshold: float = 0.9) -> str:
     """A markdown table of ``run_summary`` for every run."""
     pct = f"{threshold:.0%}"
@@ -129,7 +135,7 @@ def summary_table(runs, threshold: float = 0.9) -> str:
              "|---|---|---:|---:|---:|---|---|"]
     for run in runs:
         r = run_summary(run, threshold)
-        first = f"{r['first_at_threshold']['update']}, {r['first_at_threshold']['minutes']:.1f}" if r["first_at_threshold"] else "never"
+        first = format_first(r)
         last = (f"{r['last_eval']['success']:.0%}, {r['last_eval']['collisions']:.2f} (update {r['last_eval']['update']})"
                 if r["last_eval"] else "none")
         name = Path(run).name if Path(run).suffix != ".csv" else Path(run).name.removesuffix("_metrics.csv")
