@@ -141,3 +141,53 @@ def test_per_agent_critic_trains_and_ignores_inactive_slots():
         return torch.cat([p.detach().flatten() for p in [*model.parameters(), *critic.parameters()]])
 
     torch.testing.assert_close(run(False), run(True))
+
+
+def test_ce_epochs_fixes_the_ce_module_after_its_epochs_and_keeps_the_policy_inputs():
+    """``ce_epochs=1`` of 2: the CE parameters end where one epoch leaves them (the same first
+    epoch), the policy keeps training in the second, and the frozen ``h`` gives the same actions."""
+    from consdecaf.models import Critic, build_model
+    from training.env import FormationEnv
+    from training.rollout import OBS_FIELDS, collect, observation_from
+
+    base = dict(algo="consmac", num_envs=2, minibatches=2, lr=1e-2,
+                model=dict(hidden=8, message_size=8, distance_code=4, heads=2),
+                env=dict(n_max=4, agents=(3, 3), episode_length=4))
+
+    def run(epochs, ce_epochs):
+        cfg = TrainConfig(**base, epochs=epochs, ce_epochs=ce_epochs)
+        torch.manual_seed(0)
+        env = FormationEnv(cfg.env, num_envs=2, seed=0)
+        model, critic = build_model("consmac", 4, cfg.model), Critic(env.state_size, 8)
+        opt = torch.optim.Adam([*model.parameters(), *critic.parameters()], lr=cfg.lr)
+        steps, _ = collect(env, model, critic, torch.tensor(0.5), 1.0, 0.02)
+        log = mappo.update(model, critic, opt, steps, cfg, lambda: torch.tensor(0.5), None,
+                           torch.Generator().manual_seed(0))
+        flat = lambda ps: torch.cat([p.detach().flatten() for p in ps])  # noqa: E731
+        pe = [p for n, p in model.named_parameters() if n.split(".")[0] in ("observation_encoder", "weight_encoder", "executor")]
+        return flat(model.auxiliary_parameters()), flat(pe), log, model, steps
+
+    ce_one, pe_one, _, _, _ = run(1, 0)
+    ce_frozen, pe_frozen, log, model, steps = run(2, 1)
+    ce_all, _, _, _, _ = run(2, 0)
+    torch.testing.assert_close(ce_frozen, ce_one)
+    assert not torch.allclose(pe_frozen, pe_one)
+    assert not torch.allclose(ce_all, ce_one)
+    assert log["aux_loss"] > 0  # averaged over the minibatches that computed it
+
+    obs = model.precompute(observation_from({k: steps[k].flatten(0, 1) for k in OBS_FIELDS if k in steps},
+                                            model.message_size))
+    with torch.no_grad():
+        mean, message, h, estimate = model(obs)
+        mean_f, message_f, h_f, estimate_f = model(model.freeze_auxiliary(obs))
+    torch.testing.assert_close(mean_f, mean)
+    torch.testing.assert_close(message_f, message)
+    assert estimate is not None and estimate_f is None
+
+
+def test_config_rejects_ce_epochs_outside_the_epochs():
+    with pytest.raises(ConfigError, match="ce_epochs must be an integer from 0"):
+        TrainConfig(epochs=3, ce_epochs=4)
+    with pytest.raises(ConfigError, match="ce_epochs must be an integer from 0"):
+        TrainConfig(ce_epochs=-1)
+

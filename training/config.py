@@ -45,6 +45,7 @@ class TrainConfig:
     entropy_coef: float = 0.0  #: entropy bonus alpha (eq. 6); constant under an annealed sigma
     value_coef: float = 0.5  #: weight of the value loss
     ce_coef: float = 1.0  #: weight of the model's auxiliary (CE / reconstruction) loss (eq. 16)
+    ce_epochs: int = 0  #: epochs of each update that train the CE module (its loss, eq. 12); after them it is fixed and ConsMAC computes its h once per update, so the later epochs run only the policy (``freeze_auxiliary``); 0 = every epoch (the paper). Other models: every epoch
     max_grad_norm: float = 0.5  #: gradient-norm clip
     reward_scale: float = 0.02  #: rewards are multiplied by this before GAE
     value_norm: bool = True  #: normalise value targets with running statistics
@@ -70,6 +71,9 @@ class TrainConfig:
         for name in ("num_envs", "updates", "epochs", "minibatches", "eval_episodes", "threads"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (isinstance(self.ce_epochs, int) and 0 <= self.ce_epochs <= self.epochs):
+            raise ConfigError(f"ce_epochs must be an integer from 0 (every epoch) to epochs ({self.epochs}), "
+                              f"got {self.ce_epochs!r}")
         for name in ("lr", "sigma_start", "sigma_end", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")

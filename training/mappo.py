@@ -121,8 +121,10 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
     size = max(1, N // cfg.minibatches)
     params = [p for g in optimizer.param_groups for p in g["params"]]
     log = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "aux_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
-    count = 0
-    for _ in range(cfg.epochs):
+    count = aux_count = 0
+    for epoch in range(cfg.epochs):
+        if epoch and epoch == cfg.ce_epochs:  # the CE module is fixed from here on
+            obs = model.freeze_auxiliary(obs)
         order = torch.randperm(N, generator=generator, device="cpu").to(state.device)
         for start in range(0, N - size + 1, size):
             idx = order[start:start + size]
@@ -150,6 +152,7 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
             value_loss = 0.5 * (masked_mean(value_loss, active) if per_agent else value_loss.mean())
             aux = model.auxiliary_loss(estimate, mb_obs)
             aux_loss = aux if aux is not None else value.new_zeros(())
+            aux_count += aux is not None
             loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy_loss + cfg.ce_coef * aux_loss
 
             optimizer.zero_grad(set_to_none=True)
@@ -164,4 +167,6 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
                 log["approx_kl"] += float(masked_mean((ratio - 1) - log_ratio, active))
                 log["clipfrac"] += float(masked_mean(((ratio - 1).abs() > cfg.clip).float(), active))
             count += 1
-    return {k: v / max(count, 1) for k, v in log.items()}
+    out = {k: v / max(count, 1) for k, v in log.items()}
+    out["aux_loss"] = log["aux_loss"] / max(aux_count, 1)  # over the minibatches that had one
+    return out

@@ -259,6 +259,13 @@ class FormationModel(nn.Module):
         """Parameters trained only by ``auxiliary_loss``; the PPO loss must not reach them."""
         return []
 
+    def freeze_auxiliary(self, obs: Observation) -> Observation:
+        """``obs`` with what the parameters trained only by ``auxiliary_loss`` compute, done once,
+        so later forwards on it skip them and give no auxiliary loss (``TrainConfig.ce_epochs``).
+        Only where the policy sees that output detached are the numbers unchanged; other models
+        return ``obs`` as it is."""
+        return obs
+
 
 class MaskedAttention(nn.Module):
     """Multi-head attention (eq. 10) of the agent's own token over its ``1 + K`` tokens.

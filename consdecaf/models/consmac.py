@@ -20,6 +20,8 @@ weight let messages grow without limit over an episode.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 from torch import nn
 
@@ -49,22 +51,40 @@ class ConsMAC(FormationModel):
         return [self.distance_encoder, self.memory_updater, self.attention, self.global_estimator]
 
     def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
-        B, A = obs.active.shape
-        K, M = self.n_max - 1, self.learned_size
         o = self.encode_observation(obs, agent_index)  # (B, A, O)
-        own_msg, nbr_msgs = self.received_messages(obs)
-        # CE: eqs. (7)-(11)
-        mem = self.memory_updater(torch.cat([own_msg, o], dim=-1))  # eq. (7)
-        h = self._attend(obs, mem).view(B, A, M)
-        estimate = None
-        if self.global_estimator is not None:
-            estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
+        frozen = obs.derived.get("h") if obs.derived is not None and agent_index is None else None
+        if frozen is not None:  # ``freeze_auxiliary``: the CE module's output, computed once
+            h, estimate = frozen, None
+        else:
+            h, estimate = self._consensus(obs, o)
         # PE: eqs. (13)-(15); the PPO loss stops at h when the CE loss trains the CE module
         h_pe = h.detach() if self.with_ce else h
         w = torch.sigmoid(self.weight_encoder(o))
         next_message = self.observation_encoder(o) + w * h_pe  # eq. (14)
         action_mean = self.executor(next_message)  # eq. (15)
         return self.finish(obs, action_mean, next_message, h, estimate)
+
+    def _consensus(self, obs: Observation, o: torch.Tensor):
+        """The CE module, eqs. (7)-(11): ``(h (B, A, M), global estimate or None)``."""
+        B, A = obs.active.shape
+        own_msg, _ = self.received_messages(obs)
+        mem = self.memory_updater(torch.cat([own_msg, o], dim=-1))  # eq. (7)
+        h = self._attend(obs, mem).view(B, A, self.learned_size)
+        estimate = None
+        if self.global_estimator is not None:
+            estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
+        return h, estimate
+
+    def freeze_auxiliary(self, obs: Observation) -> Observation:
+        """``obs`` with the CE module's ``h`` computed once (no grad) into ``derived``, for the
+        epochs of an update after the CE loss stops (``TrainConfig.ce_epochs``): the PE sees ``h``
+        detached anyway, so with the CE parameters fixed its inputs are the same numbers, and each
+        later minibatch runs only the PE. ``consmac_no_ce`` trains the CE end to end: unchanged."""
+        if not self.with_ce:
+            return obs
+        with torch.no_grad():
+            h, _ = self._consensus(obs, self.encode_observation(obs))
+        return replace(obs, derived={**(obs.derived or {}), "h": h})
 
     def _attend(self, obs: Observation, mem: torch.Tensor) -> torch.Tensor:
         """Eqs. (8)-(10) over the tokens ``[m'_i0 || Φ_0], [m_ij || Φ_dj]`` without building them.
