@@ -18,11 +18,25 @@ inside the telemetry callback — telemetry in → setpoint out without a schedu
 
 Before the policy takes over (and whenever the link is down) the same callback streams a
 position-hold acceleration, which keeps OFFBOARD/GUIDED fed (> 2 Hz) and the vehicle in place.
+Every other telemetry sample is answered too, by repeating the last setpoint with the new
+sample's time stamp: a lockstep simulator (``sitl_sim.lockstep``) waits for exactly that.
+
+Failsafes (docs/safety.md), checked on every sample:
+
+* deadline: a decision that comes a whole period late (the transport hands over only the newest
+  telemetry of a backlog, so a controller that falls behind skips periods instead of deciding on
+  old states) is replaced by a brake (x/y velocity zero: a stale velocity setpoint stays safe,
+  a stale acceleration keeps adding speed); ``failsafe_misses`` of those within the last
+  ``failsafe_window`` periods switch the vehicle to its hold mode and stop the controller, and
+  the swarm, hearing nothing more from it, re-forms without it;
+* geofence (``bridge.fence``): a stopping point outside the fence brakes, holds and stops;
+* the autopilot left OFFBOARD/GUIDED by itself (its own failsafe, a pilot): the controller stops.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 import time
 from dataclasses import dataclass
@@ -55,6 +69,12 @@ class AgentConfig:
     hold_kd: float = 1.5
     accel_limit: float = 0.5            #: horizontal limit of every command (training: 0.5)
     speed_limit: float = 2.0            #: no acceleration along v beyond this speed (training: 2)
+    lockstep: bool = False              #: the vehicles wait for our answers (our simulator, --lockstep)
+    lockstep_timeout_s: float = 1.0     #: ... and give up on a silent controller after this (wall s)
+    failsafe_misses: int = 4            #: late decisions within ...
+    failsafe_window: int = 10           #: ... this many periods → hold mode, controller stops
+    fence: object = None                #: bridge.fence.Fence, or None (off)
+    decision_delay_s: float = 0.0       #: test hook: block this long (wall) in every decision
 
 
 class Agent:
@@ -80,6 +100,13 @@ class Agent:
         self.stop_reason: str | None = None
         self.errors = 0
         self.link_up: bool | None = None   # link state at the last decision (events on change)
+        self.late = 0                      # decisions replaced by a brake
+        self.recent: collections.deque = collections.deque(maxlen=config.failsafe_window)
+        self.engage_at: float | None = None   # vehicle time the policy takes over
+        self.release_at: tuple | None = None  # (vehicle time, reason) the controller stops
+        self.failsafe: dict | None = None     # {"t", "reason", ...} when a failsafe stopped it
+        self.was_offboard = False
+        self._repeat = None                   # the last setpoint, to answer samples in between
         endpoint.clock = lambda: self.vehicle.telemetry.time_s
         vehicle.position_listeners.append(self._on_position)
 
@@ -88,20 +115,99 @@ class Agent:
         if not self.streaming or self.state == STOPPED:
             return
         dt = self.config.dt
-        if tel.time_s < self.next_t - 0.25 * dt:
-            return
-        if math.isfinite(self.next_t) and tel.time_s - self.next_t >= dt:
-            self.missed += int((tel.time_s - self.next_t) // dt)     # skipped whole periods
-        self.next_t = (self.next_t + dt) if tel.time_s - self.next_t < dt else tel.time_s + dt
         try:
-            self._decide(tel)
+            if self._supervise(tel):
+                return
+        except Exception as exc:  # a check must never kill the controller
+            self._error(tel, exc)
+        if tel.time_s < self.next_t - 0.25 * dt:
+            if self._repeat is not None:
+                self._repeat()
+            return
+        skipped = 0
+        if math.isfinite(self.next_t) and tel.time_s - self.next_t >= dt:
+            skipped = int((tel.time_s - self.next_t) // dt)     # skipped whole periods
+            self.missed += skipped
+        self.next_t = (self.next_t + dt) if tel.time_s - self.next_t < dt else tel.time_s + dt
+        late = self.state == POLICY and skipped > 0
+        if self.state == POLICY:
+            self.recent.append(late)
+        try:
+            if late:
+                self._brake(tel, skipped=skipped)
+            else:
+                self._decide(tel)
         except Exception as exc:  # one bad sample must not kill the controller
-            self.errors += 1
-            if self.log is not None:
-                self.log.event(tel.time_s, "error", error=f"{type(exc).__name__}: {exc}")
+            self._error(tel, exc)
+
+    def _error(self, tel, exc) -> None:
+        self.errors += 1
+        if self.log is not None:
+            self.log.event(tel.time_s, "error", error=f"{type(exc).__name__}: {exc}")
+
+    def _supervise(self, tel) -> bool:
+        """Scheduled hand-over and stop, the autopilot's own mode, the fence and the run of late
+        decisions; True when the controller stopped."""
+        cfg, fl = self.config, self.vehicle.flavour
+        if self.release_at is not None and tel.time_s >= self.release_at[0] - 0.25 * cfg.dt:
+            self.release(self.release_at[1])
+            return True
+        if self.engage_at is not None and tel.time_s >= self.engage_at - 0.25 * cfg.dt:
+            self.engage_at = None
+            self.policy.reset()
+            self.state = POLICY
+            self.next_t = -math.inf
+            self.event("policy")
+        if self.state != POLICY:
+            return False
+        offboard = fl is not None and fl.is_offboard(tel.custom_mode)
+        if self.was_offboard and not offboard and tel.armed:
+            self._stop_failsafe(tel, "mode", command_hold=False, mode=fl.mode_name(tel.custom_mode))
+            return True
+        self.was_offboard |= offboard
+        if cfg.fence is not None:
+            where = cfg.fence.breach(tel.position, tel.velocity, tel.rel_alt)
+            if where is not None:
+                self._stop_failsafe(tel, "fence", breach=where)
+                return True
+        if sum(self.recent) >= cfg.failsafe_misses:
+            self._stop_failsafe(tel, "deadline", late=int(sum(self.recent)), window=len(self.recent))
+            return True
+        return False
+
+    def _brake(self, tel, **fields) -> None:
+        """A late decision: brake instead (a stale velocity setpoint of zero stays safe)."""
+        self.late += 1
+        send = lambda: self.vehicle.send_brake(self.config.altitude)   # noqa: E731
+        send()
+        self._repeat = send
+        self.last_accel = np.zeros(2)
+        if self.log is not None:
+            self.log.event(tel.time_s, "brake", **{k: round(v, 4) if isinstance(v, float) else v
+                                                  for k, v in fields.items()})
+
+    def _stop_failsafe(self, tel, reason: str, command_hold: bool = True, **fields) -> None:
+        """Brake, ask the autopilot to hold (unless it already left OFFBOARD itself), stop."""
+        self.vehicle.send_brake(self.config.altitude)
+        self.failsafe = {"t": round(tel.time_s, 3), "reason": reason,
+                         "position": [round(float(x), 2) for x in tel.position], **fields}
+        self.event("failsafe", reason=reason, **fields)
+        self.release(f"failsafe:{reason}")
+        if command_hold:
+            asyncio.ensure_future(self._hold_mode())
+
+    async def _hold_mode(self) -> None:
+        fl = self.vehicle.flavour
+        try:
+            await self.vehicle.hold()
+            self.event("hold_mode", mode=fl.mode_name(fl.custom_mode(fl.hold)))
+        except VehicleError as exc:
+            self.event("hold_mode_failed", error=str(exc))
 
     def _decide(self, tel) -> None:
         cfg = self.config
+        if cfg.decision_delay_s > 0:   # a slow machine, as the stress tests make one
+            time.sleep(cfg.decision_delay_s)
         p, v = tel.position, tel.velocity
         az = float(np.clip(cfg.alt_kp * (cfg.altitude - tel.rel_alt) - cfg.alt_kd * v[2],
                            -cfg.alt_acc_limit, cfg.alt_acc_limit))
@@ -136,13 +242,16 @@ class Agent:
                 self.hold_xy = p[:2].copy()
             axy = np.clip(cfg.hold_kp * (self.hold_xy - p[:2]) - cfg.hold_kd * v[:2],
                           -cfg.accel_limit, cfg.accel_limit)
-        self.vehicle.send_acceleration((axy[0], axy[1], az), altitude=cfg.altitude)
+        command = (float(axy[0]), float(axy[1]), az)
+        send = lambda: self.vehicle.send_acceleration(command, altitude=cfg.altitude)   # noqa: E731
+        send()
+        self._repeat = send
         latency = time.perf_counter() - tel.rx_wall
         self.last_accel = axy
         if self.state == POLICY:
             self.decisions += 1
             self.latencies.append(latency)
-            if latency > cfg.dt / cfg.speedup:
+            if latency > cfg.dt / cfg.speedup and not cfg.lockstep:   # in lockstep the vehicle waited
                 self.missed += 1
         msg_np = None if message is None else message.detach().numpy().astype(np.float32)
         self.link.publish(Packet(self.id, self.seq, tel.time_s, p.copy(), v.copy(), msg_np))
@@ -156,6 +265,8 @@ class Agent:
         tel = self.vehicle.telemetry
         cfg = self.config
         timeout = max(cfg.min_timeout_wall_s, cfg.telemetry_timeout_s / cfg.speedup)
+        if cfg.lockstep:   # every vehicle pauses while the simulator waits on a slow controller
+            timeout = max(timeout, cfg.lockstep_timeout_s + 1.0)
         return time.perf_counter() - tel.last_wall > timeout
 
     def event(self, name: str, **fields) -> None:
@@ -184,11 +295,14 @@ class Agent:
             await v.start_offboard()
         self.event("offboard", mode=fl.offboard_label)
 
-    def engage(self) -> None:
-        """The policy takes over at the next control period."""
-        self.policy.reset()
-        self.state = POLICY
-        self.event("policy")
+    def engage(self, at: float | None = None) -> None:
+        """The policy takes over at vehicle time ``at`` (default: the next sample). One time for
+        the whole fleet gives every controller the same decision instants."""
+        self.engage_at = -math.inf if at is None else at
+
+    def schedule_release(self, at: float, reason: str) -> None:
+        """Stop deciding at vehicle time ``at`` (a scheduled drop-out)."""
+        self.release_at = (at, reason)
 
     def release(self, reason: str) -> None:
         """Stop deciding (drop-out, lost, end of mission)."""
@@ -198,6 +312,7 @@ class Agent:
             self.event("stopped", reason=reason)
 
     def hold(self) -> None:
+        self.engage_at = None
         if self.state == POLICY:
             self.state = HOLD
             self.hold_xy = None

@@ -115,9 +115,9 @@ async def _link_delays(url: str | None, drones: int, rate_hz: float, seconds: fl
             ep.clock = time.monotonic
             deliver = ep.deliver
 
-            def record(packet, deliver=deliver):
+            def record(packet, at=None, deliver=deliver):
                 delays.append(time.monotonic() - packet.time_s)
-                deliver(packet)
+                deliver(packet, at)
 
             ep.deliver = record
             await ep.start()
@@ -130,6 +130,9 @@ async def _link_delays(url: str | None, drones: int, rate_hz: float, seconds: fl
                 delays.clear()
             for ep in endpoints:
                 ep.publish(Packet(ep.id, k, time.monotonic(), np.zeros(3), np.zeros(3), msg))
+            await asyncio.sleep(0)
+            for ep in endpoints:   # a controller reads what arrived (the local link hands it over here)
+                ep.neighbours(1.0)
             await asyncio.sleep(max(0.0, t0 + (k + 1) / rate_hz - time.monotonic()))
         await asyncio.sleep(2.0 / rate_hz)   # the last tick's packets
     finally:

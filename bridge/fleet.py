@@ -39,11 +39,17 @@ class MissionConfig:
     takeoff_timeout: float = 30.0  #: wall s to reach the formation altitude
     land_timeout: float = 30.0     #: wall s to land
     seed: int = 0                  #: which drone drops out next
+    settle_s: float = 1.0          #: hold this long (vehicle s) after take-off before the policy
 
 
 class Fleet:
-    def __init__(self, agents: list[Agent], mission: MissionConfig, progress=None):
-        self.agents, self.mission, self.progress = agents, mission, progress
+    def __init__(self, agents: list[Agent], mission: MissionConfig, progress=None, notice=None, fence=None):
+        """``notice(text)``: one line for the person watching (failsafes); ``fence``: a
+        :class:`bridge.fence.Fence`, a function ``(start_xy, destination) → Fence`` evaluated at
+        the hand-over, or None (no bridge fence)."""
+        self.agents, self.mission, self.progress, self.notice = agents, mission, progress, notice
+        self.fence_spec, self.fence = fence, None
+        self._pending_drop: int | None = None
         cfg = agents[0].config
         self.dt, self.speedup = cfg.dt, cfg.speedup
         self.record = FlightRecord(len(agents), cfg.destination, mission.formed_tol, mission.arrive_tol,
@@ -59,7 +65,8 @@ class Fleet:
             await self._connect()
             await self._take_off()
             await self._fly()
-            self.outcome = "completed"
+            if self.outcome != "failsafe":
+                self.outcome = "completed"
         except asyncio.CancelledError:
             self.outcome = "interrupted"
             await asyncio.shield(self._land_all())
@@ -107,52 +114,114 @@ class Fleet:
         agent.release(reason)
         self.in_swarm[k] = False
         self.record.drop(t, k, reason)
-        if reason == "dropped":
+        if self._pending_drop == k:
+            self._pending_drop = None
+        if reason == "dropped" or reason.startswith("failsafe"):
+            # a drone that stopped publishing is invisible to the others: take it out of their way
             self._landing[k] = asyncio.ensure_future(self._land_one(agent))
         # A lost drone stays in ``airborne``: if its telemetry comes back (a reboot, a radio
         # outage), it is landed then (see ``_land_returned``) instead of being left hovering.
 
     async def _fly(self) -> None:
+        """Formation flight. Sampling, drop-outs and the end are decided on telemetry, at vehicle
+        times (``_on_sample``), so a flight in lockstep is the same however busy the machine is;
+        this loop only watches for drones whose telemetry stopped in wall time."""
         m = self.mission
         self.in_swarm[:] = True
+        t_start = self._now()
+        # one hand-over instant for every controller, after a second of hold to settle the climb
+        self.t0 = round(t_start + self.mission.settle_s, 3)
+        positions = self._positions()
+        self.fence = self.fence_spec(positions[:, :2], self.agents[0].config.destination) \
+            if callable(self.fence_spec) else self.fence_spec
         for a in self.agents:
-            a.engage()
-        t0 = self._now()
+            a.config.fence = self.fence
+            a.engage(self.t0)
         drops_possible = max(0, len(self.agents) - m.drop_floor) if m.drop_every else 0
-        max_time = m.max_time_s or (drops_possible * m.drop_every * self.dt + 30.0)
-        next_drop = m.drop_every if drops_possible else None
-        held_since = None
-        last_t = -math.inf
-        while True:
-            await asyncio.sleep(0.5 * self.dt / self.speedup)
-            for k, a in enumerate(self.agents):
-                if self.in_swarm[k] and a.lost():
-                    self._remove(k, self._now() if self.in_swarm.sum() > 1 else last_t, "lost")
-            self._land_returned()
-            if self.in_swarm.sum() == 0:
-                raise VehicleError("every drone was lost")
-            t = self._now()
-            if t - last_t < self.dt - 1e-6:
-                continue
-            last_t = t
-            status = self.record.sample(t, self._positions(), self.in_swarm)
-            step = int(round((t - t0) / self.dt))
-            status.update(step=step, t_rel=t - t0)
-            if self.progress is not None:
-                self.progress(status)
-            if next_drop is not None and step >= next_drop and self.in_swarm.sum() > m.drop_floor:
-                victim = self.rng.choice([k for k in range(len(self.agents)) if self.in_swarm[k]])
-                self._remove(victim, t, "dropped")
-                next_drop = step + m.drop_every if self.in_swarm.sum() > m.drop_floor else None
-                held_since = None
-                continue
-            done_dropping = next_drop is None
-            good = status["hd"] < m.formed_tol and status["distance"] < m.arrive_tol
-            held_since = (held_since if held_since is not None else t) if good else None
-            if done_dropping and held_since is not None and t - held_since >= m.hold_s:
-                return
-            if t - t0 >= max_time:
-                return
+        self._max_time = m.max_time_s or (drops_possible * m.drop_every * self.dt + 30.0)
+        self._next_drop = m.drop_every if drops_possible else None
+        self._next_sample = self.t0
+        self._held_since = None
+        self._done = asyncio.Event()
+        self._error: BaseException | None = None
+        listeners = [(a.vehicle.position_listeners, lambda tel: self._sample_safely()) for a in self.agents]
+        for lst, f in listeners:
+            lst.append(f)
+        try:
+            while not self._done.is_set():
+                try:
+                    await asyncio.wait_for(self._done.wait(), 0.5 * self.dt / self.speedup)
+                except asyncio.TimeoutError:
+                    pass
+                if self._error is not None:
+                    raise self._error
+                for k, a in enumerate(self.agents):
+                    if self.in_swarm[k] and a.lost():
+                        self._remove(k, self._now() if self.in_swarm.sum() > 1 else self._next_sample, "lost")
+                self._land_returned()
+                if self.in_swarm.sum() == 0:
+                    if any(a.failsafe for a in self.agents):
+                        self.outcome = "failsafe"
+                        return   # every drone is held (and landed): the flight ends, safely
+                    raise VehicleError("every drone was lost")
+        finally:
+            for lst, f in listeners:
+                lst.remove(f)
+
+    def _sample_safely(self) -> None:
+        try:
+            self._on_sample()
+        except Exception as exc:   # surfaces in _fly, not in a datagram callback
+            self._error = exc
+            self._done.set()
+
+    def _on_sample(self) -> None:
+        """Called on every drone's telemetry: once all drones in the swarm have reported the next
+        sample time, record it, take out stopped drones, schedule the next drop-out, end."""
+        if self._done.is_set():
+            return
+        m, dt = self.mission, self.dt
+        swarm = np.nonzero(self.in_swarm)[0]
+        if not len(swarm):
+            return
+        times = np.array([self.agents[k].vehicle.telemetry.time_s for k in swarm])
+        newest = float(np.nanmax(times)) if np.isfinite(times).any() else math.nan
+        for k, t_k in zip(swarm, times):   # a drone the others have left behind in vehicle time
+            if not newest - t_k <= self.agents[k].config.telemetry_timeout_s:
+                self._remove(int(k), newest, "lost")
+        for k in np.nonzero(self.in_swarm)[0]:   # stopped by themselves: drop-out or a failsafe
+            a = self.agents[k]
+            if a.state == STOPPED:
+                at = a.failsafe["t"] if a.failsafe else (a.release_at[0] if a.release_at else newest)
+                self._remove(int(k), at, a.stop_reason or "stopped")
+                if a.failsafe and self.notice is not None:
+                    self.notice(f"drone {k}: failsafe ({a.failsafe['reason']}) at t={at - self.t0:.1f}s, "
+                                "switched to hold; the swarm goes on without it")
+        swarm = np.nonzero(self.in_swarm)[0]
+        if not len(swarm):
+            return
+        t = float(min(self.agents[k].vehicle.telemetry.time_s for k in swarm))
+        if t < self._next_sample - 0.25 * dt:
+            return
+        self._next_sample = max(self._next_sample + dt, t + 0.75 * dt)
+        status = self.record.sample(t, self._positions(), self.in_swarm)
+        step = int(round((t - self.t0) / dt))
+        status.update(step=step, t_rel=t - self.t0)
+        if self.progress is not None:
+            self.progress(status)
+        if self._next_drop is not None and step + 1 >= self._next_drop and self._pending_drop is None:
+            # chosen one period ahead, so the victim stops at the drop-out instant itself
+            victim = self.rng.choice([int(k) for k in swarm])
+            self.agents[victim].schedule_release(self.t0 + self._next_drop * dt, "dropped")
+            self._pending_drop = victim
+            more = len(swarm) - 1 > m.drop_floor
+            self._next_drop = self._next_drop + m.drop_every if more else None
+        done_dropping = self._next_drop is None and self._pending_drop is None
+        good = status["hd"] < m.formed_tol and status["distance"] < m.arrive_tol
+        self._held_since = (self._held_since if self._held_since is not None else t) if good else None
+        if (done_dropping and self._held_since is not None and t - self._held_since >= m.hold_s) \
+                or t - self.t0 >= self._max_time:
+            self._done.set()
 
     def _land_returned(self) -> None:
         """Land every lost drone whose telemetry is back: it is out of the swarm (no one flies it,

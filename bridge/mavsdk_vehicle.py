@@ -14,6 +14,8 @@ import json
 import time
 from types import SimpleNamespace
 
+import numpy as np
+
 from . import flavours
 from .frames import enu_to_ned, global_position_int_to_enu
 from .vehicle import Telemetry, VehicleError, parse_url
@@ -99,6 +101,11 @@ class MavsdkVehicle:
             return   # the previous setpoint is still on its way: MAVSDK resends the last one itself
         self._pending = asyncio.ensure_future(self.offboard.set_acceleration_ned(
             AccelerationNed(float(a[0]), float(a[1]), float(a[2]))))
+
+    def send_brake(self, altitude: float | None = None, gain: float = 1.5, limit: float = 0.5) -> None:
+        """Stop: an acceleration against the velocity (MAVSDK's velocity setpoint needs a yaw)."""
+        v = self.telemetry.velocity
+        self.send_acceleration(tuple(float(x) for x in np.clip(-gain * v, -limit, limit)), altitude)
 
     async def _call(self, what: str, coro) -> None:
         try:

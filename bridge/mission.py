@@ -29,25 +29,30 @@ def make_vehicle(backend: str, url: str, origin, signing_key=None, tlog_path=Non
     raise ValueError(f"unknown backend {backend!r}: use 'pymavlink' or 'mavsdk'")
 
 
-def agent_config_from_policy(policy, speedup: float, altitude: float = 2.0, destination=None) -> AgentConfig:
+def agent_config_from_policy(policy, speedup: float, altitude: float = 2.0, destination=None,
+                             lockstep: bool = False) -> AgentConfig:
     env = policy.env_config
     return AgentConfig(altitude=altitude, destination=tuple(destination or env.get("destination", (0.0, 10.0))),
                        dt=float(env.get("dt", 0.1)), speedup=speedup,
                        accel_limit=float(env.get("accel_limit", 0.5)),
-                       speed_limit=float(env.get("speed_limit", 2.0)))
+                       speed_limit=float(env.get("speed_limit", 2.0)), lockstep=lockstep)
 
 
 async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, link_url: str | None = None,
               channel: ChannelModel | None = None, mqtt_options: dict | None = None, relay: bool = True,
               mission: MissionConfig | None = None, backend: str = "pymavlink", origin=None,
               signing_key: bytes | None = None, altitude: float = 2.0, progress=None,
-              ids: list[int] | None = None) -> tuple[dict, "Fleet"]:
+              ids: list[int] | None = None, lockstep: bool = False, fence=None,
+              notice=None, decision_delay_s: float = 0.0) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
-    ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state)."""
+    ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
+    ``lockstep``: the vehicles wait for the controllers (``consdecaf sim --lockstep``);
+    ``fence``: see :class:`bridge.fleet.Fleet`; ``notice(text)``: failsafe lines."""
     out = Path(out) if out is not None else None
     policies = [policy_factory() for _ in urls]
-    cfg = agent_config_from_policy(policies[0], speedup, altitude)
+    cfg = agent_config_from_policy(policies[0], speedup, altitude, lockstep=lockstep)
+    cfg.decision_delay_s = decision_delay_s
     env = policies[0].env_config
     channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
     mission = mission or MissionConfig()
@@ -71,7 +76,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
             vehicle = make_vehicle(backend, url, origin, signing_key, out / f"drone{i}.tlog" if out else None,
                                    link_id=k)
             agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
-        fleet = Fleet(agents, mission, progress)
+        fleet = Fleet(agents, mission, progress, notice=notice, fence=fence)
         summary = await fleet.run()
     finally:
         for ep in endpoints:
@@ -85,6 +90,10 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["packet_age_p50_ms"] = _percentile_ms(ages, 0.5, 1)
     summary["packet_age_p95_ms"] = _percentile_ms(ages, 0.95, 1)
     summary["missed_deadlines"] = sum(a.missed for a in agents)
+    summary["late_decisions_braked"] = sum(a.late for a in agents)
+    summary["failsafes"] = [{"drone": a.id, **a.failsafe} for a in agents if a.failsafe]
+    summary["lockstep"] = lockstep
+    summary["fence"] = None if fleet.fence is None else fleet.fence.as_dict()
     summary["flavour"] = getattr(fleet, "flavour", None)
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

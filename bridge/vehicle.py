@@ -33,6 +33,13 @@ ACCELERATION_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITIO
 # x/y acceleration with z position (altitude held by the autopilot's own loop) = 3387.
 ACCELERATION_XY_POSITION_Z = (ACCELERATION_ONLY & ~mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
                               | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+# Brake: x/y velocity zero with the altitude as a z position (PX4) = 3555, or velocity only = 3527.
+VELOCITY_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                 | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                 | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                 | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+VELOCITY_XY_POSITION_Z = (VELOCITY_ONLY & ~mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+                          | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
 GCS_SYSTEM, GCS_COMPONENT = 255, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
 
@@ -244,13 +251,29 @@ class MavlinkVehicle:
         autopilot's own loop holds the altitude however late the next decision comes (PX4 takes
         per-axis position/acceleration setpoints; ArduCopter GUIDED does not, so it gets 3135)."""
         a = enu_to_ned(accel_enu)
-        t_ms = int(self.telemetry.time_s * 1000) if math.isfinite(self.telemetry.time_s) else 0
         mask, z = ACCELERATION_ONLY, 0.0
-        if altitude is not None and self.flavour is not None and self.flavour.name == "px4":
+        if altitude is not None and self._px4():
             mask, z = ACCELERATION_XY_POSITION_Z, -float(altitude)  # local NED: origin at home
+        self._setpoint(mask, z=z, acc=a)
+
+    def send_brake(self, altitude: float | None = None) -> None:
+        """Stop: x/y velocity zero (the autopilot's own velocity loop brakes), with the altitude as
+        a z position on PX4 (3555), or a zero z velocity elsewhere (3527)."""
+        if altitude is not None and self._px4():
+            self._setpoint(VELOCITY_XY_POSITION_Z, z=-float(altitude))
+        else:
+            self._setpoint(VELOCITY_ONLY)
+
+    def _px4(self) -> bool:
+        return self.flavour is not None and self.flavour.name == "px4"
+
+    def _setpoint(self, mask: int, z: float = 0.0, vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0)) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED stamped with the time_boot_ms of the telemetry it answers
+        (what a lockstep simulator waits for, ``sitl_sim.lockstep``)."""
+        t_ms = round(self.telemetry.time_s * 1000) if math.isfinite(self.telemetry.time_s) else 0
         self.mav.send(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms & 0xFFFFFFFF, self.sysid or 0, self.compid, mavlink.MAV_FRAME_LOCAL_NED, mask,
-            0.0, 0.0, z, 0.0, 0.0, 0.0, float(a[0]), float(a[1]), float(a[2]), 0.0, 0.0))
+            0.0, 0.0, z, *map(float, vel), *map(float, acc), 0.0, 0.0))
 
     async def command(self, command: int, params=(0, 0, 0, 0, 0, 0, 0), retries: int = 4,
                       timeout: float = 0.5) -> int:

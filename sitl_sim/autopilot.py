@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from pymavlink import mavutil
 
+from . import fence
 from . import modes as M
 from .control import Cascade
 from .params import QuadParams
@@ -63,6 +64,9 @@ class Autopilot:
         self.idle_rpm = 0.35 * quad.hover_rpm
         self.rest_z = quad.collision_height / 2.0
         self.time = 0.0
+        self.fence_breached = np.zeros(n, bool)   # outside the autopilot's own fence now
+        self.fence_breaches = np.zeros(n, int)    # how often it acted
+        self.events: list[tuple[int, str]] = []   # (drone, STATUSTEXT) for the MAVLink layer
 
     # -- events (per drone, from MAVLink commands or the Python API) -------------------------------
     def _enter(self, i: int, mode: int, pos: np.ndarray, custom: int | None = None) -> None:
@@ -195,13 +199,11 @@ class Autopilot:
         stale = t - self.last_sp
         if self.ardupilot:
             lost = (self.mode == M.OFFBOARD) & self.sp_timed & (stale > prm["GUID_TIMEOUT"])
-            for i in np.nonzero(lost)[0]:
-                self.pos_sp[i], self.vel_sp[i], self.acc_sp[i] = pos[i], NAN3, NAN3
-                self.sp_timed[i] = False
         else:
             lost = (self.mode == M.OFFBOARD) & (stale > prm["COM_OF_LOSS_T"])
-            for i in np.nonzero(lost)[0]:
-                self._enter(i, M.HOLD, pos)
+        for i in np.nonzero(lost)[0]:
+            self.offboard_lost(i, pos)
+        self._fence(pos)
         # Battery: drains with thrust (power ∝ thrust^1.5, hover current from the datasheet).
         remaining = self.battery_remaining()
         low = (remaining <= prm["BAT_LOW_THR"]) & self.armed & ~self.landed & ~self.low_battery_acted
@@ -218,6 +220,36 @@ class Autopilot:
             self.flew, t - np.maximum(self.landed_at, self.armed_at) > prm["COM_DISARM_LAND"],
             t - self.armed_at > delay_pre)
         self.armed &= ~disarm
+
+    def _fence(self, pos: np.ndarray) -> None:
+        hor, ver, action = fence.limits(self.params, self.ardupilot)
+        if not (np.isfinite(hor) or np.isfinite(ver)):
+            self.fence_breached[:] = False
+            return
+        out = fence.breached(pos, self.homes, hor, ver) & self.armed & ~self.landed
+        for i in np.nonzero(out & ~self.fence_breached)[0]:
+            self.fence_breaches[i] += 1
+            if action == "terminate":
+                self.kill(i)
+                label = "terminate"
+            elif action is not None and self.mode[i] != M.LAND:
+                self._enter(i, action, pos)
+                label = self.modes.labels[action]
+            else:
+                label = "report only"
+            self.events.append((int(i), f"Geofence breach: {label}"))
+        self.fence_breached = out
+
+    def offboard_lost(self, i: int, pos: np.ndarray) -> None:
+        """The external controller fell silent: PX4 → Hold (COM_OF_LOSS_T's action); ArduCopter
+        GUIDED stops and holds where it is, still GUIDED (GUID_TIMEOUT)."""
+        if self.mode[i] != M.OFFBOARD:
+            return
+        if self.ardupilot:
+            self.pos_sp[i], self.vel_sp[i], self.acc_sp[i] = pos[i], NAN3, NAN3
+            self.sp_timed[i] = False
+        else:
+            self._enter(i, M.HOLD, pos)
 
     def battery_remaining(self) -> np.ndarray:
         return np.clip(1.0 - self.used_mah / self.capacity_mah, 0.0, 1.0)

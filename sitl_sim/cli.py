@@ -59,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing secret, 64 hex digits; unsigned commands are rejected")
     parser.add_argument("--allow-unsigned", action="store_true",
                         help="with --signing-key, still accept unsigned messages (e.g. for MAVSDK)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="advance only when every controller flying in OFFBOARD/GUIDED has answered its newest "
+                             "GLOBAL_POSITION_INT (a setpoint stamped with its time_boot_ms); --speedup is then "
+                             "the most it runs")
+    parser.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
+                        help="wall seconds a controller may stay silent in lockstep before its vehicle takes the "
+                             "offboard-loss failsafe (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--status-period", type=float, default=1.0,
                         help="seconds between status lines (0 = none)")
@@ -84,7 +91,8 @@ def make_simulator(args):
                   client_host=args.client_host, bind_host=args.bind_host, gcs_port=args.gcs_port,
                   homes=args.homes, home_spacing=args.home_spacing, signing_key=args.signing_key,
                   allow_unsigned=args.allow_unsigned, battery_mah=args.battery_capacity,
-                  gps_noise=args.gps_noise, kills=args.kill, seed=args.seed)
+                  gps_noise=args.gps_noise, kills=args.kill, seed=args.seed, lockstep=args.lockstep,
+                  lockstep_timeout=args.lockstep_timeout)
     if args.origin is not None:
         if len(args.origin) != 3:
             raise UsageError("--origin must be 'lat,lon,alt'")
@@ -131,6 +139,7 @@ def run(args) -> int:
         ports = sim.ports()
         if args.json:
             print(json.dumps({"ready": {"drones": sim.n, "autopilot": args.autopilot, "speedup": sim.speedup,
+                                        "lockstep": sim.lockstep is not None,
                                         "origin": [sim.origin.lat, sim.origin.lon, sim.origin.alt],
                                         "endpoints": [{"id": i, "sysid": i + 1, "vehicle_port": v,
                                                        "client_port": c, "home_enu": sim.homes[i].tolist()}
@@ -140,7 +149,8 @@ def run(args) -> int:
                 hx, hy, _ = sim.homes[i]
                 print(f"drone {i}: sysid {i + 1}, UDP {v} -> {args.client_host}:{c} "
                       f"(connect udpin:0.0.0.0:{c}), home enu ({hx:.2f},{hy:.2f})", flush=True)
-            print(f"ready: {sim.n} drones, autopilot {args.autopilot}, speedup {sim.speedup:g}", flush=True)
+            pace = f"lockstep, at most {sim.speedup:g}x" if sim.lockstep is not None else f"speedup {sim.speedup:g}"
+            print(f"ready: {sim.n} drones, autopilot {args.autopilot}, {pace}", flush=True)
         period = args.status_period
         sim.run_forever(on_status=(lambda s: _status(s, args.json)) if period > 0 else None,
                         status_period=period if period > 0 else 1.0)
@@ -148,6 +158,12 @@ def run(args) -> int:
         pass
     finally:
         sim.close()
+    if sim.lockstep is not None:
+        st = sim.lockstep.stats()
+        summary = {"lockstep": st}
+        print(json.dumps(summary) if args.json else
+              f"lockstep: waited on {st['waits']} ticks ({st['wait_wall_s']:.1f} s wall), "
+              f"timeouts per drone {st['timeouts']}", flush=True)
     print("stopped", flush=True)
     return 0
 

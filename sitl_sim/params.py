@@ -89,6 +89,9 @@ def px4_defaults() -> dict:
         "MC_ROLLRATE_P": 40.0, "MC_PITCHRATE_P": 40.0, "MC_YAWRATE_P": 12.0,  # 1/s, times inertia
         "BAT_LOW_THR": 0.15,       # remaining fraction at which the vehicle lands
         "BAT_CAPACITY": 250.0,     # mAh
+        "GF_MAX_HOR_DIST": 0.0,    # m from home, 0 = off (sitl_sim.fence)
+        "GF_MAX_VER_DIST": 0.0,    # m above home, 0 = off
+        "GF_ACTION": 2.0,          # 0 none, 1 warning, 2 Hold, 3 Return (lands here), 4 Terminate, 5 Land
     }
 
 
@@ -100,5 +103,12 @@ def ardupilot_defaults() -> dict:
         "DISARM_DELAY": 10.0,      # s armed on the ground before auto-disarm
         "LAND_SPEED": 50.0,        # cm/s
         "PILOT_TKOFF_ALT": 250.0,  # cm (used when NAV_TAKEOFF carries no altitude)
+        "FENCE_ENABLE": 0.0,       # sitl_sim.fence
+        "FENCE_TYPE": 7.0,         # bit 1 max altitude, bit 2 circle (bit 4 polygon: not simulated)
+        "FENCE_RADIUS": 300.0,     # m
+        "FENCE_ALT_MAX": 100.0,    # m
+        "FENCE_ACTION": 1.0,       # 0 report, 1 RTL or Land (lands here), 2 Land, 4 Brake, ...
     })
+    for name in ("GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "GF_ACTION"):
+        params.pop(name)
     return params

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .autopilot import Autopilot
-from .modes import LAND, TAKEOFF
+from .lockstep import Lockstep
+from .modes import LAND, OFFBOARD, TAKEOFF
 from .frames import DEFAULT_ORIGIN, GeodeticOrigin
 from .mavlink import Endpoint, PortInUseError
 from .mavlink.commands import CommandHandler
@@ -66,6 +67,8 @@ class Simulator:
             messages are rejected unless ``allow_unsigned``.
         battery_mah: battery capacity per drone; gps_noise: std-dev (m) added to GPS messages.
         kills: list of (drone, sim_time) faults; seed: for every random draw.
+        lockstep: wait for the controllers' answers before advancing (``sitl_sim.lockstep``);
+            lockstep_timeout: wall seconds after which a silent controller counts as lost.
     """
 
     def __init__(self, num_drones: int = 1, speedup: float = 1.0, autopilot: str = "px4",
@@ -76,7 +79,7 @@ class Simulator:
                  gps_noise: float = 0.0, kills=(), seed: int = 0, physics_rate: float = 240.0,
                  control_rate: float = 60.0, io_rate: float = 60.0,
                  physics_options: PhysicsOptions | None = None, quad: QuadParams = CF2X,
-                 params: dict | None = None):
+                 params: dict | None = None, lockstep: bool = False, lockstep_timeout: float = 1.0):
         if num_drones < 1:
             raise ValueError("num_drones must be at least 1")
         if speedup < 0 or not math.isfinite(speedup):
@@ -141,6 +144,7 @@ class Simulator:
         # Mode transitions, land detector and battery at 20 Hz: commands act at once regardless.
         self.supervise_every = max(1, int(round(io_rate / 20.0)))
         self.wall_start = None
+        self.lockstep = Lockstep(num_drones, lockstep_timeout) if lockstep else None
 
     # -- properties ---------------------------------------------------------------------------------
     @property
@@ -194,6 +198,8 @@ class Simulator:
                 "collisions_drone": ph.collisions_drone, "collisions_ground": ph.collisions_ground.copy(),
                 "rejected_signature": [e.rejected_signature for e in self.endpoints],
                 "bad_frames": [e.bad_frames for e in self.endpoints],
+                "lockstep": None if self.lockstep is None else self.lockstep.stats(),
+                "fence_breaches": ap.fence_breaches.tolist(),
             }
 
     # -- the loop ---------------------------------------------------------------------------------
@@ -219,6 +225,9 @@ class Simulator:
         self._io_ticks += 1
         if self._io_ticks % self.supervise_every == 0:
             ap.supervise(t, ph.pos, ph.vel)
+            while ap.events:
+                i, text = ap.events.pop(0)
+                self.streams.statustext(self.endpoints[i], text)
             ph.expect_ground = ap.landed | ap.dead | (ap.mode == TAKEOFF) | (ap.mode == LAND)
         ph.count_contacts()
         self.streams.tick(t, self.endpoints, self.alive())
@@ -252,6 +261,8 @@ class Simulator:
         self.wall_start = wall0
         next_status = wall0 + status_period
         while not self._stop.is_set():
+            if self.lockstep is not None:
+                self.await_answers()
             with self.lock:
                 for _ in range(self.io_every):
                     self.step_control()
@@ -274,6 +285,37 @@ class Simulator:
             if on_status is not None and now >= next_status:
                 next_status = now + status_period
                 on_status(self)
+
+    def _owing(self) -> np.ndarray:
+        ap = self.autopilot
+        return self.lockstep.owing(self.alive(), ap.armed & ~ap.dead, ap.mode == OFFBOARD)
+
+    def await_answers(self) -> None:
+        """Lockstep: handle incoming messages until every gated vehicle has answered its newest
+        telemetry; a vehicle still silent after the timeout takes its offboard-loss failsafe."""
+        ls = self.lockstep
+        with self.lock:
+            owing = self._owing()
+        if not len(owing):
+            return
+        start = time.monotonic()
+        ls.waits += 1
+        while len(owing) and not self._stop.is_set():
+            waited = time.monotonic() - start
+            if waited > ls.timeout_s:
+                with self.lock:
+                    for i in owing:
+                        ls.exclude(int(i))
+                        self.autopilot.offboard_lost(int(i), self.physics.pos)
+                        self.streams.statustext(self.endpoints[i], "Failsafe: no offboard setpoint for "
+                                                f"{ls.timeout_s:g} s (lockstep)")
+                break
+            if self._poller.poll(min(0.01, ls.timeout_s - waited + 1e-4)):
+                with self.lock:
+                    self.receive()
+            with self.lock:
+                owing = self._owing()
+        ls.wait_wall_s += time.monotonic() - start
 
     def start(self) -> "Simulator":
         """Run :meth:`run_forever` in a daemon thread."""

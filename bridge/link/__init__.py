@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import time
 
 from .channel import ChannelModel
@@ -60,10 +61,12 @@ class Endpoint:
     def publish(self, packet: Packet) -> None:
         raise NotImplementedError
 
-    def hold(self, packet: Packet, delay_s: float) -> None:
+    def hold(self, packet: Packet, delay_s: float, not_before: float = -math.inf) -> None:
         """A packet that arrives ``delay_s`` seconds of this drone's clock from now (a link's
-        latency in vehicle time): it appears in ``neighbours`` from then on."""
-        heapq.heappush(self._held, (self.clock() + delay_s, next(self._order), packet))
+        latency in vehicle time): it appears in ``neighbours`` from then on, and strictly after
+        ``not_before`` on this drone's clock."""
+        due = max(self.clock() + delay_s, math.nextafter(not_before, math.inf))
+        heapq.heappush(self._held, (due, next(self._order), packet))
 
     def deliver(self, packet: Packet, at: float | None = None) -> None:
         """Called by the link when a packet arrives at this drone (``at``: when, on its clock)."""

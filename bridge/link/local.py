@@ -46,7 +46,7 @@ class LocalLink(Link):
             delay = self.channel.vehicle_delay()
             if delay is None:
                 continue
-            if delay <= 0.0:
-                ep.deliver(packet)
-            else:
-                ep.hold(packet, delay)
+            # Even at zero latency a packet reaches a drone only after the instant it was sent
+            # (its next sample): which of two drones deciding at the same vehicle time runs first
+            # must not decide what the other hears.
+            ep.hold(packet, max(delay, 0.0), not_before=packet.time_s)

@@ -38,13 +38,15 @@ def run(args) -> int:
     from bridge.link import LinkError
     from bridge.mission import fly
     from bridge.vehicle import VehicleError
-    from .fly import channel_from_args, load, mqtt_options, origin, signing_key
+    from .fly import channel_from_args, fence_from_args, load, mqtt_options, origin, signing_key
 
     torch.set_num_threads(1)
     if args.id < 0:
         raise CliError("--id must be >= 0")
     if args.speedup <= 0:
         raise CliError("--speedup must be > 0")
+    if args.lockstep_timeout <= 0:
+        raise CliError(f"--lockstep-timeout must be > 0 wall seconds, got {args.lockstep_timeout:g}")
     factory, path = load(args)
     policy = factory()
     mission = MissionConfig(drop_every=0, max_time_s=args.duration, hold_s=float("inf"),
@@ -56,10 +58,12 @@ def run(args) -> int:
             factory, [args.connect], out=args.out, speedup=args.speedup, link_url=args.link,
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             relay=args.relay, mission=mission, backend=args.backend, origin=origin(args),
-            signing_key=signing_key(args), altitude=args.altitude, ids=[args.id]))
+            signing_key=signing_key(args), altitude=args.altitude, ids=[args.id], lockstep=args.lockstep,
+            fence=fence_from_args(args), notice=lambda text: print(f"agent {args.id}: {text}", flush=True)))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     a = fleet.agents[0]
     print(f"agent {args.id}: {a.decisions} decisions, heard {a.link.received} packets, "
-          f"latency p50 {summary['latency_p50_ms']} ms, missed deadlines {summary['missed_deadlines']}", flush=True)
+          f"latency p50 {summary['latency_p50_ms']} ms, missed deadlines {summary['missed_deadlines']}"
+          + (f", failsafe {a.failsafe['reason']}" if a.failsafe else ""), flush=True)
     return 0

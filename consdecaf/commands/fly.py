@@ -40,6 +40,18 @@ def add_vehicle_arguments(p) -> None:
                    help="geodetic origin of the shared ENU frame (default PX4 SITL's home, as sitl_sim)")
     p.add_argument("--signing-key", default=None, metavar="HEX", help="MAVLink 2 signing secret, 64 hex digits")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="wall s to wait for each vehicle")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the vehicles wait for the controllers (a `consdecaf sim --lockstep` at --connect; "
+                        "`fly` without --connect is in lockstep unless --realtime)")
+    p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
+                   help="wall seconds a silent controller holds up the others in lockstep before its vehicle "
+                        "takes the offboard-loss failsafe (default 1)")
+    p.add_argument("--fence", default="auto", metavar="auto|off|R|X,Y,R",
+                   help="mission geofence checked by every controller: 'auto' (default) a circle around the starts "
+                        "and the destination plus --fence-margin, R metres around that centre, X,Y,R in ENU, or off")
+    p.add_argument("--fence-margin", type=float, default=5.0, metavar="M", help="margin of the auto fence (default 5)")
+    p.add_argument("--fence-ceiling", type=float, default=None, metavar="M",
+                   help="fence ceiling above home (default: formation altitude + 3 m)")
     p.add_argument("--guard", type=float, default=0.4, metavar="M",
                    help="separation guard between policy and autopilot (consdecaf.safety): keep M metres to "
                         "every neighbour heard on the link; 0 flies the raw policy (default 0.4)")
@@ -59,6 +71,13 @@ def register(sub) -> None:
     add_link_arguments(p)
     p.add_argument("--drop-every", type=int, default=100, help="control periods between drop-outs (0 = none; default 100)")
     p.add_argument("--drop-floor", type=int, default=5, help="drop down to this many drones (default 5)")
+    p.add_argument("--realtime", action="store_true",
+                   help="free-running simulator (no lockstep): the flight then depends on how busy the machine is; "
+                        "the controllers' deadline failsafe holds drones whose decisions come late")
+    p.add_argument("--force", action="store_true",
+                   help="with --realtime, fly even a speed-up this machine cannot keep (the deadline failsafe "
+                        "then holds the drones whose decisions come late)")
+    p.add_argument("--inject-decision-delay", type=float, default=0.0, help=argparse.SUPPRESS)  # stress tests
     p.add_argument("--kill", action="append", default=[], metavar="DRONE@SECONDS",
                    help="simulator fault: kill a drone at a simulated time (repeatable)")
     p.add_argument("--max-time", type=float, default=0.0, help="formation flight limit, vehicle s (default: drops + 30 s)")
@@ -135,6 +154,60 @@ def load(args):
     return factory, path
 
 
+def fence_from_args(args):
+    """None (off), a Fence, or a function of (start positions, destination) for 'auto' / 'R'."""
+    from consdecaf.cli import CliError
+    from bridge.fence import Fence
+
+    text = args.fence.strip().lower()
+    ceiling = args.fence_ceiling if args.fence_ceiling is not None else args.altitude + 3.0
+    if text == "off":
+        return None
+    try:
+        if ceiling <= args.altitude:
+            raise ValueError(f"--fence-ceiling {ceiling:g} m is not above the formation altitude {args.altitude:g} m")
+        if args.fence_margin < 0:
+            raise ValueError(f"--fence-margin must be >= 0, got {args.fence_margin:g}")
+        if text == "auto":
+            Fence((0.0, 0.0), 1.0, ceiling)   # validate the ceiling now
+            return lambda starts, dest: Fence.around([*starts, dest], args.fence_margin, ceiling)
+        values = [float(v) for v in text.split(",")]
+        if len(values) == 1:
+            Fence((0.0, 0.0), values[0], ceiling)
+            return lambda starts, dest: Fence(Fence.around([*starts, dest], 0.0, ceiling).centre, values[0], ceiling)
+        if len(values) == 3:
+            return Fence((values[0], values[1]), values[2], ceiling)
+        raise ValueError("expected auto, off, R or X,Y,R")
+    except ValueError as exc:
+        raise CliError(f"--fence: {exc}") from None
+
+
+def decision_cost_s(policy, n: int, rounds: int = 30) -> float:
+    """Median wall seconds of one decision of ``policy`` with ``n - 1`` neighbours in view."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    policy.reset()
+    r = 0.4 * float(policy.delta_obs)
+    times = []
+    msg = None
+    for _ in range(rounds):
+        nbr_p = rng.uniform(-r, r, (n - 1, 2))
+        nbr_v = np.zeros((n - 1, 2))
+        size = getattr(policy, "message_size", 0)
+        msgs = np.zeros((n - 1, size), np.float32) if size else None
+        t = time.perf_counter()
+        _, msg = policy.step(np.zeros(2), np.zeros(2), nbr_p, nbr_v, msgs, (0.0, 10.0))
+        times.append(time.perf_counter() - t)
+    policy.reset()
+    return float(np.median(times))
+
+
+def sustainable_speedup(cost_s: float, n: int, dt: float, share: float = 0.5) -> float:
+    """The speed-up at which n controllers' decisions take ``share`` of one core."""
+    return share * dt / max(n * cost_s, 1e-9)
+
+
 def start_positions(n: int, seed: int, half_width: float = 2.0, min_sep: float = 0.6):
     """Homes uniform in [-w, w]² (the training spawn), at least ``min_sep`` apart."""
     import numpy as np
@@ -150,6 +223,7 @@ def start_positions(n: int, seed: int, half_width: float = 2.0, min_sep: float =
 
 def run(args) -> int:
     import asyncio
+    import math
     import sys
 
     import torch
@@ -165,9 +239,26 @@ def run(args) -> int:
     torch.set_num_threads(1)
     if args.speedup <= 0:
         raise CliError("--speedup must be > 0 (the bridge paces itself on vehicle time)")
+    if args.lockstep_timeout <= 0:
+        raise CliError(f"--lockstep-timeout must be > 0 wall seconds, got {args.lockstep_timeout:g}")
+    if args.realtime and args.lockstep:
+        raise CliError("--realtime and --lockstep exclude each other")
+    lockstep = args.lockstep or not (args.connect or args.realtime)
+    if lockstep and args.backend == "mavsdk":
+        raise CliError("--backend mavsdk cannot fly in lockstep (MAVSDK stamps setpoints with its own clock "
+                       "and resends them itself); add --realtime")
     factory, path = load(args)
     policy = factory()
+    fence = fence_from_args(args)
     key = signing_key(args)
+    n_drones = len([u for u in args.connect.split(",") if u.strip()]) if args.connect else args.drones
+    dt = float(policy.env_config.get("dt", 0.1))
+    cost = decision_cost_s(factory(), max(n_drones, 2))
+    keeps = sustainable_speedup(cost, n_drones, dt)
+    if not lockstep and args.speedup > keeps and not args.force:
+        raise CliError(f"this machine keeps about {keeps:.1f}x real time for {n_drones} drones (one decision "
+                       f"takes {1e3 * cost:.1f} ms here), not --speedup {args.speedup:g} free-running: use "
+                       f"--speedup {max(0.1, math.floor(keeps * 10) / 10):g}, or lockstep (drop --realtime)")
     out = Path(args.out or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     sim = None
@@ -183,9 +274,10 @@ def run(args) -> int:
                 kills.append((int(d), float(at)))
             except ValueError:
                 raise CliError(f"--kill expects DRONE@SECONDS, got {k!r}") from None
+        extra = ["--lockstep", "--lockstep-timeout", f"{args.lockstep_timeout:g}"] if lockstep else []
         sim = SimProcess(args.drones, args.speedup, args.autopilot, args.base_port, args.client_port,
                          homes=start_positions(args.drones, args.seed), signing_key=args.signing_key,
-                         kills=kills, seed=args.seed)
+                         kills=kills, seed=args.seed, extra=extra)
         try:
             sim.start()
         except SimProcessError as exc:
@@ -194,15 +286,24 @@ def run(args) -> int:
     mission = MissionConfig(drop_every=args.drop_every, drop_floor=args.drop_floor, max_time_s=args.max_time,
                             seed=args.seed, connect_timeout=args.connect_timeout,
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
-    print(f"fly: {len(urls)} drones, policy {path}, link {args.link}, backend {args.backend}, "
-          f"speedup {args.speedup:g}, guard {f'{args.guard:g} m' if args.guard else 'off'}, logs in {out}/", flush=True)
+    pace = (f"lockstep at most {args.speedup:g}x (this machine: about {min(keeps, args.speedup):.1f}x)" if lockstep
+            else f"free-running {args.speedup:g}x")
+    print(f"fly: {len(urls)} drones, policy {path}, link {args.link}, backend {args.backend}, {pace}, "
+          f"guard {f'{args.guard:g} m' if args.guard else 'off'}, fence {args.fence}, logs in {out}/", flush=True)
     progress = None if args.quiet else progress_printer(sys.stdout)
+
+    def notice(text):
+        if progress is not None and progress.tty:
+            sys.stdout.write("\n")
+        print(f"fly: {text}", flush=True)
+
     try:
         summary, fleet = asyncio.run(fly(
             factory, urls, out=out, speedup=args.speedup, link_url=args.link,
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             mission=mission, backend=args.backend, origin=origin(args), signing_key=key,
-            altitude=args.altitude, progress=progress))
+            altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
+            decision_delay_s=args.inject_decision_delay))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     finally:

@@ -73,6 +73,7 @@ class CommandHandler:
                 result = mavlink.MAV_RESULT_DENIED
             else:
                 result = ap.set_mode(i, ap.modes.from_command(p[0], p[1], p[2]), pos)
+                self._mode_entered(i, result)
         elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             ok = math.isfinite(p[0]) and math.isfinite(p[1]) and sim.streams.set_interval(i, int(p[0]), p[1])
             result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_UNSUPPORTED
@@ -110,7 +111,12 @@ class CommandHandler:
     def on_set_mode(self, i: int, msg) -> None:
         ap = self.sim.autopilot
         result = ap.set_mode(i, int(msg.custom_mode), self.sim.physics.pos)
+        self._mode_entered(i, result)
         self._ack(i, msg, mavlink.MAV_CMD_DO_SET_MODE, result)
+
+    def _mode_entered(self, i: int, result: int) -> None:
+        if result == mavlink.MAV_RESULT_ACCEPTED and self.sim.lockstep is not None:
+            self.sim.lockstep.on_mode(i)
 
     # -- setpoints ---------------------------------------------------------------------------------
     def on_set_position_target_local_ned(self, i: int, msg) -> None:
@@ -136,6 +142,8 @@ class CommandHandler:
                                          frames.ned_to_enu(acc_ned), yaw)
         if not ok:
             self.rejected_setpoints[i] += 1
+        elif self.sim.lockstep is not None:
+            self.sim.lockstep.on_setpoint(i, msg.time_boot_ms * 1e-3, self.sim.time)
 
     # -- parameters --------------------------------------------------------------------------------
     def _param_value(self, i: int, name: str) -> None:

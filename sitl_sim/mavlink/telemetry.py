@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from .. import frames
+from .. import fence, frames
 from .. import modes as M
 
 DEFAULT_RATES_HZ = {
@@ -30,6 +30,7 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR
            | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
            | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
 PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+GEOFENCE = mavlink.MAV_SYS_STATUS_GEOFENCE
 
 
 class Snapshot:
@@ -110,8 +111,15 @@ class Streams:
         ii, kk = np.nonzero(due)
         nxt = self.next_due[ii, kk] + self.interval[ii, kk]
         self.next_due[ii, kk] = np.where(nxt <= t + 1e-6, t + self.interval[ii, kk], nxt)
+        ls = self.sim.lockstep
         for i, k in zip(ii.tolist(), kk.tolist()):
             endpoints[i].send(build(self.sim, snap, i, self.ids[k]))
+            if ls is not None and self.ids[k] == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+                ls.sent[i] = t
+
+    def statustext(self, endpoint, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> None:
+        """STATUSTEXT (failsafes, fence breaches), as autopilots report them to every client."""
+        endpoint.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
 
 
 def heartbeat(sim, i: int):
@@ -162,8 +170,10 @@ def _gps_raw(sim, s, i):
 def _sys_status(sim, s, i):
     ap = sim.autopilot
     mv, ca, pct, _ = s.battery[i]
-    health = SENSORS | (PREARM if ap.landed[i] and not ap.dead[i] else 0)
-    return mavlink.MAVLink_sys_status_message(SENSORS | PREARM, SENSORS | PREARM, health, 250, mv, ca, pct,
+    fence_on = GEOFENCE if any(np.isfinite(fence.limits(sim.params, ap.ardupilot)[:2])) else 0
+    health = SENSORS | GEOFENCE * (not ap.fence_breached[i]) | (PREARM if ap.landed[i] and not ap.dead[i] else 0)
+    return mavlink.MAVLink_sys_status_message(SENSORS | PREARM | GEOFENCE, SENSORS | PREARM | fence_on, health,
+                                              250, mv, ca, pct,
                                               0, 0, 0, 0, 0, 0)
 
 
