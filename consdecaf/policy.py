@@ -10,7 +10,7 @@ A policy file is ONE ``torch.save`` of plain containers and tensors — loadable
 
 Flight, one drone, one control period at a time (CPU, batch of one, no grad)::
 
-    policy = load_policy("consdecaf/policies/consmac_n7.pt")
+    policy = load_policy("docs/results/archive/n7_20s_episodes/policies/consmac_n7.pt")
     policy.reset()                                   # own message := zeros
     accel, message = policy.step(p, v, nbr_p, nbr_v, nbr_messages, destination)
     # broadcast `message`; next period pass what the link delivered as nbr_messages
@@ -162,7 +162,7 @@ BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
 # distilled with a drop-out replay and three DAgger rounds, its 7-drone teacher also trained from
 # the state right after a drop-out (EnvConfig.spawn_dropout); model card beside it, teachers in the
 # folder. Not the ConsMAC-based Cons-DecAF student (`consdecaf_5to8.pt`, beside it): that one
-# re-forms more slowly after drop-outs (docs/results/distill_consmac.md).
+# re-forms more slowly after drop-outs (docs/results/distill_consmac/README.md).
 BUNDLED_NAME = "student_spawn_5to8.pt"
 MAPPO_AF_NAME = "mappo_af_5to8.pt"   #: the MAPPO-AF baseline student (no messages), for Fig. 5
 

@@ -3,7 +3,7 @@ the teacher of its current size (``training.distill.TeachersBySize``: a switch o
 for analysis only, no drone could do this), and print the re-form rate per segment — what a
 student could reach.
 
-    python scripts/adaptive_teachers_by_size.py consdecaf/policies/teacher_lag_n{5,6,7,8}.pt --episodes 200
+    python scripts/adaptive_teachers_by_size.py docs/results/distill_bundled_student/policies/teacher_lag_n{5,6,7,8}.pt --episodes 200
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Fly `consdecaf fly` under several link settings and seeds; tabulate the summaries.
 
-    python scripts/fly_campaign.py --seeds 0,1,2 --out runs/fly_campaign --table docs/results/fly_campaign
+    python scripts/fly_campaign.py --seeds 0,1,2 --out runs/fly_campaign --table docs/results/flights_bundled/fly_campaign
     python scripts/fly_campaign.py --settings local,mqtt --seeds 0 --mqtt mqtt://localhost:1883/swarm
-    python scripts/fly_campaign.py --collect --out runs/fly_campaign --table docs/results/fly_campaign
+    python scripts/fly_campaign.py --collect --out runs/fly_campaign --table docs/results/flights_bundled/fly_campaign
 
 Every flight is a real `consdecaf fly` process (simulator child, MAVLink, per-drone controllers);
 this script only starts them one after another and reads their `summary.json`. Settings:

@@ -3,14 +3,14 @@
 Two views, both over the evaluation protocol's episodes (``training.experiments.common.run_episodes``):
 
 * fixed size (default): median and quartiles of HD at chosen steps, e.g. to see where the time to
-  form goes (docs/results/table2_safe/README.md);
+  form goes (docs/results/archive/table2_separation_charge/README.md);
 * ``--dropout``: the drop-out schedule 8 → 5 as `consdecaf experiment adaptive` flies it, and for
   the first re-form (8 → 7) every failed segment — the HD it reached and when — plus the
-  quantiles of the recovery steps of the others (docs/results/distill_spawn.md).
+  quantiles of the recovery steps of the others (docs/results/distill_bundled_student/README.md).
 
     python scripts/hd_over_time.py runs/s14/table2_safe/hd_n7/policy.pt --episodes 50 --seed 0
     python scripts/hd_over_time.py runs/s16/table2_match/hd_n7/policy.pt --match-step 40 --size
-    python scripts/hd_over_time.py consdecaf/policies/student_dagger_5to8.pt --dropout --episodes 200
+    python scripts/hd_over_time.py docs/results/archive/distill_dagger/policies/student_dagger_5to8.pt --dropout --episodes 200
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def main() -> int:
                         "hold distinct points, and how far are the two farthest from theirs")
     p.add_argument("--size", action="store_true",
                    help="at each step above, the share of drones whose swarm-size estimate (the one the slot and match "
-                        "hints use) is over or under the true size (docs/results/table2_map/README.md)")
+                        "hints use) is over or under the true size (docs/results/table2/README.md)")
     args = p.parse_args()
     policy = load_policy(args.policy)
     if args.dropout:

@@ -249,7 +249,7 @@ def test_relay_map_model_in_flight_matches_the_swarm_batch(hint):
 def test_size_from_the_map_never_overcounts_a_moving_swarm_where_the_rank_relay_does():
     """Drones flying from their spawn to the shape reorder along x + 0.3 y every step; the rank relay
     orders by stale ranks and then overcounts the swarm (so a match hint would target the wrong
-    shape), the flooded map counts ids and cannot (docs/results/table2_map/README.md)."""
+    shape), the flooded map counts ids and cannot (docs/results/table2/README.md)."""
     from consdecaf.formations import formation
     from consdecaf.models.base import map_channels, relay_consensus, relay_map
 

@@ -3,7 +3,7 @@
 Every run is ``consdecaf train`` (in-process, one thread) with the n = 7 CPU preset
 (``--preset``, default ``presets/n7_rank.toml``) and a wall-clock budget per run; the runs go one after another, so
 the machine is never oversubscribed. Writes ``runs/fig3/d<delta>/<algo>_s<seed>/`` and, in
-``--results`` (default ``docs/results``): ``fig3.csv`` (best evaluation of every run) and
+``--results`` (default ``docs/results/fig3``): ``fig3.csv`` (best evaluation of every run) and
 ``fig3.png`` (evaluation return, final Hausdorff distance and success against wall clock, mean and min–max over seeds).
 
     python -m training.experiments.fig3 --budget-s 90 --seeds 0          # ~18 min
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     parser.add_argument("--deltas", type=lambda t: [float(s) for s in t.split(",")], default=[3.0, 2.0])
     parser.add_argument("--algos", type=lambda t: t.split(","), default=list(ALGOS))
     parser.add_argument("--runs", default="runs/fig3", help="run directories (default runs/fig3)")
-    parser.add_argument("--results", default="docs/results", help="where fig3.csv and fig3.png go")
+    parser.add_argument("--results", default="docs/results/fig3", help="where fig3.csv and fig3.png go")
     parser.add_argument("--rerun", action="store_true", help="redo runs that already finished")
     parser.add_argument("--plot-only", action="store_true", help="only summarise existing runs")
     args = parser.parse_args(argv)

@@ -48,7 +48,7 @@ PAPER = {  # paper Table II: (distance, time) for PTP and HD, n = 5..8
 
 PRESET = Path(__file__).parent / "presets" / "table2.toml"
 
-#: each metric's model: the symmetry breaker it needs (docs/results/table2_map/README.md)
+#: each metric's model: the symmetry breaker it needs (docs/results/table2/README.md)
 METRIC_MODEL = {
     # HD: no slot is assigned; each drone solves the matching of what it sees to the shape's
     # points for the swarm size its flooded map counts (match hint + relay_map)

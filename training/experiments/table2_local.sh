@@ -1,12 +1,12 @@
 #!/bin/bash
-# Table II with the current recipe (docs/results/table2_local/README.md); run from the repo root as
+# Table II with the current recipe (docs/results/archive/table2_rank_relay_credit/README.md); run from the repo root as
 #   training/experiments/table2_local.sh hd_n5 hd_n6 hd_n7 hd_n8 &  training/experiments/table2_local.sh ptp_n5 ptp_n6 ptp_n7 ptp_n8
-# then: consdecaf experiment table2 --runs-dir runs/s11/table2 --no-train --out docs/results/table2_local
+# then: consdecaf experiment table2 --runs-dir runs/s11/table2 --no-train --out docs/results/archive/table2_rank_relay_credit
 # Settings: per-agent credit (local_reward 5) under both metrics,
 # formation only (destination at the spawn centre), delta_obs 3 m, 600 s of training each.
 # HD: MAPPO with the relayed rank (mappo_relay); PTP: MAPPO with the slot index (agent_id).
 # RUNS (default runs/s11/table2) is where the runs go; SEED (default 0) the training seed; EXTRA adds training flags to every run,
-# e.g. the separation charge of docs/results/table2_safe:
+# e.g. the separation charge of docs/results/archive/table2_separation_charge:
 #   RUNS=runs/s14/table2_safe EXTRA="--local-collision 4 --proximity-radius 0.6" training/experiments/table2_local.sh ...
 P=training/experiments/presets/n7_relay.toml
 RUNS=${RUNS:-runs/s11/table2}
