@@ -10,7 +10,7 @@ A policy file is ONE ``torch.save`` of plain containers and tensors — loadable
 
 Flight, one drone, one control period at a time (CPU, batch of one, no grad)::
 
-    policy = load_policy("docs/results/archive/n7_20s_episodes/policies/consmac_n7.pt")
+    policy = load_policy("consdecaf/policies/consmac_n7_ce1.pt")
     policy.reset()                                   # own message := zeros
     accel, message = policy.step(p, v, nbr_p, nbr_v, nbr_messages, destination)
     # broadcast `message`; next period pass what the link delivered as nbr_messages
@@ -156,30 +156,28 @@ class Policy:
 
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"
-# The policy `load_policy("bundled")` and `consdecaf fly` use: the student distilled from four
-# per-size MAPPO-relay teachers trained with per-agent credit on 200-step episodes (they hold at
-# the destination) and with the simulator's acceleration lag (EnvConfig.accel_lag 0.15 s),
-# distilled with a drop-out replay and three DAgger rounds, its 7-drone teacher also trained from
-# the state right after a drop-out (EnvConfig.spawn_dropout); model card beside it, teachers in the
-# folder. Not the ConsMAC-based Cons-DecAF student (`consdecaf_5to8.pt`, beside it): that one
-# re-forms more slowly after drop-outs (docs/results/distill_consmac/README.md).
+# The package ships only the policies its commands use, each with its model card beside it:
+#   BUNDLED_NAME    `load_policy("bundled")` and `consdecaf fly`: the student distilled from four
+#                   per-size MAPPO-relay teachers (messages relay a hand-computed rank and swarm
+#                   size, not ConsMAC's learned messages), with a drop-out replay and three DAgger
+#                   rounds; docs/results/distill_bundled_student/ (teachers in its policies/).
+#   MAPPO_AF_NAME   the MAPPO-AF baseline student (no messages), `consdecaf experiment adaptive`.
+#   consmac_n7_ce1.pt  the 30-minute ConsMAC policy (docs/results/training_30min_n7/).
+# Every other policy lives beside its result in docs/results/ and is loaded by its path.
 BUNDLED_NAME = "student_spawn_5to8.pt"
 MAPPO_AF_NAME = "mappo_af_5to8.pt"   #: the MAPPO-AF baseline student (no messages), for Fig. 5
 
 
 def bundled_policy_path(name: str = "bundled") -> Path:
-    """Path of a policy shipped in ``consdecaf/policies/``: ``"bundled"`` is the distilled student
-    (or, until one ships, the newest ConsMAC policy there); any other name is a file in that folder."""
-    if name != "bundled":
-        return BUNDLED_DIR / name
-    preferred = BUNDLED_DIR / BUNDLED_NAME
-    if preferred.is_file():
-        return preferred
-    files = sorted(BUNDLED_DIR.glob("*.pt"), key=lambda f: f.stat().st_mtime, reverse=True)
-    files.sort(key=lambda f: "consmac" not in f.name)  # stable: ConsMAC files first, newest first
-    if not files:
-        raise PolicyError(f"no policy is bundled in {BUNDLED_DIR}; pass a policy file (--policy PATH)")
-    return files[0]
+    """Path of a policy shipped in ``consdecaf/policies/``: ``"bundled"`` is ``BUNDLED_NAME``, any
+    other name a file in that folder. ``PolicyError`` naming the file if it is not there: the
+    package never falls back to another policy."""
+    path = BUNDLED_DIR / (BUNDLED_NAME if name == "bundled" else name)
+    if not path.is_file():
+        what = "the bundled policy" if name == "bundled" else "the shipped policy"
+        raise PolicyError(f"{what} {path} is missing (a broken install?); reinstall the package "
+                          f"or pass a policy file (--policy PATH)")
+    return path
 
 
 def load_policy(path) -> Policy:

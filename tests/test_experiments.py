@@ -1,4 +1,5 @@
 from dataclasses import asdict
+from pathlib import Path
 
 import pytest
 import torch
@@ -102,15 +103,40 @@ def test_adaptive_named_policies(tmp_path):
     assert "first" in text and "second" in text and "Cons-DecAF" not in text
 
 
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_the_package_ships_only_the_policies_its_commands_use_each_with_a_card():
+    from consdecaf.policy import BUNDLED_DIR, BUNDLED_NAME, MAPPO_AF_NAME
+
+    shipped = sorted(f.name for f in BUNDLED_DIR.iterdir() if not f.name.startswith("."))
+    policies = {BUNDLED_NAME, MAPPO_AF_NAME, "consmac_n7_ce1.pt"}
+    assert shipped == sorted(policies | {p.replace(".pt", ".md") for p in policies})
+
+
+def test_a_missing_bundled_policy_is_one_clear_error_naming_it(tmp_path, monkeypatch):
+    import consdecaf.policy as policy_module
+    from consdecaf.policy import PolicyError, bundled_policy_path
+
+    monkeypatch.setattr(policy_module, "BUNDLED_DIR", tmp_path)
+    (tmp_path / "consmac_other.pt").write_bytes(b"")   # another .pt is never taken instead
+    for name, missing in (("bundled", policy_module.BUNDLED_NAME), ("mappo_af_5to8.pt", "mappo_af_5to8.pt")):
+        with pytest.raises(PolicyError) as err:
+            bundled_policy_path(name)
+        assert str(tmp_path / missing) in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(PolicyError, match=policy_module.BUNDLED_NAME):
+        load_policy("bundled")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [None, "consdecaf_5to8.pt"])  # the bundled one; the ConsMAC student
+@pytest.mark.parametrize("name", [None, "docs/results/distill_consmac/policies/consdecaf_5to8.pt"])  # bundled; ConsMAC student
 def test_bundled_policy_reproduces_its_recorded_evaluation(name):
     import math
 
     from consdecaf.policy import bundled_policy_path
     from training.evaluate import evaluate
 
-    path = bundled_policy_path() if name is None else bundled_policy_path(name)
+    path = bundled_policy_path() if name is None else REPO / name
     policy = load_policy("bundled" if name is None else path)
     assert path.stat().st_size < 5_000_000
     recorded = policy.metrics

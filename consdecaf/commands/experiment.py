@@ -96,7 +96,10 @@ def _adaptive(args) -> int:
     policies = {} if args.policy and args.consdecaf == "bundled" else {"Cons-DecAF": args.consdecaf}
     mappo_af = args.mappo_af
     if mappo_af is None:   # the shipped baseline, unless only --policy was asked for
-        mappo_af = None if args.policy else str(bundled_policy_path(MAPPO_AF_NAME))
+        try:
+            mappo_af = None if args.policy else str(bundled_policy_path(MAPPO_AF_NAME))
+        except PolicyError as exc:
+            raise CliError(str(exc)) from None
     if mappo_af and mappo_af.lower() != "none":
         policies["MAPPO-AF"] = mappo_af
     for item in args.policy:
