@@ -1,7 +1,7 @@
 """One vehicle over pymavlink, on asyncio: a non-blocking UDP socket, pymavlink's parser/encoder.
 
-Nothing here blocks the event loop: datagrams arrive through an ``asyncio.DatagramProtocol``, are
-decoded with ``MAVLink.parse_buffer`` and update the latest telemetry; commands wait for their
+Nothing here blocks the event loop: datagrams arrive on a non-blocking socket, all that are waiting
+at once (a controller that fell behind skips to the newest state), are decoded with ``MAVLink.parse_buffer`` and update the latest telemetry; commands wait for their
 COMMAND_ACK on a future. Connection URLs (as MAVSDK / pymavlink spell them)::
 
     udpin:0.0.0.0:14540   udpin://0.0.0.0:14540   udp://:14540    listen; reply to the sender
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 import struct
 import time
 from dataclasses import dataclass, field
@@ -85,15 +86,39 @@ class _Sink:
         self.vehicle._send_raw(bytes(buf))
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, vehicle: "MavlinkVehicle"):
-        self.vehicle = vehicle
+class _Datagrams:
+    """A non-blocking UDP socket on the event loop that hands over *every* datagram waiting
+    in the kernel at once (``receive(batch)``): a controller that fell behind then decides on
+    the newest telemetry and skips the backlog, instead of working through old states."""
 
-    def datagram_received(self, data, addr):
-        self.vehicle._on_datagram(data, addr)
+    def __init__(self, sock, receive):
+        self.sock, self.receive = sock, receive
+        self.loop = asyncio.get_running_loop()
+        self.loop.add_reader(sock.fileno(), self._readable)
 
-    def error_received(self, exc):  # ICMP port unreachable: the vehicle is not there (yet)
-        pass
+    def _readable(self) -> None:
+        batch = []
+        while len(batch) < 4096:
+            try:
+                batch.append(self.sock.recvfrom(65535))
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:   # ICMP port unreachable: the vehicle is not there (yet)
+                break
+        if batch:
+            self.receive(batch)
+
+    def sendto(self, data: bytes, addr) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError, OSError):
+            pass   # a full buffer or an unreachable vehicle: MAVLink is lossy, the next one follows
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.loop.remove_reader(self.sock.fileno())
+            self.sock.close()
+            self.sock = None
 
 
 class MavlinkVehicle:
@@ -123,7 +148,8 @@ class MavlinkVehicle:
             sig.timestamp = int((time.time() - 1420070400) * 1e5)
         self.transport = None
         self.bad_frames = 0
-        self.position_listeners: list = []   # f(telemetry) on every GLOBAL_POSITION_INT
+        self.position_listeners: list = []   # f(telemetry) on the newest GLOBAL_POSITION_INT
+        self._fresh_position = False
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat = asyncio.Event()
         self._position = asyncio.Event()
@@ -133,10 +159,16 @@ class MavlinkVehicle:
 
     # -- lifecycle ----------------------------------------------------------------------------------
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
         local = (self.host, self.port) if self.kind == "in" else ("0.0.0.0", 0)
         try:
-            self.transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=local)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.setblocking(False)
+                sock.bind(local)
+            except OSError:
+                sock.close()
+                raise
+            self.transport = _Datagrams(sock, self._on_datagrams)
         except OSError as exc:
             raise VehicleError(f"{self.url}: cannot listen on UDP {local[0]}:{local[1]} ({exc.strerror}); "
                                "is another client using that port?") from None
@@ -171,6 +203,15 @@ class MavlinkVehicle:
                                "(no GPS fix?)") from None
 
     # -- receive ------------------------------------------------------------------------------------
+    def _on_datagrams(self, batch) -> None:
+        """Everything that was waiting; the position listeners run once, on the newest position."""
+        self._fresh_position = False
+        for data, addr in batch:
+            self._on_datagram(data, addr)
+        if self._fresh_position:
+            for f in self.position_listeners:
+                f(self.telemetry)
+
     def _on_datagram(self, data: bytes, addr) -> None:
         rx = time.perf_counter()
         mav = self.mav
@@ -222,8 +263,7 @@ class MavlinkVehicle:
             tel.time_s, tel.position, tel.velocity, tel.rel_alt = m.time_boot_ms * 1e-3, pos, vel, rel_alt
             tel.rx_wall = tel.last_wall = rx
             self._position.set()
-            for f in self.position_listeners:
-                f(tel)
+            self._fresh_position = True
         elif kind == "EXTENDED_SYS_STATE":
             tel.landed_state = int(m.landed_state)
             tel.last_wall = rx

@@ -114,7 +114,8 @@ def test_fly_reports_neighbour_packet_age(tmp_path):
 
 @pytest.mark.slow
 def test_fly_mavsdk_backend(tmp_path):
-    summary, out, _ = _fly(tmp_path, "--backend", "mavsdk", "--drop-every", 0, "--max-time", 3, drones=2)
+    summary, out, _ = _fly(tmp_path, "--backend", "mavsdk", "--realtime", "--force", "--drop-every", 0, "--max-time", 3,
+                           drones=2)
     ev = read_log(out / "drone0.jsonl")
     assert ev[0]["backend"] == "mavsdk"
     assert summary["decisions"] > 2 * 20

@@ -1,0 +1,210 @@
+"""The controller's failsafes, sample by sample: late decisions brake, a run of them holds the
+vehicle, the fence stops a drone before it leaves, the autopilot's own mode change is obeyed;
+and the autopilots' own fence in the simulator. End-to-end versions: tests/test_safety_flight.py."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridge import flavours
+from bridge.agent import POLICY, STOPPED, Agent, AgentConfig
+from bridge.fence import Fence
+from bridge.link.local import LocalLink
+from bridge.link.channel import ChannelModel
+from bridge.vehicle import Telemetry
+
+
+class Recorder:
+    """The vehicle interface the controller uses, recording what it sends (no MAVLink here:
+    the same paths over real sockets are in tests/test_safety_flight.py)."""
+
+    backend = "test"
+
+    def __init__(self, flavour=flavours.PX4):
+        self.telemetry = Telemetry(armed=True, custom_mode=flavour.custom_mode(flavour.offboard))
+        self.flavour = flavour
+        self.sysid = 1
+        self.position_listeners = []
+        self.sent: list[tuple] = []
+        self.holds = 0
+
+    def send_acceleration(self, accel, altitude=None):
+        self.sent.append(("accel", self.telemetry.time_s, tuple(accel)))
+
+    def send_brake(self, altitude=None):
+        self.sent.append(("brake", self.telemetry.time_s))
+
+    async def hold(self):
+        self.holds += 1
+
+    def sample(self, t, p=(0.0, 0.0, 2.0), v=(0.0, 0.0, 0.0)):
+        tel = self.telemetry
+        tel.time_s, tel.position, tel.velocity, tel.rel_alt = t, np.array(p, float), np.array(v, float), p[2]
+        for f in self.position_listeners:
+            f(tel)
+
+
+class StraightOut:
+    """A test policy that flies straight east at full acceleration."""
+
+    message_size, n_max, delta_obs = 0, 8, 3.0
+    env_config = {"dt": 0.1}
+    guard = None
+
+    def reset(self):
+        pass
+
+    def step(self, p, v, nbr_p, nbr_v, msgs, destination, agent_index=None):
+        return np.array([0.5, 0.0]), None
+
+
+def _agent(cfg=None, flavour=flavours.PX4):
+    vehicle = Recorder(flavour)
+    link = LocalLink(ChannelModel(range_m=3.0))
+    agent = Agent(0, vehicle, link.endpoint(0), StraightOut(), cfg or AgentConfig())
+    agent.streaming = True
+    return agent, vehicle
+
+
+def _run(coro_fn):
+    async def main():
+        result = coro_fn()
+        await asyncio.sleep(0)   # let scheduled mode changes run
+        return result
+    return asyncio.run(main())
+
+
+def test_every_sample_is_answered_and_decisions_come_once_a_period():
+    def go():
+        agent, v = _agent()
+        agent.engage(1.0)
+        for k in range(30, 60):                  # 30 Hz telemetry from t = 1.0 s
+            v.sample(round(k / 30, 3))
+        return agent, v
+    agent, v = _run(go)
+    assert len(v.sent) == 30                      # one setpoint per sample, each stamped with it
+    assert [s[1] for s in v.sent] == [round(k / 30, 3) for k in range(30, 60)]
+    assert agent.state == POLICY and agent.decisions == 10 and agent.late == 0
+
+
+def test_late_decisions_brake_and_a_run_of_them_holds_the_vehicle():
+    def go():
+        agent, v = _agent(AgentConfig(failsafe_misses=4, failsafe_window=10))
+        agent.engage(1.0)
+        v.sample(1.0)
+        t = 1.0
+        for _ in range(3):                       # three decisions that come a period late
+            t = round(t + 0.25, 3)
+            v.sample(t)
+        braked = [s for s in v.sent if s[0] == "brake"]
+        assert len(braked) == 3 and agent.state == POLICY
+        t = round(t + 0.25, 3)
+        v.sample(t)                              # the fourth
+        v.sample(round(t + 0.5, 3))              # the next sample stops the controller
+        return agent, v
+    agent, v = _run(go)
+    assert agent.state == STOPPED and agent.failsafe["reason"] == "deadline"
+    assert v.holds == 1 and v.sent[-1][0] == "brake"
+    sent = len(v.sent)
+    v.sample(5.0)
+    assert len(v.sent) == sent                    # a stopped controller sends nothing more
+
+
+def test_fence_stops_a_drone_before_its_stopping_point_leaves():
+    fence = Fence((0.0, 0.0), radius=5.0, ceiling=5.0, brake_decel=1.0)
+    assert fence.breach((3.9, 0, 2), (1.0, 0, 0), 2.0) is None      # stops at 4.4 m
+    assert fence.breach((4.6, 0, 2), (1.0, 0, 0), 2.0) == "horizontal"   # would stop at 5.1 m
+    assert fence.breach((4.6, 0, 2), (-1.0, 0, 0), 2.0) is None     # heading back in
+    assert fence.breach((0, 0, 4.8), (0, 0, 1.0), 4.8) == "ceiling"
+    around = Fence.around([(-2, -2), (2, 2), (0, 10)], margin=5.0, ceiling=5.0)
+    assert around.centre == (0.0, 4.0) and around.radius == pytest.approx(math.hypot(2, 6) + 5.0)
+    with pytest.raises(ValueError):
+        Fence((0.0, 0.0), radius=0.0, ceiling=5.0)
+
+    def go():
+        agent, v = _agent(AgentConfig(fence=fence))
+        agent.engage(1.0)
+        x, vx, t = 0.0, 0.0, 1.0
+        while agent.state != STOPPED and t < 30:
+            sampled = x, vx
+            v.sample(round(t, 3), (x, 0.0, 2.0), (vx, 0.0, 0.0))
+            vx = min(vx + 0.5 / 30, 2.0)          # what the straight-out policy does
+            x += vx / 30
+            t += 1 / 30
+        return agent, v, sampled
+    agent, v, (x, vx) = _run(go)
+    assert agent.failsafe["reason"] == "fence" and v.holds == 1
+    stop = x + vx ** 2 / 2                         # braking at 1 m/s² from where it was stopped
+    assert 4.8 < stop <= 5.0 + vx / 30 + 0.01      # inside, up to one sample's travel
+
+
+def test_the_autopilot_leaving_offboard_stops_the_controller():
+    def go():
+        agent, v = _agent()
+        agent.engage(1.0)
+        v.sample(1.0)
+        v.sample(1.1)
+        v.telemetry.custom_mode = flavours.PX4.custom_mode(flavours.PX4.hold)   # its own failsafe
+        v.sample(1.2)
+        return agent, v
+    agent, v = _run(go)
+    assert agent.state == STOPPED and agent.failsafe["reason"] == "mode"
+    assert v.holds == 0                           # it is already holding: no command needed
+
+
+def test_scheduled_release_happens_at_its_vehicle_time():
+    def go():
+        agent, v = _agent()
+        agent.engage(1.0)
+        agent.schedule_release(2.0, "dropped")
+        for k in range(30, 90):
+            v.sample(round(k / 30, 3))
+        return agent, v
+    agent, v = _run(go)
+    assert agent.stop_reason == "dropped"
+    assert max(s[1] for s in v.sent) < 2.0
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_simulator_fence_from_the_autopilots_parameters(flavour):
+    from sitl_sim.modes import HOLD, LAND, OFFBOARD
+    from sitl_sim.sim import Simulator
+    from bridge_helpers import free_udp_block
+
+    sim = Simulator(1, speedup=0, autopilot=flavour, vehicle_base=free_udp_block(1), client_base=free_udp_block(1))
+    try:
+        if flavour == "px4":
+            sim.set_param("GF_MAX_HOR_DIST", 3.0)
+            sim.set_param("GF_ACTION", 2.0)
+            expected = HOLD
+        else:
+            sim.set_param("FENCE_ENABLE", 1.0)
+            sim.set_param("FENCE_RADIUS", 3.0)
+            sim.set_param("FENCE_ACTION", 2.0)
+            expected = LAND
+        ap, pos = sim.autopilot, sim.physics.pos
+        if flavour == "ardupilot":
+            ap.set_mode(0, ap.modes.encode(OFFBOARD), pos)
+        assert ap.arm(0, pos) == mavlink.MAV_RESULT_ACCEPTED
+        assert ap.takeoff(0, 2.0, pos) == mavlink.MAV_RESULT_ACCEPTED
+        sim.run_for(6.0)
+        if flavour == "px4":
+            ap.setpoint(0, (np.nan,) * 3, (1.0, 0.0, 0.0), (np.nan,) * 3, None)
+            ap.set_mode(0, ap.modes.encode(OFFBOARD), pos)
+        else:
+            ap.setpoint(0, (np.nan,) * 3, (1.0, 0.0, 0.0), (np.nan,) * 3, None)
+        for _ in range(100):                       # fly east at 1 m/s until the fence acts
+            ap.setpoint(0, (np.nan,) * 3, (1.0, 0.0, 0.0), (np.nan,) * 3, None)
+            sim.run_for(0.1)
+            if ap.fence_breaches[0]:
+                break
+        assert ap.fence_breaches[0] == 1 and ap.mode[0] == expected
+        sim.run_for(3.0)
+        assert np.hypot(*(sim.physics.pos[0, :2] - sim.homes[0, :2])) < 4.5
+    finally:
+        sim.close()

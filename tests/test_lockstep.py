@@ -1,0 +1,127 @@
+"""Lockstep between the simulator and an external controller, over real MAVLink sockets.
+
+The controller here is the bridge's own vehicle (pymavlink backend) in this process, the
+simulator runs in a thread: the simulator must wait for every answer, slow down with a slow
+controller instead of running ahead of it, and fail safe when the controller falls silent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from bridge.frames import GeodeticOrigin
+from bridge.vehicle import MavlinkVehicle
+from sitl_sim.lockstep import Lockstep
+from sitl_sim.modes import HOLD, OFFBOARD
+from sitl_sim.sim import Simulator
+
+from bridge_helpers import free_udp_block
+
+
+def test_lockstep_owes_only_gated_vehicles_their_newest_sample():
+    ls = Lockstep(3, timeout_s=0.5)
+    alive, armed, off = np.ones(3, bool), np.ones(3, bool), np.array([True, True, False])
+    ls.sent[:] = 1.0
+    assert list(ls.owing(alive, armed, off)) == []          # nobody answered yet: not gated
+    ls.on_setpoint(0, 0.9, now=1.0)
+    ls.on_setpoint(1, 1.0, now=1.0)
+    ls.on_setpoint(2, 0.5, now=1.0)
+    assert list(ls.owing(alive, armed, off)) == [0]          # 1 answered; 2 is not in OFFBOARD
+    ls.on_setpoint(0, 5.0, now=1.0)                          # a stamp from the future answers nothing
+    assert list(ls.owing(alive, armed, off)) == [0]
+    ls.on_setpoint(0, 0.999, now=1.0)                        # within time_boot_ms resolution
+    assert list(ls.owing(alive, armed, off)) == []
+    ls.sent[1] = 2.0
+    ls.exclude(1)
+    assert list(ls.owing(alive, armed, off)) == [] and ls.timeouts[1] == 1
+    ls.on_mode(1)                                            # a new OFFBOARD entry: a fresh start
+    ls.on_setpoint(1, 1.9, now=2.0)
+    assert list(ls.owing(alive, armed, off)) == [1]
+    with pytest.raises(ValueError):
+        Lockstep(1, timeout_s=0)
+
+
+async def _fly_one(sim, client_port, hold_s, delay_s=0.0, silent_after_s=None):
+    """Take off, stream setpoints answering every sample (sleeping ``delay_s`` in each answer),
+    enter OFFBOARD, fly ``hold_s`` wall seconds; ``silent_after_s``: then stop answering.
+    Returns [(wall, sim time)] samples taken while answering and while silent."""
+    origin = GeodeticOrigin(sim.origin.lat, sim.origin.lon, sim.origin.alt)
+    vehicle = MavlinkVehicle(f"udpin:127.0.0.1:{client_port}", origin)
+    answering = {"on": False}
+
+    def answer(tel):
+        if answering["on"]:
+            if delay_s:
+                time.sleep(delay_s)
+            vehicle.send_acceleration((0.0, 0.0, 0.0), altitude=2.0)
+
+    vehicle.position_listeners.append(answer)
+    await vehicle.open()
+    try:
+        await vehicle.wait_ready(10)
+        await vehicle.arm()
+        await vehicle.takeoff(2.0)
+        deadline = time.monotonic() + 20
+        while vehicle.telemetry.rel_alt < 1.8:
+            assert time.monotonic() < deadline, "no take-off"
+            await asyncio.sleep(0.02)
+        answering["on"] = True
+        await asyncio.sleep(0.3)
+        await vehicle.start_offboard()
+        trace = []
+        t_end = time.monotonic() + hold_s
+        while time.monotonic() < t_end:
+            trace.append(("answering", time.monotonic(), sim.time))
+            await asyncio.sleep(0.05)
+        if silent_after_s is not None:
+            answering["on"] = False
+            t_end = time.monotonic() + silent_after_s
+            while time.monotonic() < t_end:
+                trace.append(("silent", time.monotonic(), sim.time))
+                await asyncio.sleep(0.02)
+        return trace
+    finally:
+        vehicle.close()
+
+
+def _sim(lockstep_timeout=0.6, speedup=20.0):
+    base, client = free_udp_block(1), free_udp_block(1)
+    sim = Simulator(1, speedup=speedup, vehicle_base=base, client_base=client, lockstep=True,
+                    lockstep_timeout=lockstep_timeout)
+    return sim, client
+
+
+def test_lockstep_slows_down_with_a_slow_controller_and_never_times_out():
+    sim, client = _sim(lockstep_timeout=2.0)
+    sim.start()
+    try:
+        trace = asyncio.run(_fly_one(sim, client, hold_s=1.5, delay_s=0.05))
+        assert sim.autopilot.mode[0] == OFFBOARD
+    finally:
+        sim.stop()
+    flying = [(w, t) for kind, w, t in trace if kind == "answering"][5:]
+    rate = (flying[-1][1] - flying[0][1]) / (flying[-1][0] - flying[0][0])
+    # 30 samples per simulated second, each answered after >= 50 ms: at most ~0.67x, not 20x
+    assert rate < 1.0, f"simulated time ran at {rate:.2f}x with a 50 ms controller"
+    assert sim.lockstep.timeouts[0] == 0 and sim.lockstep.waits > 10
+
+
+def test_lockstep_waits_for_a_silent_controller_then_holds_the_vehicle():
+    sim, client = _sim(lockstep_timeout=0.6)
+    sim.start()
+    try:
+        trace = asyncio.run(_fly_one(sim, client, hold_s=0.5, silent_after_s=1.5))
+    finally:
+        sim.stop()
+    silent = [(w, t) for kind, w, t in trace if kind == "silent"]
+    w0, t0 = silent[0]
+    frozen = [t for w, t in silent if w - w0 < 0.45]
+    # waiting: at most one more sample period passes while the answer is missing
+    assert max(frozen) - t0 < 0.1, f"simulated time ran on {max(frozen) - t0:.2f} s without an answer"
+    assert silent[-1][1] - t0 > 1.0, "after the timeout the simulator must run on"
+    assert sim.lockstep.timeouts[0] == 1
+    assert sim.autopilot.mode[0] == HOLD        # PX4's offboard-loss failsafe
