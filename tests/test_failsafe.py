@@ -140,7 +140,7 @@ def test_fence_stops_a_drone_before_its_stopping_point_leaves():
     agent, v, (x, vx) = _run(go)
     assert agent.failsafe["reason"] == "fence" and v.holds == 1
     stop = x + vx ** 2 / 2                         # braking at 1 m/s² from where it was stopped
-    assert 4.8 < stop <= 5.0 + vx / 30 + 0.01      # inside, up to one sample's travel
+    assert 4.8 < stop <= 5.1      # inside, up to how far the stopping point moves in one sample
 
 
 def test_the_autopilot_leaving_offboard_stops_the_controller():
