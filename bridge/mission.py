@@ -93,6 +93,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["late_decisions_braked"] = sum(a.late for a in agents)
     summary["failsafes"] = [{"drone": a.id, **a.failsafe} for a in agents if a.failsafe]
     summary["lockstep"] = lockstep
+    summary["outcome"] = fleet.outcome
     summary["fence"] = None if fleet.fence is None else fleet.fence.as_dict()
     summary["flavour"] = getattr(fleet, "flavour", None)
     if out:

@@ -47,6 +47,7 @@ def print_summary(summary: dict, stream) -> None:
             ("distance to destination (m)", "distance_to_destination_m"), ("arrived", "arrived"),
             ("drones start / end", None), ("flight time (s)", "flight_time_s"),
             ("decision latency p50 / p99 (ms)", None), ("missed deadlines", "missed_deadlines"),
+            ("late decisions braked", "late_decisions_braked"), ("failsafes", None),
             ("neighbour packet age p50 / p95 (ms)", None)]
     stream.write("\nsummary\n")
     for label, key in rows:
@@ -54,6 +55,9 @@ def print_summary(summary: dict, stream) -> None:
             value = f"{summary['drones_start']} / {summary['drones_end']}"
         elif label.startswith("decision"):
             value = f"{_fmt(summary.get('latency_p50_ms'))} / {_fmt(summary.get('latency_p99_ms'))}"
+        elif label == "failsafes":
+            fs = summary.get("failsafes") or []
+            value = ", ".join(f"drone {f['drone']} {f['reason']}" for f in fs) if fs else "none"
         elif label.startswith("neighbour"):
             value = f"{_fmt(summary.get('packet_age_p50_ms'))} / {_fmt(summary.get('packet_age_p95_ms'))}"
         else:

@@ -327,6 +327,11 @@ def run(args) -> int:
     if not args.no_plot:
         write_plot(fleet.record, out / "trajectories.png")
     print_summary(summary, sys.stdout)
+    if fleet.outcome == "failsafe":
+        print(f"fly: every drone ended in a failsafe ({', '.join(sorted({f['reason'] for f in summary['failsafes']}))})"
+              f"; each was held and landed. {'Fly in lockstep (drop --realtime) or at a lower --speedup.' if not lockstep else ''}",
+              flush=True)
+        return 1
     return 0
 
 
