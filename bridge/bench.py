@@ -115,9 +115,9 @@ async def _link_delays(url: str | None, drones: int, rate_hz: float, seconds: fl
             ep.clock = time.monotonic
             deliver = ep.deliver
 
-            def record(packet, deliver=deliver):
+            def record(packet, at=None, deliver=deliver):
                 delays.append(time.monotonic() - packet.time_s)
-                deliver(packet)
+                deliver(packet, at)
 
             ep.deliver = record
             await ep.start()

@@ -16,6 +16,7 @@ from .fleet import Fleet, MissionConfig
 from .flightlog import FlightLog
 from .frames import PX4_DEFAULT_ORIGIN, GeodeticOrigin
 from .link import ChannelModel, LinkError, make_link
+from .link.auth import merge_counts
 from .link.relay import start_relay, stop_relay
 
 
@@ -41,8 +42,12 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               channel: ChannelModel | None = None, mqtt_options: dict | None = None, relay: bool = True,
               mission: MissionConfig | None = None, backend: str = "pymavlink", origin=None,
               signing_key: bytes | None = None, altitude: float = 2.0, progress=None,
-              ids: list[int] | None = None) -> tuple[dict, "Fleet"]:
+              ids: list[int] | None = None, link_key: bytes | None = None) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
+
+    ``link_key``: the swarm's link key (every packet signed and checked), None for an
+    unauthenticated link. The summary counts the packets the relay (or local hub) and the drones
+    rejected, per reason (``link_rejected``; the relay's lines also go to ``relay.log``).
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state)."""
     out = Path(out) if out is not None else None
@@ -56,11 +61,11 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
     mission.spacing = float(env.get("spacing", mission.spacing))
     origin = origin or GeodeticOrigin(*PX4_DEFAULT_ORIGIN)
-    link = make_link(link_url, channel, **(mqtt_options or {}))
+    link = make_link(link_url, channel, key=link_key, **(mqtt_options or {}))
     ids = ids or list(range(len(urls)))
     relay_task = None
     if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
-        relay_task = await start_relay(link.config, channel)
+        relay_task = await start_relay(link.config, channel, key=link_key, log=_relay_log(out))
     agents, endpoints = [], []
     try:
         for k, (i, url) in enumerate(zip(ids, urls)):
@@ -86,9 +91,25 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["packet_age_p95_ms"] = _percentile_ms(ages, 0.95, 1)
     summary["missed_deadlines"] = sum(a.missed for a in agents)
     summary["flavour"] = getattr(fleet, "flavour", None)
+    summary["link_auth"] = link_key is not None
+    hub = relay_task.gate if relay_task is not None else getattr(link, "gate", None)
+    summary["link_rejected"] = {"relay": None if hub is None else dict(hub.rejected),
+                                "drones": merge_counts(ep.gate for ep in endpoints)}
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary, fleet
+
+
+def _relay_log(out: Path | None):
+    """Where an in-process relay's lines go: ``relay.log`` in the flight's folder."""
+    if out is None:
+        return None
+
+    def log(line: str) -> None:
+        with open(out / "relay.log", "a") as f:
+            f.write(line + "\n")
+
+    return log
 
 
 def _percentile_ms(sorted_s: list, q: float, digits: int):

@@ -62,6 +62,12 @@ def print_summary(summary: dict, stream) -> None:
     for d in summary.get("dropouts", []):
         stream.write(f"  drop-out t={d['t']:.1f}s drone {d['drone']} ({d['reason']}) -> {d['alive_after']} drones, "
                      f"re-formed after {_fmt(d['recovery_s'])} s\n")
+    rejected = summary.get("link_rejected") or {}
+    for where in ("relay", "drones"):
+        counts = rejected.get(where) or {}
+        if any(counts.values()):
+            stream.write(f"  link packets rejected by the {where:<6}  "
+                         + ", ".join(f"{k} {v}" for k, v in counts.items() if v) + "\n")
     stream.flush()
 
 

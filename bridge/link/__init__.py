@@ -13,6 +13,11 @@ Both apply the same :class:`ChannelModel` (range, loss, latency, jitter). A dron
     for pkt, age in ep.neighbours(max_age_s):   # newest packet per sender, fresher than max_age_s
         ...
 
+With a swarm key (``make_link(..., key=KEY)``, ``--link-key``) every packet is sealed with a
+keyed MAC and every receiver checks it (:mod:`bridge.link.auth`); the drops are counted per
+reason in ``ep.gate.rejected``. Without one, the link is unauthenticated (anyone on the broker
+can speak as any drone) — as it was before keys existed.
+
 No central party tells a drone who is alive: a sender that falls silent simply stops appearing
 in ``neighbours`` once its last packet is older than ``max_age_s`` (receiver's vehicle clock).
 """
@@ -23,6 +28,7 @@ import heapq
 import itertools
 import time
 
+from .auth import Gate, Sealer
 from .channel import ChannelModel
 from .packet import Packet, PacketError
 
@@ -37,16 +43,18 @@ class LinkError(Exception):
 class Endpoint:
     """One drone's view of the link: what it publishes and the latest packet of each sender."""
 
-    def __init__(self, drone_id: int):
+    def __init__(self, drone_id: int, key: bytes | None = None):
         self.id = drone_id
+        self.sealer = Sealer(key)             #: how this drone's packets go on the air
+        self.gate = Gate(key)                 #: what this drone lets through (counts the rest)
         self.clock = time.monotonic           #: receiver's vehicle clock; the agent sets it
         self.connected = True                 #: False while the link is down (agent holds)
         self._latest: dict[int, tuple[Packet, float]] = {}
         #: per sender, the smallest ``arrival - stamp`` seen (clock offset + the fastest delivery),
         #: and when it was last lowered; see ``neighbours``
         self._floor: dict[int, tuple[float, float]] = {}
-        #: packets in flight to this drone: (due on its clock, tie-break, packet); see ``hold``
-        self._held: list[tuple[float, int, Packet]] = []
+        #: packets in flight to this drone: (due on its clock, tie-break, bytes, via); see ``hold``
+        self._held: list[tuple[float, int, bytes, int | None]] = []
         self._order = itertools.count()
         self.received = 0
         self.sent = 0
@@ -60,13 +68,20 @@ class Endpoint:
     def publish(self, packet: Packet) -> None:
         raise NotImplementedError
 
-    def hold(self, packet: Packet, delay_s: float) -> None:
+    def hold(self, data: bytes, via: int | None, delay_s: float) -> None:
         """A packet that arrives ``delay_s`` seconds of this drone's clock from now (a link's
-        latency in vehicle time): it appears in ``neighbours`` from then on."""
-        heapq.heappush(self._held, (self.clock() + delay_s, next(self._order), packet))
+        latency in vehicle time): it is received, and appears in ``neighbours``, from then on."""
+        heapq.heappush(self._held, (self.clock() + delay_s, next(self._order), data, via))
+
+    def receive(self, data: bytes, via: int | None, at: float | None = None) -> None:
+        """Called by the link with the bytes that arrived on the channel of sender ``via``: what
+        passes this drone's :class:`Gate` is delivered, the rest counted in ``gate.rejected``."""
+        packet = self.gate.open(data, via)
+        if packet is not None:
+            self.deliver(packet, at)
 
     def deliver(self, packet: Packet, at: float | None = None) -> None:
-        """Called by the link when a packet arrives at this drone (``at``: when, on its clock)."""
+        """A checked packet arrives at this drone (``at``: when, on its clock)."""
         if packet.sender == self.id:
             return
         old = self._latest.get(packet.sender)
@@ -95,8 +110,8 @@ class Endpoint:
         floor rises by ``FLOOR_DRIFT`` s per second so that clock drift cannot pin it."""
         now = self.clock()
         while self._held and self._held[0][0] <= now:   # packets whose latency is over
-            due, _, packet = heapq.heappop(self._held)
-            self.deliver(packet, at=due)
+            due, _, data, via = heapq.heappop(self._held)
+            self.receive(data, via, at=due)
         out = []
         for sender, (p, t) in self._latest.items():
             if now - t > max_age_s:
@@ -109,6 +124,8 @@ class Endpoint:
 class Link:
     """A link implementation: hands out one :class:`Endpoint` per drone."""
 
+    key: bytes | None = None
+
     def endpoint(self, drone_id: int) -> Endpoint:
         raise NotImplementedError
 
@@ -116,15 +133,17 @@ class Link:
         pass
 
 
-def make_link(url: str | None, channel: ChannelModel, **mqtt_options) -> Link:
-    """``None``/``"local"`` → :class:`LocalLink`; ``mqtt://`` / ``mqtts://`` → :class:`MqttLink`."""
+def make_link(url: str | None, channel: ChannelModel, key: bytes | None = None, **mqtt_options) -> Link:
+    """``None``/``"local"`` → :class:`LocalLink`; ``mqtt://`` / ``mqtts://`` → :class:`MqttLink`.
+    ``key``: the swarm's link key (32 bytes, :func:`bridge.link.auth.parse_link_key`), or None
+    for an unauthenticated link."""
     if url in (None, "", "local"):
         from .local import LocalLink
-        return LocalLink(channel)
+        return LocalLink(channel, key)
     if url.startswith(("mqtt://", "mqtts://")):
         from .mqtt import MqttLink
-        return MqttLink(url, **mqtt_options)
+        return MqttLink(url, key=key, **mqtt_options)
     raise LinkError(f"unknown link {url!r}: use 'local' or mqtt://[USER:PASS@]HOST[:PORT][/PREFIX]")
 
 
-__all__ = ["ChannelModel", "Packet", "PacketError", "Endpoint", "Link", "LinkError", "make_link"]
+__all__ = ["ChannelModel", "Packet", "PacketError", "Endpoint", "Gate", "Link", "LinkError", "Sealer", "make_link"]

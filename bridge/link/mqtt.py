@@ -3,12 +3,19 @@
 Topics (``PREFIX`` defaults to ``consdecaf``; all QoS 0 — a radio does not retransmit, and a
 late formation packet is worth less than the next one; nothing is retained)::
 
-    PREFIX/tx/<id>   drone <id> publishes its packet here (10 Hz vehicle time)
-    PREFIX/rx/<id>   drone <id> subscribes; the relay forwards only senders within range
+    PREFIX/tx/<id>            drone <id> publishes its packet here (10 Hz vehicle time)
+    PREFIX/rx/<id>/<sender>   drone <id> subscribes PREFIX/rx/<id>/+; the relay forwards only
+                              senders within range, on the sender's own subtopic
 
 Payload: :mod:`bridge.link.packet` (binary, 44 + 4·M bytes). The relay
 (:mod:`bridge.link.relay`, ``consdecaf link-relay``) subscribes ``PREFIX/tx/+``, learns every
-drone's position from its own packets and applies the :class:`ChannelModel`.
+drone's position from its own packets and applies the :class:`ChannelModel`. The relay and every
+drone check each packet (:mod:`bridge.link.auth`): the id in the topic must be the packet's
+sender, and with a swarm key its MAC and stamp must be good.
+
+Usernames: ``{id}`` in the username is replaced by the drone's id (``relay`` for the relay), so
+one process playing every drone (``consdecaf fly``) logs each in as its own broker user, as the
+shipped ACL ``examples/mosquitto.acl`` expects (drone K may write only ``tx/K``).
 
 URL: ``mqtt://[USER[:PASSWORD]@]HOST[:PORT][/PREFIX]``; ``mqtts://`` uses TLS (port 8883 by
 default) with the system CAs unless ``tls_ca`` names a CA file. If the broker goes away the
@@ -29,7 +36,7 @@ from dataclasses import dataclass
 from urllib.parse import unquote, urlsplit
 
 from . import Endpoint, Link, LinkError
-from .packet import Packet, PacketError
+from .packet import Packet
 
 #: paho's own messages ("failed to receive on socket: Broken pipe" when the broker goes away) go
 #: here, not to stderr through logging's last resort: a broker restart is an event in the flight
@@ -108,9 +115,14 @@ class BrokerConfig:
     def describe(self) -> str:
         return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
 
-    def client(self, name: str, on_message=None):
-        """An aiomqtt client. With ``on_message``, every message is handed to it as paho parses it
-        (see :func:`direct_queue`); ``client.messages`` then only waits for a disconnect."""
+    def username_for(self, who) -> str | None:
+        """The broker username of drone ``who`` (or ``"relay"``): ``{id}`` in it becomes ``who``."""
+        return None if self.username is None else self.username.replace("{id}", str(who))
+
+    def client(self, name: str, on_message=None, who="relay"):
+        """An aiomqtt client, logged in as ``who`` (a drone id or ``"relay"``, see
+        :meth:`username_for`). With ``on_message``, every message is handed to it as paho parses
+        it (see :func:`direct_queue`); ``client.messages`` then only waits for a disconnect."""
         import aiomqtt
 
         tls_context = None
@@ -121,7 +133,7 @@ class BrokerConfig:
             if self.tls_insecure:
                 tls_context.check_hostname = False
                 tls_context.verify_mode = ssl.CERT_NONE
-        return aiomqtt.Client(self.host, self.port, username=self.username, password=self.password,
+        return aiomqtt.Client(self.host, self.port, username=self.username_for(who), password=self.password,
                               identifier=f"{name}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
                               tls_context=tls_context, tls_insecure=self.tls_insecure if self.tls else None,
                               keepalive=10, timeout=5, max_queued_outgoing_messages=1000, logger=LOGGER,
@@ -211,11 +223,10 @@ def publish_now(client, topic: str, data: bytes) -> bool:
 
 
 class MqttEndpoint(Endpoint):
-    def __init__(self, config: BrokerConfig, drone_id: int):
-        super().__init__(drone_id)
+    def __init__(self, config: BrokerConfig, drone_id: int, key: bytes | None = None):
+        super().__init__(drone_id, key)
         self.config = config
         self.connected = False
-        self.bad_packets = 0
         self.reconnects = 0
         self._topic = f"{config.prefix}/tx/{drone_id}"
         self._client = None                     #: the connected aiomqtt client, else None
@@ -238,9 +249,9 @@ class MqttEndpoint(Endpoint):
         prefix, backoff = self.config.prefix, 0.2
         while True:
             try:
-                async with self.config.client(f"consdecaf-drone{self.id}", self._on_message) as client:
+                async with self.config.client(f"consdecaf-drone{self.id}", self._on_message, self.id) as client:
                     read_all_pending(client)
-                    await client.subscribe(f"{prefix}/rx/{self.id}", qos=0)
+                    await client.subscribe(f"{prefix}/rx/{self.id}/+", qos=0)
                     self._client, self.connected, backoff = client, True, 0.2
                     if not self._first.done():
                         self._first.set_result(None)
@@ -257,16 +268,13 @@ class MqttEndpoint(Endpoint):
             backoff = min(2.0, backoff * 2)
 
     def _on_message(self, msg) -> None:
-        try:
-            self.deliver(Packet.decode(bytes(msg.payload)))
-        except PacketError:
-            self.bad_packets += 1
+        self.receive(bytes(msg.payload), topic_id(msg.topic.value))
 
     def publish(self, packet: Packet) -> None:
         client = self._client
         if not self.connected or client is None:
             return
-        if publish_now(client, self._topic, packet.encode()):
+        if publish_now(client, self._topic, self.sealer.seal(packet)):
             self.sent += 1
 
     async def close(self) -> None:
@@ -280,9 +288,17 @@ class MqttEndpoint(Endpoint):
         self.connected = False
 
 
+def topic_id(topic: str) -> int:
+    """The sender id a topic names (its last level: ``tx/<id>``, ``rx/<receiver>/<id>``); -1 if
+    that is not a drone id, which no packet's sender matches."""
+    last = topic.rsplit("/", 1)[-1]
+    return int(last) if last.isascii() and last.isdigit() and len(last) < 6 else -1
+
+
 class MqttLink(Link):
-    def __init__(self, url: str, **options):
+    def __init__(self, url: str, key: bytes | None = None, **options):
         self.config = BrokerConfig.from_url(url, **options)
+        self.key = key
 
     def endpoint(self, drone_id: int) -> MqttEndpoint:
-        return MqttEndpoint(self.config, drone_id)
+        return MqttEndpoint(self.config, drone_id, self.key)

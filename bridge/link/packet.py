@@ -12,6 +12,10 @@ Payload (little-endian, 44 + 4·M bytes)::
     20      3×float32   position, shared ENU frame, m
     32      3×float32   velocity, ENU, m/s
     44      M×float32   ConsMAC message m_i(t+1) (M = 0 for message-less policies)
+
+With flags bit 0 set (``FLAG_SIGNED``, a swarm key is in use) a 24-byte trailer follows: a uint64
+stamp and a 16-byte MAC (:mod:`bridge.link.auth` makes and checks them; :meth:`Packet.decode`
+only skips them).
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ import numpy as np
 
 MAGIC = b"CDAF"
 VERSION = 1
+FLAG_SIGNED = 0x01
+SIGNED_TRAILER = 24   #: uint64 stamp + 16-byte MAC (bridge.link.auth)
+MAC_BYTES = 16
 _HEADER = struct.Struct("<4sBBHId3f3f")
 
 
@@ -39,8 +46,8 @@ class Packet:
     velocity: np.ndarray          #: (3,) ENU
     message: np.ndarray | None    #: (M,) float32 or None
 
-    def encode(self) -> bytes:
-        head = _HEADER.pack(MAGIC, VERSION, 0, self.sender, self.seq & 0xFFFFFFFF, self.time_s,
+    def encode(self, flags: int = 0) -> bytes:
+        head = _HEADER.pack(MAGIC, VERSION, flags, self.sender, self.seq & 0xFFFFFFFF, self.time_s,
                             *map(float, self.position[:3]), *map(float, self.velocity[:3]))
         if self.message is None:
             return head
@@ -48,12 +55,24 @@ class Packet:
 
     @classmethod
     def decode(cls, data: bytes) -> "Packet":
-        if len(data) < _HEADER.size or (len(data) - _HEADER.size) % 4:
+        if len(data) < _HEADER.size:
             raise PacketError(f"link packet of {len(data)} bytes has the wrong size")
-        magic, version, _, sender, seq, t, *pv = _HEADER.unpack_from(data)
+        magic, version, flags, sender, seq, t, *pv = _HEADER.unpack_from(data)
         if magic != MAGIC or version != VERSION:
             raise PacketError("not a consdecaf link packet (bad magic or version)")
+        if flags & FLAG_SIGNED:
+            data = data[:-SIGNED_TRAILER]
+        if len(data) < _HEADER.size or (len(data) - _HEADER.size) % 4:
+            raise PacketError(f"link packet of {len(data)} bytes has the wrong size")
         msg = np.frombuffer(data, "<f4", offset=_HEADER.size).copy() if len(data) > _HEADER.size else None
         if not np.isfinite(pv).all() or (msg is not None and not np.isfinite(msg).all()):
             raise PacketError("link packet with non-finite values")
         return cls(sender, seq, t, np.array(pv[:3]), np.array(pv[3:]), msg)
+
+
+def signed_body(data: bytes) -> bytes | None:
+    """Everything a signed packet's MAC covers (all but its last 16 bytes); None if ``data`` is
+    not flagged as signed."""
+    if len(data) < _HEADER.size + SIGNED_TRAILER or not data[5] & FLAG_SIGNED:
+        return None
+    return data[:-MAC_BYTES]

@@ -38,7 +38,7 @@ def run(args) -> int:
     from bridge.link import LinkError
     from bridge.mission import fly
     from bridge.vehicle import VehicleError
-    from .fly import channel_from_args, load, mqtt_options, origin, signing_key
+    from .fly import channel_from_args, link_key, link_words, load, mqtt_options, origin, signing_key
 
     torch.set_num_threads(1)
     if args.id < 0:
@@ -47,16 +47,17 @@ def run(args) -> int:
         raise CliError("--speedup must be > 0")
     factory, path = load(args)
     policy = factory()
+    lkey = link_key(args)
     mission = MissionConfig(drop_every=0, max_time_s=args.duration, hold_s=float("inf"),
                             connect_timeout=args.connect_timeout,
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
-    print(f"agent {args.id}: {args.connect}, policy {path}, link {args.link}", flush=True)
+    print(f"agent {args.id}: {args.connect}, policy {path}, link {args.link} ({link_words(lkey)})", flush=True)
     try:
         summary, fleet = asyncio.run(fly(
             factory, [args.connect], out=args.out, speedup=args.speedup, link_url=args.link,
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             relay=args.relay, mission=mission, backend=args.backend, origin=origin(args),
-            signing_key=signing_key(args), altitude=args.altitude, ids=[args.id]))
+            signing_key=signing_key(args), altitude=args.altitude, ids=[args.id], link_key=lkey))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     a = fleet.agents[0]

@@ -27,6 +27,14 @@ def add_link_arguments(p) -> None:
     g.add_argument("--link-loss", type=float, default=0.0, metavar="P", help="packet loss probability (default 0)")
     g.add_argument("--link-latency", type=float, default=0.0, metavar="S", help="one-way latency, vehicle s (default 0)")
     g.add_argument("--link-jitter", type=float, default=0.0, metavar="S", help="latency std-dev, vehicle s (default 0)")
+    add_link_key_arguments(g)
+
+
+def add_link_key_arguments(g) -> None:
+    g.add_argument("--link-key", default=None, metavar="HEX",
+                   help="swarm link key, 64 hex digits: every link packet is signed (HMAC-SHA256) and "
+                        "checked; not the MAVLink --signing-key (default: none, the link is unauthenticated)")
+    g.add_argument("--link-key-file", default=None, metavar="FILE", help="read the swarm link key (hex) from FILE")
 
 
 def add_vehicle_arguments(p) -> None:
@@ -100,6 +108,26 @@ def signing_key(args):
     return key
 
 
+def link_key(args):
+    """The swarm's link key (bytes) or None; CliError for a bad one, or one equal to the MAVLink
+    signing key (one secret per protocol: a leak of one must not open the other)."""
+    from consdecaf.cli import CliError
+    from bridge.link.auth import parse_link_key
+
+    try:
+        key = parse_link_key(args.link_key, args.link_key_file)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if key is not None and key == signing_key(args):
+        raise CliError("--link-key must differ from --signing-key: use one secret for the link, another for MAVLink")
+    return key
+
+
+def link_words(key) -> str:
+    """How the start line names the link's protection."""
+    return "signed (HMAC-SHA256, --link-key)" if key else "unauthenticated: no --link-key"
+
+
 def origin(args):
     from consdecaf.cli import CliError
     from bridge.frames import GeodeticOrigin
@@ -168,6 +196,7 @@ def run(args) -> int:
     factory, path = load(args)
     policy = factory()
     key = signing_key(args)
+    lkey = link_key(args)
     out = Path(args.out or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     sim = None
@@ -194,7 +223,7 @@ def run(args) -> int:
     mission = MissionConfig(drop_every=args.drop_every, drop_floor=args.drop_floor, max_time_s=args.max_time,
                             seed=args.seed, connect_timeout=args.connect_timeout,
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
-    print(f"fly: {len(urls)} drones, policy {path}, link {args.link}, backend {args.backend}, "
+    print(f"fly: {len(urls)} drones, policy {path}, link {args.link} ({link_words(lkey)}), backend {args.backend}, "
           f"speedup {args.speedup:g}, guard {f'{args.guard:g} m' if args.guard else 'off'}, logs in {out}/", flush=True)
     progress = None if args.quiet else progress_printer(sys.stdout)
     try:
@@ -202,7 +231,7 @@ def run(args) -> int:
             factory, urls, out=out, speedup=args.speedup, link_url=args.link,
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             mission=mission, backend=args.backend, origin=origin(args), signing_key=key,
-            altitude=args.altitude, progress=progress))
+            altitude=args.altitude, progress=progress, link_key=lkey))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     finally:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from .fly import add_link_key_arguments
+
 
 def register(sub) -> None:
     p = sub.add_parser("link-relay", help="forward MQTT link packets only to drones within range",
@@ -27,6 +29,7 @@ def register(sub) -> None:
     p.add_argument("--jitter", type=float, default=0.0, help="latency std-dev, vehicle s")
     p.add_argument("--speedup", type=float, default=1.0, help="vehicle seconds per wall second")
     p.add_argument("--seed", type=int, default=None)
+    add_link_key_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -36,17 +39,22 @@ def run(args) -> int:
     from consdecaf.cli import CliError
     from bridge.link import ChannelModel, LinkError
     from bridge.link.mqtt import BrokerConfig
+    from bridge.link.auth import parse_link_key
     from bridge.link.relay import Relay
 
     try:
+        key = parse_link_key(args.link_key, args.link_key_file)
         channel = ChannelModel(args.range, args.loss, args.latency, args.jitter, args.speedup, args.seed)
         config = BrokerConfig.from_url(args.link, args.mqtt_username, args.mqtt_password, args.mqtt_tls_ca,
                                        args.mqtt_tls_cert, args.mqtt_tls_key, args.mqtt_tls_insecure)
     except (ValueError, LinkError) as exc:
         raise CliError(str(exc)) from None
-    print(f"link-relay: {config.describe()}/{config.prefix}, range {args.range:g} m", flush=True)
+    print(f"link-relay: {config.describe()}/{config.prefix}, range {args.range:g} m, "
+          f"{'packets signed (HMAC-SHA256, --link-key)' if key else 'unauthenticated: no --link-key'}", flush=True)
     try:
-        asyncio.run(Relay(config, channel).run())
+        asyncio.run(Relay(config, channel, key=key, log=lambda line: print(line, flush=True)).run())
     except LinkError as exc:
         raise CliError(str(exc)) from None
+    except KeyboardInterrupt:   # the relay's last counts line is printed on the way out
+        pass
     return 0

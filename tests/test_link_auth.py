@@ -1,0 +1,229 @@
+"""Link packet authentication: the keyed MAC, the replay window, the topic check (bridge.link.auth),
+on the in-process link, and the CLI's key options."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from bridge.link import ChannelModel, Packet, make_link
+from bridge.link.auth import REASONS, Gate, Sealer, parse_link_key
+from bridge.link.packet import FLAG_SIGNED
+
+KEY = bytes(range(32))
+OTHER = bytes(range(1, 33))
+ROGUE = 7777.0   # the rogue's marker in the message vector: it must never reach a drone
+
+
+def packet(sender, x=0.0, y=0.0, t=0.0, mark=0.0):
+    return Packet(sender, 0, t, np.array([x, y, 2.0]), np.zeros(3), np.full(4, mark, np.float32))
+
+
+class Clock:
+    """A settable wall clock (s), so the window is tested without waiting."""
+
+    def __init__(self, t=1.8e9):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def only(gate, **counts):
+    """``gate.rejected`` is exactly ``counts`` (every other reason zero)."""
+    assert gate.rejected == {r: counts.get(r, 0) for r in REASONS}
+
+
+def test_sealed_packet_passes_and_an_unkeyed_receiver_still_reads_it():
+    data = Sealer(KEY).seal(packet(3, 1.5, -2.0, t=12.25))
+    assert data[5] & FLAG_SIGNED and len(data) == len(packet(3).encode()) + 24
+    gate = Gate(KEY)
+    p = gate.open(data, 3)
+    assert p is not None and p.sender == 3 and p.time_s == 12.25
+    np.testing.assert_allclose(p.position, [1.5, -2.0, 2.0])
+    only(gate)
+    assert Packet.decode(data).sender == 3          # a receiver without a key skips the trailer
+    assert Gate(None).open(data, 3) is not None
+    assert Gate(None).open(packet(3).encode(), 3) is not None   # no key anywhere: as before
+
+
+def test_wrong_key_and_every_tampered_byte_are_rejected_as_bad_mac():
+    data = Sealer(KEY).seal(packet(2, 1.0, 1.0))
+    gate = Gate(OTHER)
+    assert gate.open(data, 2) is None
+    only(gate, bad_mac=1)
+    gate = Gate(KEY)
+    # each byte after the magic and version: flags, sender, seq, time, position, velocity,
+    # message, stamp, MAC (a flipped flag bit 0 reads as unsigned, a flipped sender as a topic lie)
+    tampered = 0
+    for i in range(6, len(data)):
+        if 6 <= i < 8:
+            continue
+        bad = bytearray(data)
+        bad[i] ^= 0x01
+        assert gate.open(bytes(bad), 2) is None, i
+        tampered += 1
+    only(gate, bad_mac=tampered)
+    assert gate.open(data, 2) is not None   # the genuine one still passes after all that
+
+
+def test_unsigned_stripped_and_malformed_packets_are_counted_by_reason():
+    gate = Gate(KEY)
+    sealed = Sealer(KEY).seal(packet(1))
+    stripped = bytearray(sealed[:-24])
+    stripped[5] &= ~FLAG_SIGNED          # the signature cut off and the flag cleared
+    for data in (packet(1).encode(), bytes(stripped)):
+        assert gate.open(data, 1) is None
+    for data in (b"", b"hello", b"\x00" * 200, sealed[:30]):
+        assert gate.open(data, 1) is None
+    only(gate, unsigned=2, malformed=4)
+
+
+def test_topic_must_name_the_packet_sender_key_or_not():
+    for key in (KEY, None):
+        gate = Gate(key)
+        data = Sealer(key).seal(packet(3))
+        assert gate.open(data, 7) is None     # a genuine packet of 3, sent on 7's channel
+        assert gate.open(data, -1) is None    # a topic that names no drone
+        only(gate, topic=2)
+        assert gate.open(data, 3) is not None
+
+
+def test_replay_window_rejects_replays_and_old_stamps_but_takes_jitter():
+    clock = Clock()
+    sealer, gate = Sealer(KEY, clock), Gate(KEY, reorder_s=1.0, clock=clock)
+    sent = []
+    for _ in range(5):
+        clock.t += 0.1
+        sent.append(sealer.seal(packet(4)))
+    for d in (sent[0], sent[2], sent[1], sent[4], sent[3]):   # reordered by jitter: all new, all taken
+        assert gate.open(d, 4) is not None
+    for d in sent:                                            # the same bytes again
+        assert gate.open(d, 4) is None
+    only(gate, replayed=5)
+    clock.t += 2.0
+    assert gate.open(sealer.seal(packet(4)), 4) is not None   # the sender goes on
+    assert gate.open(sent[4], 4) is None                      # a capture older than the window
+    only(gate, replayed=5, old=1)
+    # a receiver that never heard the sender (a restarted relay) takes no capture over 60 s old
+    fresh = Gate(KEY, first_s=60.0, clock=clock)
+    clock.t += 61.0
+    assert fresh.open(sent[0], 4) is None
+    only(fresh, old=1)
+    # a sender that restarts (its sealer forgotten) goes on from its wall clock, which moved on
+    assert gate.open(Sealer(KEY, clock).seal(packet(4)), 4) is not None
+
+
+def test_stamps_increase_even_when_the_wall_clock_does_not():
+    clock = Clock()
+    sealer, gate = Sealer(KEY, clock), Gate(KEY, clock=clock)
+    assert all(gate.open(sealer.seal(packet(5)), 5) is not None for _ in range(100))   # same µs
+    clock.t -= 5.0   # the wall clock stepped back
+    assert gate.open(sealer.seal(packet(5)), 5) is not None
+    only(gate)
+
+
+# -- the in-process link -----------------------------------------------------------------------
+
+def _delivered(ep):
+    """Every packet that reaches ``ep``'s neighbours table (deliver is the only way in)."""
+    got = []
+    deliver = ep.deliver
+
+    def record(p, at=None):
+        got.append(p)
+        deliver(p, at)
+
+    ep.deliver = record
+    return got
+
+
+@pytest.mark.parametrize("key", [KEY, None])
+def test_local_link_rogue_never_reaches_a_drone_with_a_key(key):
+    """Drones 0, 1, 2 fly; 2 drops out; a rogue radio speaks as 2 (dropped) and 1 (live): unsigned,
+    signed with another key, with a genuine packet's bytes changed, and replaying captured packets.
+    Without the swarm key the rogue gets through — the attack this stops."""
+    link = make_link("local", ChannelModel(range_m=10.0), key=key)
+    eps = [link.endpoint(i) for i in range(3)]
+    got = [_delivered(ep) for ep in eps]
+    captured = []
+    tx = link.transmit
+
+    def tap(slot, data):   # a rogue listening on the air
+        captured.append((slot, data))
+        tx(slot, data)
+
+    link.transmit = tap
+    for k in range(5):
+        for i, ep in enumerate(eps):
+            ep.publish(packet(i, i * 0.5, 0.0, t=k * 0.1))
+    link.transmit = tx
+    asyncio.run(eps[2].close())                               # drone 2 drops out
+    beside = dict(x=0.5, y=0.3, mark=ROGUE)                   # a point beside the centroid
+    rogue = [(2, packet(2, **beside).encode()), (1, packet(1, **beside).encode()),
+             (2, Sealer(OTHER).seal(packet(2, **beside))), (1, Sealer(OTHER).seal(packet(1, **beside)))]
+    genuine = next(d for s, d in captured if s == 1)
+    bad = bytearray(genuine)
+    bad[44:48] = np.float32(ROGUE).tobytes()                  # its message changed, MAC kept
+    rogue.append((1, bytes(bad)))
+    for slot, data in rogue + captured:
+        link.transmit(slot, data)
+        for ep in eps[:2]:                                    # straight to a drone, past the hub
+            ep.receive(data, slot)
+    reached = [p for g in got for p in g if p.message is not None and (p.message == ROGUE).any()]
+    hub, drones = link.gate.rejected, [ep.gate.rejected for ep in eps[:2]]
+    if key is None:
+        assert reached, "without a key the rogue should get through (else this test proves nothing)"
+        return
+    assert reached == []
+    assert hub["unsigned"] == 2 and hub["bad_mac"] == 3
+    assert hub["replayed"] == len(captured)
+    for d in drones:
+        assert d["unsigned"] == 2 and d["bad_mac"] == 3 and d["replayed"] > 0
+    heard = {p.sender for p, _ in eps[0].neighbours(1e9)}
+    assert heard == {1, 2}                                    # its genuine neighbours are still there
+
+
+# -- the CLI ----------------------------------------------------------------------------------
+
+def test_parse_link_key_from_hex_and_file(tmp_path):
+    assert parse_link_key(KEY.hex()) == KEY
+    f = tmp_path / "swarm.key"
+    f.write_text(KEY.hex()[:32] + "\n" + KEY.hex()[32:] + "\n")
+    assert parse_link_key(path=str(f)) == KEY
+    assert parse_link_key() is None
+    for bad in ("zz" * 32, KEY.hex()[:-2], ""):
+        with pytest.raises(ValueError, match="64 hex digits"):
+            parse_link_key(bad)
+    with pytest.raises(ValueError, match="cannot read"):
+        parse_link_key(path=str(tmp_path / "missing"))
+    with pytest.raises(ValueError, match="not both"):
+        parse_link_key(KEY.hex(), str(f))
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--link-key", "abc"], ["--link-key", "64 hex digits"]),
+    (["--link-key-file", "/nonexistent/swarm.key"], ["cannot read"]),
+    (["--link-key", KEY.hex(), "--signing-key", KEY.hex()], ["must differ from --signing-key"]),
+])
+def test_fly_bad_link_key_is_one_line(tmp_path, capsys, args, words):
+    from consdecaf.cli import main
+
+    from bridge_helpers import tiny_policy
+
+    rc = main(["fly", "--policy", str(tiny_policy(tmp_path / "p.pt")), "--connect", "udpin:0.0.0.0:1",
+               "--out", str(tmp_path / "o"), *args])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "Traceback" not in err
+    for w in words:
+        assert w in err
+
+
+def test_link_relay_bad_link_key_is_one_line(capsys):
+    from consdecaf.cli import main
+
+    assert main(["link-relay", "--link", "mqtt://127.0.0.1:1", "--link-key", "00"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "64 hex digits" in err and "\n" not in err
