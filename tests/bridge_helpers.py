@@ -34,9 +34,11 @@ def free_udp_block(n: int) -> int:
 
 
 class Broker:
-    """A mosquitto on a free port with a temporary config (optionally with a password)."""
+    """A mosquitto on a free port with a temporary config (optionally with a password; or with
+    ``users`` {name: password} in a password file made by ``mosquitto_passwd`` and an ACL file)."""
 
-    def __init__(self, tmp: Path, user: str | None = None, password: str | None = None):
+    def __init__(self, tmp: Path, user: str | None = None, password: str | None = None,
+                 users: dict | None = None, acl: Path | None = None):
         if MOSQUITTO is None:
             pytest.skip("mosquitto is not installed (apt-get install mosquitto; CI installs it)")
         self.port = free_port()
@@ -45,14 +47,18 @@ class Broker:
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             lines.append("user root")   # else mosquitto drops to 'mosquitto' and cannot read tmp files
         if user:
+            users = {user: password}
+        if users:
             if MOSQUITTO_PASSWD is None:
                 pytest.skip("mosquitto_passwd is not installed")
             pw = tmp / "passwd"
-            subprocess.run([MOSQUITTO_PASSWD, "-b", "-c", str(pw), user, password], check=True,
-                           capture_output=True)
+            pw.write_text("".join(f"{u}:{p}\n" for u, p in users.items()))
+            subprocess.run([MOSQUITTO_PASSWD, "-U", str(pw)], check=True, capture_output=True)   # hash in place
             lines += ["allow_anonymous false", f"password_file {pw}"]
         else:
             lines += ["allow_anonymous true"]
+        if acl is not None:
+            lines.append(f"acl_file {acl}")
         self.conf = tmp / "mosquitto.conf"
         self.conf.write_text("\n".join(lines) + "\n")
         self.proc = None

@@ -140,7 +140,7 @@ def _delivered(ep):
     return got
 
 
-@pytest.mark.parametrize("key", [KEY, None])
+@pytest.mark.parametrize("key", [KEY, None], ids=["keyed", "unkeyed"])
 def test_local_link_rogue_never_reaches_a_drone_with_a_key(key):
     """Drones 0, 1, 2 fly; 2 drops out; a rogue radio speaks as 2 (dropped) and 1 (live): unsigned,
     signed with another key, with a genuine packet's bytes changed, and replaying captured packets.
@@ -227,3 +227,200 @@ def test_link_relay_bad_link_key_is_one_line(capsys):
     assert main(["link-relay", "--link", "mqtt://127.0.0.1:1", "--link-key", "00"]) == 2
     err = capsys.readouterr().err.strip()
     assert "64 hex digits" in err and "\n" not in err
+
+
+# -- end to end on a real mosquitto: a rogue client on the swarm's broker ------------------------
+
+async def until(cond, what, timeout=15.0):
+    """Wait for ``cond()`` (a deadline for a condition to come true, not a timing assert)."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while not cond():
+        if loop.time() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+class MqttSwarm:
+    """Drones 0..n-1 as MQTT endpoints (one broker login each) publishing every 50 ms, and a relay."""
+
+    def __init__(self, url, key, positions, creds=None):
+        self.url, self.key, self.positions, self.creds = url, key, positions, creds or {}
+
+    def _opts(self, who):
+        user, pw = self.creds.get(who, (None, None))
+        return dict(username=user, password=pw)
+
+    async def __aenter__(self):
+        from bridge.link.mqtt import BrokerConfig
+        from bridge.link.relay import start_relay
+
+        self.relay = await start_relay(BrokerConfig.from_url(self.url, **self._opts("relay")),
+                                       ChannelModel(range_m=10.0), key=self.key)
+        self.eps, self.got = [], []
+        for i in range(len(self.positions)):
+            ep = make_link(self.url, ChannelModel(), key=self.key, **self._opts(i)).endpoint(i)
+            self.got.append(_delivered(ep))
+            await ep.start()
+            self.eps.append(ep)
+        self.live = set(range(len(self.eps)))
+        self.task = asyncio.create_task(self._publish())
+        return self
+
+    async def _publish(self):
+        loop = asyncio.get_running_loop()
+        while True:
+            for i in sorted(self.live):
+                self.eps[i].publish(packet(i, *self.positions[i], t=loop.time()))
+            await asyncio.sleep(0.05)
+
+    def hears(self, i):
+        return {p.sender for p, _ in self.eps[i].neighbours(0.5)}
+
+    async def drop(self, i):
+        self.live.discard(i)
+        await self.eps[i].close()
+
+    def reached(self):
+        return [(i, p.sender) for i, g in enumerate(self.got) for p in g
+                if p.message is not None and (p.message == ROGUE).any()]
+
+    async def __aexit__(self, *exc):
+        from bridge.link.relay import stop_relay
+
+        self.task.cancel()
+        await asyncio.gather(self.task, return_exceptions=True)
+        for ep in self.eps:
+            await ep.close()
+        await stop_relay(self.relay)
+
+
+async def _rogue_client(url_port, captured, subscribe, **login):
+    import aiomqtt
+
+    client = aiomqtt.Client("127.0.0.1", url_port, identifier="rogue", **login)
+    await client.__aenter__()
+    for topic in subscribe:
+        await client.subscribe(topic)
+
+    async def listen():
+        async for m in client.messages:
+            captured.append((m.topic.value, bytes(m.payload)))
+
+    return client, asyncio.create_task(listen())
+
+
+POSITIONS = [(0.0, 0.0), (1.0, 0.0), (0.5, 0.8)]
+BESIDE = dict(x=0.5, y=0.3, mark=ROGUE)   # a point beside the swarm's centroid
+
+
+@pytest.mark.parametrize("key", [KEY, None], ids=["keyed", "unkeyed"])
+def test_mqtt_rogue_impersonating_live_and_dropped_drones_is_rejected_and_counted(tmp_path, key):
+    """Drones 0, 1, 2 through a real mosquitto (no ACL: anyone may publish anywhere) and a relay;
+    a rogue client listens to everything, then, after drone 2 has dropped out, speaks as 2 and as
+    1 (live) — unsigned, signed with another key, a genuine packet with a byte changed — straight
+    to drone 0 past the relay, and replays what it captured. With the swarm key none of it reaches
+    a drone's neighbours and each is counted; without one the attack works (the control)."""
+    from bridge_helpers import Broker
+
+    broker = Broker(tmp_path).start()
+
+    async def main():
+        captured = []
+        async with MqttSwarm(broker.url, key, POSITIONS) as swarm:
+            rogue, listener = await _rogue_client(broker.port, captured, ["test/#"])
+            try:
+                await until(lambda: all(swarm.hears(i) == {0, 1, 2} - {i} for i in range(3)), "the swarm")
+                await asyncio.sleep(0.3)   # capture a few more rounds
+                await swarm.drop(2)
+                seen = list(captured)
+                genuine1 = next(d for t, d in seen if t == "test/tx/1")
+                tampered = bytearray(genuine1)
+                tampered[44:48] = np.float32(ROGUE).tobytes()
+                forged = [("test/tx/2", packet(2, **BESIDE).encode()), ("test/tx/1", packet(1, **BESIDE).encode()),
+                          ("test/tx/2", Sealer(OTHER).seal(packet(2, **BESIDE))),
+                          ("test/tx/1", Sealer(OTHER).seal(packet(1, **BESIDE))),
+                          ("test/tx/1", bytes(tampered)),
+                          ("test/rx/0/2", packet(2, **BESIDE).encode())]          # past the relay
+                replays = [(t, d) for t, d in seen if t.startswith(("test/tx/1", "test/tx/2", "test/rx/0/"))][-60:]
+                for topic, data in forged + replays:
+                    await rogue.publish(topic, data)
+                tx_replays = sum(t.startswith("test/tx/") for t, _ in replays)
+                rx_replays = len(replays) - tx_replays
+                relay, drone0 = swarm.relay.gate.rejected, swarm.eps[0].gate.rejected
+                if key is None:
+                    await until(lambda: swarm.reached(), "the rogue's packet at a drone (no key)")
+                    return swarm.reached(), relay, drone0
+                await until(lambda: relay["replayed"] + relay["old"] == tx_replays and relay["bad_mac"] == 3
+                            and drone0["unsigned"] == 1 and drone0["replayed"] + drone0["old"] == rx_replays,
+                            f"every rogue packet counted (relay {relay}, drone 0 {drone0})")
+                n0 = swarm.eps[0].received
+                await until(lambda: swarm.eps[0].received > n0 + 10, "drone 0 hearing on")
+                assert swarm.hears(0) == {1} and swarm.hears(1) == {0}
+                return swarm.reached(), dict(relay), dict(drone0)
+            finally:
+                listener.cancel()
+                await rogue.__aexit__(None, None, None)
+
+    try:
+        reached, relay, drone0 = asyncio.run(main())
+    finally:
+        broker.stop()
+    if key is None:
+        assert reached
+        return
+    assert reached == []
+    assert relay["unsigned"] == 2 and relay["bad_mac"] == 3 and relay["topic"] == 0
+    assert drone0["unsigned"] == 1 and drone0["bad_mac"] == 0
+
+
+def test_mqtt_acl_confines_every_login_to_its_own_topics(tmp_path):
+    """The shipped ACL (examples/mosquitto.acl) with a password per drone: a rogue with drone 1's
+    stolen login (not the swarm key) cannot read the drones' packets, cannot publish as 2 or to a
+    drone directly (the broker drops it), and what it may publish — on tx/1 — is rejected by the
+    relay: a captured packet of 2 ("topic") or an unsigned one. Anonymous logins are refused."""
+    import aiomqtt
+
+    from bridge_helpers import Broker
+
+    acl = __import__("pathlib").Path(__file__).resolve().parent.parent / "examples" / "mosquitto.acl"
+    creds = {i: (str(i), f"pw-{i}") for i in range(3)} | {"relay": ("relay", "pw-relay")}
+    broker = Broker(tmp_path, users=dict(creds.values()), acl=acl).start()
+
+    async def main():
+        captured = []
+        async with MqttSwarm(broker.url, KEY, POSITIONS, creds) as swarm:
+            await until(lambda: all(swarm.hears(i) == {0, 1, 2} - {i} for i in range(3)), "the swarm under the ACL")
+            with pytest.raises(aiomqtt.MqttError):
+                async with aiomqtt.Client("127.0.0.1", broker.port, identifier="anonymous"):
+                    pass
+            rogue, listener = await _rogue_client(broker.port, captured, ["test/tx/+", "test/rx/#"],
+                                                  username="1", password="pw-1")
+            try:
+                await until(lambda: sum(t == "test/rx/1/2" for t, _ in captured) >= 5, "the rogue hearing 2 as drone 1")
+                await swarm.drop(2)
+                from2 = [d for t, d in captured if t == "test/rx/1/2"][-5:]
+                denied = [("test/tx/2", packet(2, **BESIDE).encode()), ("test/rx/0/2", packet(2, **BESIDE).encode())]
+                denied += [("test/tx/2", d) for d in from2]
+                allowed = [("test/tx/1", d) for d in from2] + [("test/tx/1", packet(1, **BESIDE).encode())]
+                for topic, data in denied + allowed:
+                    await rogue.publish(topic, data)
+                relay, drone0 = swarm.relay.gate.rejected, swarm.eps[0].gate.rejected
+                # the broker passes one client's packets on in order: once the allowed ones are counted,
+                # the denied ones before them would have been too
+                await until(lambda: relay["topic"] == len(from2) and relay["unsigned"] == 1, "the relay's count")
+                n0 = swarm.eps[0].received
+                await until(lambda: swarm.eps[0].received > n0 + 10, "drone 0 hearing on")
+                return list(captured), dict(relay), dict(drone0), swarm.reached()
+            finally:
+                listener.cancel()
+                await rogue.__aexit__(None, None, None)
+
+    try:
+        captured, relay, drone0, reached = asyncio.run(main())
+    finally:
+        broker.stop()
+    assert captured and all(t.startswith("test/rx/1/") for t, _ in captured)   # tx/+ and rx/0, rx/2 unreadable
+    assert relay == {r: {"topic": 5, "unsigned": 1}.get(r, 0) for r in REASONS}
+    assert drone0 == {r: 0 for r in REASONS}
+    assert reached == []
