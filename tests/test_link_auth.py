@@ -424,3 +424,102 @@ def test_mqtt_acl_confines_every_login_to_its_own_topics(tmp_path):
     assert relay == {r: {"topic": 5, "unsigned": 1}.get(r, 0) for r in REASONS}
     assert drone0 == {r: 0 for r in REASONS}
     assert reached == []
+
+
+class PahoRogue:
+    """The attacker of issue #23 as a plain paho client in its own thread: it listens to every
+    drone's packets; once a drone has been silent for ``silent_s`` wall seconds (dropped out) it
+    speaks as that drone — unsigned, from a point beside the live drones' centroid — and replays
+    that drone's captured packets; it also speaks (unsigned) as one live drone."""
+
+    def __init__(self, port, prefix="test", silent_s=1.5):
+        import threading
+
+        import paho.mqtt.client as mqtt
+
+        self.prefix, self.silent_s = prefix, silent_s
+        self.last, self.pos, self.captured = {}, {}, {}
+        self.sent_as_dropped = self.sent_as_live = 0
+        self.lock, self.stop = threading.Lock(), threading.Event()
+        self.client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="rogue")
+        self.client.on_message = self._on_message
+        self.client.connect("127.0.0.1", port)
+        self.client.subscribe(f"{prefix}/tx/+")
+        self.client.loop_start()
+        self.thread = threading.Thread(target=self._attack, daemon=True)
+        self.thread.start()
+
+    def _on_message(self, client, userdata, msg):
+        import time
+
+        try:
+            sender = int(msg.topic.rsplit("/", 1)[1])
+            p = Packet.decode(msg.payload)
+        except (ValueError, IndexError):
+            return
+        if p.message is not None and (p.message == ROGUE).any():
+            return   # its own
+        with self.lock:
+            self.last[sender], self.pos[sender] = time.monotonic(), p.position[:2]
+            self.captured.setdefault(sender, []).append(bytes(msg.payload))
+
+    def _attack(self):
+        import time
+
+        while not self.stop.wait(0.05):
+            now = time.monotonic()
+            with self.lock:
+                live = [k for k, t in self.last.items() if now - t < 0.5]
+                dropped = [k for k, t in self.last.items() if now - t > self.silent_s]
+                if not live:
+                    continue
+                c = np.mean([self.pos[k] for k in live], axis=0)
+                for k in dropped:
+                    self.client.publish(f"{self.prefix}/tx/{k}", packet(k, c[0] + 0.3, c[1], mark=ROGUE).encode())
+                    self.client.publish(f"{self.prefix}/tx/{k}", self.captured[k][self.sent_as_dropped % len(self.captured[k])])
+                    self.sent_as_dropped += 2
+                self.client.publish(f"{self.prefix}/tx/{live[0]}", packet(live[0], c[0], c[1] + 0.3, mark=ROGUE).encode())
+                self.sent_as_live += 1
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+@pytest.mark.slow
+def test_fly_with_a_rogue_on_the_broker_keeps_the_ghost_out(tmp_path):
+    """A real ``consdecaf fly`` (3 simulated drones, one dropped out, MQTT with --link-key) while a
+    rogue client on the open broker speaks as the dropped drone and a live one: the relay rejects
+    its packets (counted in summary.json and relay.log) and after the drop-out no drone's decision
+    counts more neighbours than there are other drones alive — the ghost never flies with them."""
+    import json
+
+    from bridge.flightlog import read_log
+    from bridge_helpers import Broker, consdecaf, free_udp_block, tiny_policy
+
+    broker = Broker(tmp_path).start()
+    rogue = PahoRogue(broker.port)
+    out = tmp_path / "run"
+    try:
+        r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "tiny.pt"), "--drones", 3, "--speedup", 4,
+                      "--link", broker.url, "--link-key", KEY.hex(), "--drop-every", 30, "--drop-floor", 2,
+                      "--max-time", 9, "--base-port", free_udp_block(3), "--client-port", free_udp_block(3),
+                      "--out", out, "--quiet", "--no-plot", timeout=240)
+    finally:
+        rogue.close()
+        broker.stop()
+    assert r.returncode == 0, r.stderr + r.stdout
+    assert "signed (HMAC-SHA256, --link-key)" in r.stdout.splitlines()[0]
+    summary = json.loads((out / "summary.json").read_text())
+    (drop,) = summary["dropouts"]
+    assert rogue.sent_as_dropped > 0 and rogue.sent_as_live > 0
+    relay = summary["link_rejected"]["relay"]
+    assert summary["link_auth"] and relay["unsigned"] > 0 and relay["replayed"] + relay["old"] > 0
+    assert "rejected" in (out / "relay.log").read_text()
+    gone = max(e["t"] for e in read_log(out / f"drone{drop['drone']}.jsonl") if e["kind"] == "decision")
+    for i in {0, 1, 2} - {drop["drone"]}:
+        after = [e["neighbours"] for e in read_log(out / f"drone{i}.jsonl")
+                 if e["kind"] == "decision" and e["t"] > gone + 1.0]
+        assert after and max(after) <= 1, (i, after)
