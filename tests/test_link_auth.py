@@ -116,6 +116,18 @@ def test_replay_window_rejects_replays_and_old_stamps_but_takes_jitter():
     assert gate.open(Sealer(KEY, clock).seal(packet(4)), 4) is not None
 
 
+def test_a_flood_of_valid_packets_keeps_the_window_bounded_and_shut():
+    from bridge.link.auth import MAX_SEEN
+
+    clock = Clock()
+    sealer, gate = Sealer(KEY, clock), Gate(KEY, clock=clock)
+    sent = [sealer.seal(packet(6)) for _ in range(MAX_SEEN + 100)]   # all within one µs-second
+    assert all(gate.open(d, 6) is not None for d in sent)
+    assert len(gate._window[6].seen) <= MAX_SEEN
+    assert all(gate.open(d, 6) is None for d in sent)   # forgotten early or not: none gets in again
+    only(gate, replayed=MAX_SEEN, old=100)
+
+
 def test_stamps_increase_even_when_the_wall_clock_does_not():
     clock = Clock()
     sealer, gate = Sealer(KEY, clock), Gate(KEY, clock=clock)

@@ -30,6 +30,7 @@ restarts continues from its wall clock, which has moved on.
 
 from __future__ import annotations
 
+import collections
 import hmac
 import struct
 import time
@@ -86,6 +87,20 @@ class Sealer:
         return data + _mac(self.key, data)
 
 
+MAX_SEEN = 4096   #: stamps remembered per sender (10 Hz x speedup 400 within the 1 s window)
+
+
+class _Window:
+    """One sender's replay window: the stamps accepted within ``reorder_s`` of its newest."""
+
+    __slots__ = ("newest", "floor", "seen", "order")
+
+    def __init__(self):
+        self.newest = self.floor = 0   #: floor: the newest stamp forgotten early (see MAX_SEEN)
+        self.seen: set[int] = set()
+        self.order: collections.deque[int] = collections.deque()
+
+
 class Gate:
     """One receiver's check of everything it hears; ``rejected`` counts the drops per reason.
 
@@ -97,8 +112,7 @@ class Gate:
         self.reorder_us, self.first_us = int(reorder_s * 1e6), int(first_s * 1e6)
         self.clock, self.on_reject = clock, on_reject
         self.rejected = dict.fromkeys(REASONS, 0)
-        #: per sender: (newest stamp, stamps accepted within reorder_us of it)
-        self._window: dict[int, tuple[int, set]] = {}
+        self._window: dict[int, _Window] = {}
 
     def _reject(self, reason: str, via, sender=None) -> None:
         self.rejected[reason] += 1
@@ -133,22 +147,25 @@ class Gate:
 
     def _fresh(self, sender: int, stamp: int) -> str | None:
         """None and remember ``stamp`` if it is new, else why not (``replayed`` or ``old``)."""
-        window = self._window.get(sender)
-        if window is None:
+        w = self._window.get(sender)
+        if w is None:
             if stamp < self.clock() * 1e6 - self.first_us:
                 return "old"
-            self._window[sender] = (stamp, {stamp})
-            return None
-        newest, seen = window
-        if stamp in seen:
+            self._window[sender] = w = _Window()
+        elif stamp in w.seen:
             return "replayed"
-        if stamp <= newest - self.reorder_us:
+        elif stamp <= max(w.floor, w.newest - self.reorder_us):
             return "old"
-        seen.add(stamp)
-        if stamp > newest:   # slide the window: forget what can no longer be told from "old"
-            newest = stamp
-            seen = {s for s in seen if s > newest - self.reorder_us}
-            self._window[sender] = (newest, seen)
+        w.seen.add(stamp)
+        w.order.append(stamp)
+        w.newest = max(w.newest, stamp)
+        # forget what the "old" test now covers, and past MAX_SEEN stamps raise the floor instead,
+        # so a flood of valid packets costs bounded memory and time and opens no replay
+        while w.order and (w.order[0] <= w.newest - self.reorder_us or len(w.order) > MAX_SEEN):
+            gone = w.order.popleft()
+            w.seen.discard(gone)
+            if gone > w.newest - self.reorder_us:
+                w.floor = max(w.floor, gone)
         return None
 
     @property
