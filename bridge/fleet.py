@@ -35,6 +35,7 @@ class MissionConfig:
     arrive_tol: float = 0.5        #: centroid this close to the destination counts as arrived
     delta_safe: float = 0.3        #: closer than this counts as a collision (m)
     spacing: float = 1.0           #: formation slot spacing (m)
+    recovery_hold_s: float = 1.0   #: re-formed after a drop-out = HD under formed_tol this long (vehicle s)
     connect_timeout: float = 10.0  #: wall s to wait for each vehicle's heartbeat and position
     takeoff_timeout: float = 30.0  #: wall s to reach the formation altitude
     land_timeout: float = 30.0     #: wall s to land
@@ -47,7 +48,7 @@ class Fleet:
         cfg = agents[0].config
         self.dt, self.speedup = cfg.dt, cfg.speedup
         self.record = FlightRecord(len(agents), cfg.destination, mission.formed_tol, mission.arrive_tol,
-                                   mission.delta_safe, mission.spacing)
+                                   mission.delta_safe, mission.spacing, mission.recovery_hold_s)
         self.rng = random.Random(mission.seed)
         self.in_swarm = np.zeros(len(agents), bool)
         self.airborne: set[int] = set()

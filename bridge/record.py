@@ -3,6 +3,12 @@
 The fleet samples every drone's telemetry once per control period; :class:`FlightRecord`
 turns those samples into the summary: formed, time to form, final HD, collisions, minimum
 separation, distance to the destination and the recovery time after each drop-out.
+
+Recovery after a drop-out (``recovery_s``) is measured on the remaining swarm only: from the first
+sample *after* the drop-out, the time until its HD goes under ``formed_tol`` and stays there for
+``recovery_hold_s``; None if it does not before the next drop-out or the end of the flight. The
+sample taken at the drop-out's own control period still shows the swarm before it (often formed),
+and counting it made recoveries of 0.0 s out of swarms that in fact jumped to 0.6-0.9 m.
 """
 
 from __future__ import annotations
@@ -27,8 +33,9 @@ def formation_error(xy: np.ndarray, spacing: float = 1.0) -> float:
 
 class FlightRecord:
     def __init__(self, n: int, destination, formed_tol: float, arrive_tol: float, delta_safe: float,
-                 spacing: float = 1.0):
+                 spacing: float = 1.0, recovery_hold_s: float = 1.0):
         self.n = n
+        self.recovery_hold_s = recovery_hold_s   #: vehicle s the HD must stay under formed_tol to count
         self.destination = np.asarray(destination, float)
         self.formed_tol, self.arrive_tol, self.delta_safe, self.spacing = formed_tol, arrive_tol, delta_safe, spacing
         self.t: list[float] = []
@@ -76,6 +83,24 @@ class FlightRecord:
                 return t
         return None
 
+    def recovery(self, start: float, end: float = math.inf) -> float | None:
+        """Vehicle s from ``start`` (a drop-out) until the HD, sampled strictly after it and before
+        ``end``, is under ``formed_tol`` and stays so for ``recovery_hold_s``; None if it never does."""
+        since = None   # time of the first sample of the current run under tolerance
+        for t, hd in zip(self.t, self.hd):
+            if t <= start:
+                continue
+            if t >= end:
+                break
+            if not hd < self.formed_tol:   # NaN (one drone left) is not formed either
+                since = None
+                continue
+            if since is None:
+                since = t
+            if t - since >= self.recovery_hold_s - 1e-9:
+                return since - start
+        return None
+
     def summary(self) -> dict:
         hd = np.array(self.hd)
         t0 = self.t[0] if self.t else 0.0
@@ -86,10 +111,10 @@ class FlightRecord:
         recovery = []
         for k, d in enumerate(self.drops):
             end = self.drops[k + 1]["t"] if k + 1 < len(self.drops) else math.inf
-            back = self._first_formed(d["t"], end)
+            back = self.recovery(d["t"], end)
             recovery.append({"t": round(d["t"] - t0, 2), "drone": d["drone"], "reason": d["reason"],
                              "alive_after": self.n - k - 1,
-                             "recovery_s": None if back is None else round(back - d["t"], 2)})
+                             "recovery_s": None if back is None else round(back, 2)})
         final_hd = float(hd[-1]) if len(hd) else math.nan
         final_dist = self.dist[-1] if self.dist else math.nan
         return {
