@@ -7,9 +7,10 @@ late formation packet is worth less than the next one; nothing is retained)::
     PREFIX/rx/<id>/<sender>   drone <id> subscribes PREFIX/rx/<id>/+; the relay forwards only
                               senders within range, on the sender's own subtopic
 
-Payload: :mod:`bridge.link.packet` (binary, 44 + 4·M bytes). The relay
-(:mod:`bridge.link.relay`, ``consdecaf link-relay``) subscribes ``PREFIX/tx/+``, learns every
-drone's position from its own packets and applies the :class:`ChannelModel`. The relay and every
+Payload: :mod:`bridge.link.packet` (binary, 44 + 4·M bytes; + 24 when signed,
+:mod:`bridge.link.auth`). The relay (:mod:`bridge.link.relay`, ``consdecaf link-relay``)
+subscribes ``PREFIX/tx/+``, learns every drone's position from its own packets and applies the
+:class:`ChannelModel`. The relay and every
 drone check each packet (:mod:`bridge.link.auth`): the id in the topic must be the packet's
 sender, and with a swarm key its MAC and stamp must be good.
 

@@ -8,7 +8,7 @@ latency draw, then publishes to ``PREFIX/rx/<receiver>/<sender>``. It holds no o
 restart it (or the broker) and drones re-appear as they publish.
 
 Rejections are counted per reason (``relay.gate.rejected``); with ``log``, the first of each
-reason from each topic id is one line at once, and the counts so far are one line at most every
+reason from each topic id is one line at once (``MAX_TOLD`` such lines), and the counts so far are one line at most every
 ``log_every_s`` wall seconds while new ones come.
 """
 
@@ -25,6 +25,9 @@ WHY = {"malformed": "not a link packet", "unsigned": "no signature, and the swar
        "bad_mac": "bad MAC (wrong link key, or bytes changed)",
        "topic": "topic names another drone than the packet's sender",
        "replayed": "replayed (a stamp already heard)", "old": "old stamp (a stale replay, or a sender's clock behind)"}
+
+
+MAX_TOLD = 32   #: first-rejection lines at most (a flood of made-up topic ids then shows only in the counts)
 
 
 class Relay:
@@ -44,7 +47,7 @@ class Relay:
         return self.gate.total
 
     def _on_reject(self, reason: str, via, sender) -> None:
-        if (reason, via) not in self._told:
+        if (reason, via) not in self._told and len(self._told) < MAX_TOLD:
             self._told.add((reason, via))
             claim = f" claiming sender {sender}" if sender is not None and sender != via else ""
             self.log(f"link-relay: rejected a packet on {self.config.prefix}/tx/{via}{claim}: {WHY[reason]}")

@@ -62,5 +62,6 @@ def run(args) -> int:
         raise CliError(str(exc)) from None
     a = fleet.agents[0]
     print(f"agent {args.id}: {a.decisions} decisions, heard {a.link.received} packets, "
-          f"latency p50 {summary['latency_p50_ms']} ms, missed deadlines {summary['missed_deadlines']}", flush=True)
+          f"latency p50 {summary['latency_p50_ms']} ms, missed deadlines {summary['missed_deadlines']}, "
+          f"link packets rejected {a.link.gate.total}", flush=True)
     return 0
