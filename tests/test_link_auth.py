@@ -535,3 +535,49 @@ def test_fly_with_a_rogue_on_the_broker_keeps_the_ghost_out(tmp_path):
         after = [e["neighbours"] for e in read_log(out / f"drone{i}.jsonl")
                  if e["kind"] == "decision" and e["t"] > gone + 1.0]
         assert after and max(after) <= 1, (i, after)
+
+
+def test_link_relay_process_logs_what_it_rejects(tmp_path):
+    """``consdecaf link-relay --link-key-file`` as its own process: its start line says the link is
+    signed, a forged packet gets one line at once, and Ctrl-C prints the counts."""
+    import select
+    import signal
+    import subprocess
+    import sys
+
+    import paho.mqtt.client as mqtt
+
+    from bridge_helpers import Broker
+
+    broker = Broker(tmp_path).start()
+    keyfile = tmp_path / "swarm.key"
+    keyfile.write_text(KEY.hex() + "\n")
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from consdecaf.cli import main; sys.exit(main())",
+                             "link-relay", "--link", broker.url, "--link-key-file", str(keyfile)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=__import__("pathlib").Path(__file__).resolve().parent.parent)
+    try:
+        first = proc.stdout.readline()
+        assert "link-relay:" in first and "signed (HMAC-SHA256, --link-key)" in first, first
+        rogue = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="rogue")
+        rogue.connect("127.0.0.1", broker.port)
+        rogue.loop_start()
+        line = ""
+        for _ in range(100):   # the relay subscribes just after its start line: publish until it hears
+            rogue.publish("test/tx/7", packet(7, **BESIDE).encode()).wait_for_publish(5)
+            rogue.publish("test/tx/3", Sealer(KEY).seal(packet(7)))   # a key holder on 3's topic
+            if select.select([proc.stdout], [], [], 0.1)[0]:
+                line = proc.stdout.readline()
+                break
+        rogue.loop_stop()
+        rogue.disconnect()
+        assert "rejected a packet on test/tx/7: no signature" in line or "test/tx/3 claiming sender 7" in line, line
+        proc.send_signal(signal.SIGINT)
+        rest = proc.communicate(timeout=20)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        broker.stop()
+    assert "Traceback" not in rest
+    counts = [ln for ln in rest.splitlines() if ln.startswith("link-relay: rejected ") and "packets (" in ln]
+    assert counts and "unsigned" in counts[-1] and "topic" in counts[-1], rest
