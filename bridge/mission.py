@@ -63,9 +63,9 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     origin = origin or GeodeticOrigin(*PX4_DEFAULT_ORIGIN)
     link = make_link(link_url, channel, key=link_key, **(mqtt_options or {}))
     ids = ids or list(range(len(urls)))
-    relay_task = None
+    range_relay = None
     if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
-        relay_task = await start_relay(link.config, channel, key=link_key, log=_relay_log(out))
+        range_relay = await start_relay(link.config, channel, key=link_key, log=_relay_log(out))
     agents, endpoints = [], []
     try:
         for k, (i, url) in enumerate(zip(ids, urls)):
@@ -81,7 +81,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     finally:
         for ep in endpoints:
             await ep.close()
-        await stop_relay(relay_task)
+        await stop_relay(range_relay)
     lat = sorted(x for a in agents for x in a.latencies)
     ages = sorted(x for a in agents for x in a.packet_ages)
     summary["decisions"] = len(lat)
@@ -92,7 +92,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["missed_deadlines"] = sum(a.missed for a in agents)
     summary["flavour"] = getattr(fleet, "flavour", None)
     summary["link_auth"] = link_key is not None
-    hub = relay_task.gate if relay_task is not None else getattr(link, "gate", None)
+    hub = range_relay.gate if range_relay is not None else getattr(link, "gate", None)
     summary["link_rejected"] = {"relay": None if hub is None else dict(hub.rejected),
                                 "drones": merge_counts(ep.gate for ep in endpoints)}
     if out:

@@ -198,6 +198,26 @@ def test_local_link_rogue_never_reaches_a_drone_with_a_key(key):
     assert heard == {1, 2}                                    # its genuine neighbours are still there
 
 
+def test_local_link_with_jitter_rejects_nothing_genuine():
+    """Latency jitter reorders a sender's packets at the receiver: all are still taken."""
+    now = [0.0]
+    link = make_link("local", ChannelModel(range_m=10.0, latency_s=0.1, jitter_s=0.08, seed=3), key=KEY)
+    a, b = link.endpoint(0), link.endpoint(1)
+    b.clock = lambda: now[0]
+    b.publish(packet(1, 1.0, 0.0))
+    order = []
+    deliver = b.deliver
+    b.deliver = lambda p, at=None: (order.append(p.time_s), deliver(p, at))
+    for k in range(200):
+        a.publish(packet(0, 0.0, 0.0, t=k * 0.01))
+        now[0] += 0.01
+        b.neighbours(1.0)
+    now[0] += 1.0
+    b.neighbours(1.0)
+    assert len(order) == 200 and order != sorted(order)   # every packet, some out of order
+    assert link.gate.total == 0 and b.gate.total == 0
+
+
 # -- the CLI ----------------------------------------------------------------------------------
 
 def test_parse_link_key_from_hex_and_file(tmp_path):

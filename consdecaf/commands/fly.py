@@ -16,7 +16,8 @@ def add_link_arguments(p) -> None:
     g = p.add_argument_group("link")
     g.add_argument("--link", default="local", metavar="URL",
                    help="'local' (in-process, default) or mqtt://[USER:PASS@]HOST[:PORT][/PREFIX] (mqtts:// for TLS)")
-    g.add_argument("--mqtt-username", default=None, help="broker username (overrides the URL's)")
+    g.add_argument("--mqtt-username", default=None,
+                   help="broker username (overrides the URL's); {id} in it becomes each drone's id, 'relay' for the relay")
     g.add_argument("--mqtt-password", default=None, help="broker password (overrides the URL's)")
     g.add_argument("--mqtt-tls-ca", default=None, metavar="FILE", help="CA certificate file (enables TLS)")
     g.add_argument("--mqtt-tls-cert", default=None, metavar="FILE", help="client certificate for TLS")
