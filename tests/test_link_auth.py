@@ -464,7 +464,7 @@ class PahoRogue:
     speaks as that drone — unsigned, from a point beside the live drones' centroid — and replays
     that drone's captured packets; it also speaks (unsigned) as one live drone."""
 
-    def __init__(self, port, prefix="test", silent_s=1.5):
+    def __init__(self, port, prefix="test", silent_s=0.5):
         import threading
 
         import paho.mqtt.client as mqtt
@@ -537,7 +537,7 @@ def test_fly_with_a_rogue_on_the_broker_keeps_the_ghost_out(tmp_path):
     try:
         r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "tiny.pt"), "--drones", 3, "--speedup", 4,
                       "--link", broker.url, "--link-key", KEY.hex(), "--drop-every", 30, "--drop-floor", 2,
-                      "--max-time", 9, "--base-port", free_udp_block(3), "--client-port", free_udp_block(3),
+                      "--max-time", 12, "--base-port", free_udp_block(3), "--client-port", free_udp_block(3),
                       "--out", out, "--quiet", "--no-plot", timeout=240)
     finally:
         rogue.close()
