@@ -16,7 +16,8 @@ def add_link_arguments(p) -> None:
     g = p.add_argument_group("link")
     g.add_argument("--link", default="local", metavar="URL",
                    help="'local' (in-process, default) or mqtt://[USER:PASS@]HOST[:PORT][/PREFIX] (mqtts:// for TLS)")
-    g.add_argument("--mqtt-username", default=None, help="broker username (overrides the URL's)")
+    g.add_argument("--mqtt-username", default=None,
+                   help="broker username (overrides the URL's); {id} in it becomes each drone's id, 'relay' for the relay")
     g.add_argument("--mqtt-password", default=None, help="broker password (overrides the URL's)")
     g.add_argument("--mqtt-tls-ca", default=None, metavar="FILE", help="CA certificate file (enables TLS)")
     g.add_argument("--mqtt-tls-cert", default=None, metavar="FILE", help="client certificate for TLS")
@@ -27,6 +28,14 @@ def add_link_arguments(p) -> None:
     g.add_argument("--link-loss", type=float, default=0.0, metavar="P", help="packet loss probability (default 0)")
     g.add_argument("--link-latency", type=float, default=0.0, metavar="S", help="one-way latency, vehicle s (default 0)")
     g.add_argument("--link-jitter", type=float, default=0.0, metavar="S", help="latency std-dev, vehicle s (default 0)")
+    add_link_key_arguments(g)
+
+
+def add_link_key_arguments(g) -> None:
+    g.add_argument("--link-key", default=None, metavar="HEX",
+                   help="swarm link key, 64 hex digits: every link packet is signed (HMAC-SHA256) and "
+                        "checked; not the MAVLink --signing-key (default: none, the link is unauthenticated)")
+    g.add_argument("--link-key-file", default=None, metavar="FILE", help="read the swarm link key (hex) from FILE")
 
 
 def add_vehicle_arguments(p) -> None:
@@ -117,6 +126,26 @@ def signing_key(args):
     if len(key) != 32:
         raise CliError("--signing-key must be 64 hex digits (a 32-byte secret)")
     return key
+
+
+def link_key(args):
+    """The swarm's link key (bytes) or None; CliError for a bad one, or one equal to the MAVLink
+    signing key (one secret per protocol: a leak of one must not open the other)."""
+    from consdecaf.cli import CliError
+    from bridge.link.auth import parse_link_key
+
+    try:
+        key = parse_link_key(args.link_key, args.link_key_file)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if key is not None and key == signing_key(args):
+        raise CliError("--link-key must differ from --signing-key: use one secret for the link, another for MAVLink")
+    return key
+
+
+def link_words(key) -> str:
+    """How the start line names the link's protection."""
+    return "signed (HMAC-SHA256, --link-key)" if key else "unauthenticated: no --link-key"
 
 
 def origin(args):
@@ -251,6 +280,7 @@ def run(args) -> int:
     policy = factory()
     fence = fence_from_args(args)
     key = signing_key(args)
+    lkey = link_key(args)
     n_drones = len([u for u in args.connect.split(",") if u.strip()]) if args.connect else args.drones
     dt = float(policy.env_config.get("dt", 0.1))
     cost = decision_cost_s(factory(), max(n_drones, 2))
@@ -288,8 +318,9 @@ def run(args) -> int:
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
     pace = (f"lockstep at most {args.speedup:g}x (this machine: about {min(keeps, args.speedup):.1f}x)" if lockstep
             else f"free-running {args.speedup:g}x")
-    print(f"fly: {len(urls)} drones, policy {path}, link {args.link}, backend {args.backend}, {pace}, "
-          f"guard {f'{args.guard:g} m' if args.guard else 'off'}, fence {args.fence}, logs in {out}/", flush=True)
+    print(f"fly: {len(urls)} drones, policy {path}, link {args.link} ({link_words(lkey)}), backend {args.backend}, "
+          f"{pace}, guard {f'{args.guard:g} m' if args.guard else 'off'}, fence {args.fence}, logs in {out}/",
+          flush=True)
     progress = None if args.quiet else progress_printer(sys.stdout)
 
     def notice(text):
@@ -303,7 +334,7 @@ def run(args) -> int:
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             mission=mission, backend=args.backend, origin=origin(args), signing_key=key,
             altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
-            decision_delay_s=args.inject_decision_delay))
+            decision_delay_s=args.inject_decision_delay, link_key=lkey))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     finally:
