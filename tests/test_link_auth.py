@@ -171,6 +171,8 @@ def test_local_link_rogue_never_reaches_a_drone_with_a_key(key):
     for k in range(5):
         for i, ep in enumerate(eps):
             ep.publish(packet(i, i * 0.5, 0.0, t=k * 0.1))
+        for ep in eps:                                        # each decision reads what arrived
+            ep.neighbours(1.0)
     link.transmit = tx
     asyncio.run(eps[2].close())                               # drone 2 drops out
     beside = dict(x=0.5, y=0.3, mark=ROGUE)                   # a point beside the centroid
