@@ -107,7 +107,7 @@ def _proxied_fly(tmp_path, out, proxied: int, extra=()):
     proxy = UdpProxy(client + proxied, bridge_port)
     urls = [f"udpin:0.0.0.0:{bridge_port if i == proxied else client + i}" for i in range(DRONES)]
     run = FlyRun("fly", "--policy", tiny_policy(tmp_path / "tiny.pt"), "--connect", ",".join(urls),
-                 "--speedup", SPEEDUP, "--out", out, "--no-plot", "--drop-every", 0, *extra)
+                 "--speedup", SPEEDUP, "--force", "--out", out, "--no-plot", "--drop-every", 0, *extra)
     try:
         yield sim, proxy, run
     finally:
