@@ -106,6 +106,7 @@ class Agent:
         self.release_at: tuple | None = None  # (vehicle time, reason) the controller stops
         self.failsafe: dict | None = None     # {"t", "reason", ...} when a failsafe stopped it
         self.was_offboard = False
+        self.engaged_t = math.nan
         self._repeat = None                   # the last setpoint, to answer samples in between
         endpoint.clock = lambda: self.vehicle.telemetry.time_s
         vehicle.position_listeners.append(self._on_position)
@@ -157,11 +158,13 @@ class Agent:
             self.policy.reset()
             self.state = POLICY
             self.next_t = -math.inf
+            self.engaged_t = tel.time_s
             self.event("policy")
         if self.state != POLICY:
             return False
         offboard = fl is not None and fl.is_offboard(tel.custom_mode)
-        if self.was_offboard and not offboard and tel.armed:
+        # (the mode comes with the 1 Hz heartbeat: a grace period after the hand-over)
+        if not offboard and (self.was_offboard or tel.time_s - self.engaged_t > 1.5):
             self._stop_failsafe(tel, "mode", command_hold=False, mode=fl.mode_name(tel.custom_mode))
             return True
         self.was_offboard |= offboard

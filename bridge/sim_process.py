@@ -53,6 +53,7 @@ class SimProcess:
             self.cmd += ["--kill", f"{drone}@{at:g}"]
         self.proc: subprocess.Popen | None = None
         self.ready: dict | None = None
+        self.lockstep: dict | None = None   #: the simulator's lockstep counts, after stop()
 
     def start(self, timeout: float = 60.0) -> dict:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -84,6 +85,12 @@ class SimProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        try:   # its last lines: the lockstep counts ({"lockstep": {...}})
+            for line in self.proc.stdout.read().splitlines():
+                if line.startswith('{"lockstep"'):
+                    self.lockstep = json.loads(line)["lockstep"]
+        except (OSError, ValueError):
+            pass
         for f in (self.proc.stdout, self.proc.stderr):
             f.close()
         self.proc = None

@@ -1,7 +1,8 @@
 """Lockstep with external controllers, over MAVLink only (as PX4 SITL with its simulator).
 
-A vehicle is *gated* while it is alive, armed, in OFFBOARD (PX4) / GUIDED (ArduCopter) and its
-controller has sent at least one setpoint there. The simulator does not advance past the time of
+A vehicle is *gated* once its controller has sent a setpoint, while it is alive, armed and in any
+mode but take-off and landing (the hold before OFFBOARD/GUIDED too: a controller that streamed
+its hold setpoints late would otherwise lose OFFBOARD to PX4's COM_OF_LOSS_T before flying). The simulator does not advance past the time of
 the newest GLOBAL_POSITION_INT it sent to a gated vehicle until a SET_POSITION_TARGET_LOCAL_NED
 whose ``time_boot_ms`` is at or past that telemetry's has come back. So the answer to the state
 at time T is applied at T however long the controller took: a busy machine slows the flight down
@@ -9,7 +10,7 @@ instead of changing it.
 
 A controller that stays silent for ``timeout_s`` wall seconds is treated as lost: the vehicle
 takes its offboard-loss failsafe (PX4 Hold, ArduCopter stop in GUIDED) and leaves the gate until
-it is put into OFFBOARD/GUIDED again, so one stuck controller cannot freeze the others.
+a mode is commanded again, so one stuck controller cannot freeze the others.
 
 Clients that do not stamp their setpoints with the telemetry's ``time_boot_ms`` (the bridge of
 this project does) cannot be flown in lockstep: they would time out on every period.
@@ -41,17 +42,16 @@ class Lockstep:
             self.answered[i] = max(self.answered[i], stamp_s)
 
     def on_mode(self, i: int) -> None:
-        """Vehicle i entered a mode by command: a fresh start for the gate."""
+        """Vehicle i entered a mode by command: a timed-out controller is back in the gate."""
         self.excluded[i] = False
-        self.answered[i] = -np.inf
 
-    def gated(self, alive, armed, offboard) -> np.ndarray:
-        return alive & armed & offboard & np.isfinite(self.answered) & ~self.excluded
+    def gated(self, alive, armed, flying) -> np.ndarray:
+        return alive & armed & flying & np.isfinite(self.answered) & ~self.excluded
 
-    def owing(self, alive, armed, offboard) -> np.ndarray:
+    def owing(self, alive, armed, flying) -> np.ndarray:
         """Indices of gated vehicles whose newest telemetry is not answered yet (within 2.5 ms:
         ``time_boot_ms`` is whole milliseconds, and I/O ticks are 16.7 ms apart)."""
-        late = self.gated(alive, armed, offboard) & (self.answered < self.sent - 2.5e-3)
+        late = self.gated(alive, armed, flying) & (self.answered < self.sent - 2.5e-3)
         return np.nonzero(late)[0]
 
     def exclude(self, i: int) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from .autopilot import Autopilot
 from .lockstep import Lockstep
-from .modes import LAND, OFFBOARD, TAKEOFF
+from .modes import LAND, TAKEOFF
 from .frames import DEFAULT_ORIGIN, GeodeticOrigin
 from .mavlink import Endpoint, PortInUseError
 from .mavlink.commands import CommandHandler
@@ -288,7 +288,8 @@ class Simulator:
 
     def _owing(self) -> np.ndarray:
         ap = self.autopilot
-        return self.lockstep.owing(self.alive(), ap.armed & ~ap.dead, ap.mode == OFFBOARD)
+        flying = (ap.mode != TAKEOFF) & (ap.mode != LAND)
+        return self.lockstep.owing(self.alive(), ap.armed & ~ap.dead, flying)
 
     def await_answers(self) -> None:
         """Lockstep: handle incoming messages until every gated vehicle has answered its newest

@@ -30,7 +30,7 @@ def test_lockstep_owes_only_gated_vehicles_their_newest_sample():
     ls.on_setpoint(0, 0.9, now=1.0)
     ls.on_setpoint(1, 1.0, now=1.0)
     ls.on_setpoint(2, 0.5, now=1.0)
-    assert list(ls.owing(alive, armed, off)) == [0]          # 1 answered; 2 is not in OFFBOARD
+    assert list(ls.owing(alive, armed, off)) == [0]          # 1 answered; 2 is landing
     ls.on_setpoint(0, 5.0, now=1.0)                          # a stamp from the future answers nothing
     assert list(ls.owing(alive, armed, off)) == [0]
     ls.on_setpoint(0, 0.999, now=1.0)                        # within time_boot_ms resolution
@@ -38,7 +38,7 @@ def test_lockstep_owes_only_gated_vehicles_their_newest_sample():
     ls.sent[1] = 2.0
     ls.exclude(1)
     assert list(ls.owing(alive, armed, off)) == [] and ls.timeouts[1] == 1
-    ls.on_mode(1)                                            # a new OFFBOARD entry: a fresh start
+    ls.on_mode(1)                                            # a commanded mode: back in the gate
     ls.on_setpoint(1, 1.9, now=2.0)
     assert list(ls.owing(alive, armed, off)) == [1]
     with pytest.raises(ValueError):

@@ -342,6 +342,8 @@ def run(args) -> int:
             progress.end()
         if sim is not None:
             sim.stop()
+    if sim is not None and sim.lockstep is not None:
+        summary["sim_lockstep"] = sim.lockstep
     summary["policy"] = str(path)
     summary["link"] = args.link
     summary["guard_m"] = args.guard
