@@ -26,8 +26,9 @@ Failsafes (docs/safety.md), checked on every sample:
 * deadline: a decision that comes a whole period late (the transport hands over only the newest
   telemetry of a backlog, so a controller that falls behind skips periods instead of deciding on
   old states) is replaced by a brake (x/y velocity zero: a stale velocity setpoint stays safe,
-  a stale acceleration keeps adding speed); ``failsafe_misses`` of those within the last
-  ``failsafe_window`` periods switch the vehicle to its hold mode and stop the controller, and
+  a stale acceleration keeps adding speed); ``failsafe_run`` of those in a row, or
+  ``failsafe_misses`` within the last ``failsafe_window`` decisions, switch the vehicle to its
+  hold mode and stop the controller, and
   the swarm, hearing nothing more from it, re-forms without it;
 * geofence (``bridge.fence``): a stopping point outside the fence brakes, holds and stops;
 * the autopilot left OFFBOARD/GUIDED by itself (its own failsafe, a pilot): the controller stops.
@@ -71,8 +72,9 @@ class AgentConfig:
     speed_limit: float = 2.0            #: no acceleration along v beyond this speed (training: 2)
     lockstep: bool = False              #: the vehicles wait for our answers (our simulator, --lockstep)
     lockstep_timeout_s: float = 1.0     #: ... and give up on a silent controller after this (wall s)
-    failsafe_misses: int = 4            #: late decisions within ...
-    failsafe_window: int = 10           #: ... this many periods → hold mode, controller stops
+    failsafe_run: int = 3               #: late decisions in a row → hold mode, controller stops
+    failsafe_misses: int = 5            #: ... or late decisions within ...
+    failsafe_window: int = 10           #: ... this many decisions
     fence: object = None                #: bridge.fence.Fence, or None (off)
     decision_delay_s: float = 0.0       #: test hook: block this long (wall) in every decision
 
@@ -173,8 +175,13 @@ class Agent:
             if where is not None:
                 self._stop_failsafe(tel, "fence", breach=where)
                 return True
-        if sum(self.recent) >= cfg.failsafe_misses:
-            self._stop_failsafe(tel, "deadline", late=int(sum(self.recent)), window=len(self.recent))
+        run = 0
+        for late in reversed(self.recent):
+            if not late:
+                break
+            run += 1
+        if run >= cfg.failsafe_run or sum(self.recent) >= cfg.failsafe_misses:
+            self._stop_failsafe(tel, "deadline", late=int(sum(self.recent)), window=len(self.recent), run=run)
             return True
         return False
 

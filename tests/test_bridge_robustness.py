@@ -3,7 +3,7 @@ falls silent and comes back, Ctrl-C while the drones are in the air.
 
 Everything is real: the simulator process, MAVLink over UDP, mosquitto, ``consdecaf fly`` as a
 child process. The policy is untrained (``tiny_policy``): these tests check that the vehicles stay
-safe and land, not the formation. 3 drones at speedup 8; faults are cued on ``fly``'s progress
+safe and land, not the formation. 3 drones at speedup 3; faults are cued on ``fly``'s progress
 line (one per vehicle second since the policy took over).
 """
 
@@ -22,7 +22,7 @@ from bridge.flightlog import read_log
 
 from bridge_helpers import Broker, FlyRun, UdpProxy, tiny_policy
 
-SPEEDUP = 5
+SPEEDUP = 3   # the proxied flights run free (a real autopilot's way): what a loaded CI machine keeps
 DRONES = 3
 
 

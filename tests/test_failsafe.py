@@ -94,17 +94,18 @@ def test_every_sample_is_answered_and_decisions_come_once_a_period():
 
 def test_late_decisions_brake_and_a_run_of_them_holds_the_vehicle():
     def go():
-        agent, v = _agent(AgentConfig(failsafe_misses=4, failsafe_window=10))
+        agent, v = _agent(AgentConfig(failsafe_run=3, failsafe_misses=5, failsafe_window=10))
         agent.engage(1.0)
         v.sample(1.0)
         t = 1.0
-        for _ in range(3):                       # three decisions that come a period late
-            t = round(t + 0.25, 3)
+        for late in (True, False, True, False, True, False, True, False):   # every other one late
+            t = round(t + (0.25 if late else 0.1), 3)
             v.sample(t)
         braked = [s for s in v.sent if s[0] == "brake"]
-        assert len(braked) == 3 and agent.state == POLICY
-        t = round(t + 0.25, 3)
-        v.sample(t)                              # the fourth
+        assert len(braked) == 4 and agent.state == POLICY     # 4 of 9: braked, still flying
+        for _ in range(3):                       # three in a row
+            t = round(t + 0.25, 3)
+            v.sample(t)
         v.sample(round(t + 0.5, 3))              # the next sample stops the controller
         return agent, v
     agent, v = _run(go)

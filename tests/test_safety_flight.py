@@ -204,5 +204,5 @@ def test_a_stalled_controller_process_ends_in_hold(tmp_path):
     events = [json.loads(line) for line in log.read_text().splitlines()]
     failsafe = [e for e in events if e.get("event") == "failsafe"]
     assert failsafe and failsafe[0]["reason"] in ("mode", "deadline")
-    xy = _track(tmp_path / "agent" / "drone0.tlog")[:, :2]
-    assert np.hypot(*xy.T).max() < 12.0      # the mission area, not a fly-away
+    summary = json.loads((tmp_path / "agent" / "summary.json").read_text())
+    assert _outside(tmp_path / "agent", summary["fence"]) < 0.0   # the mission area, not a fly-away
