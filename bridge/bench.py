@@ -57,6 +57,7 @@ def bench_fly(args) -> int:
 
     from consdecaf.policy import load_policy
     from .fleet import MissionConfig
+    from .frames import GeodeticOrigin
     from .mission import fly
     from .sim_process import SimProcess
 
@@ -73,7 +74,7 @@ def bench_fly(args) -> int:
                 mission = MissionConfig(drop_every=0, max_time_s=args.seconds, connect_timeout=20,
                                         takeoff_timeout=60, land_timeout=60)
                 summary, fleet = asyncio.run(fly(lambda: load_policy(path), urls, speedup=args.speedup,
-                                                 mission=mission))
+                                                 mission=mission, origin=GeodeticOrigin(*sim.ready["origin"])))
             finally:
                 sim.stop()
             lat = np.array([x for a in fleet.agents for x in a.latencies]) * 1e3

@@ -23,10 +23,10 @@ class MavsdkVehicle:
     backend = "mavsdk"
 
     def __init__(self, url: str, origin, tlog_path=None):
-        kind, host, port = parse_url(url)
         self.url = url
-        self.mavsdk_url = f"udpin://{host}:{port}" if kind == "in" else f"udpout://{host}:{port}"
-        self.origin = origin
+        self.mavsdk_url = parse_url(url).mavsdk_url   # tcp: → tcpout://, /dev/ttyUSB0,57600 → serial://...
+        self.origin = origin   #: None: positions wait until it is set (see :meth:`home`)
+        self.first_fix: tuple | None = None
         self.telemetry = Telemetry()
         self.flavour = None
         self.sysid = None
@@ -38,6 +38,8 @@ class MavsdkVehicle:
     async def open(self) -> None:
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
+        if self._mavsdk is not None:
+            return
         config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(config)
         try:
@@ -46,6 +48,26 @@ class MavsdkVehicle:
             raise VehicleError(f"{self.url}: MAVSDK cannot open {self.mavsdk_url} ({exc})") from None
 
     async def wait_ready(self, timeout: float) -> None:
+        await self.home(timeout)
+        deadline = time.perf_counter() + timeout
+        while self.telemetry.time_s != self.telemetry.time_s:
+            if time.perf_counter() > deadline:
+                raise VehicleError(f"{self.url}: no heartbeat/position through MAVSDK within {timeout:g} s")
+            await asyncio.sleep(0.02)
+
+    async def home(self, timeout: float) -> tuple:
+        """``(lat°, lon°, alt m AMSL)`` of the home, from the first GLOBAL_POSITION_INT."""
+        await self.open()
+        if not self._tasks:
+            await self._discover(timeout)
+        deadline = time.perf_counter() + timeout
+        while self.flavour is None or self.first_fix is None:
+            if time.perf_counter() > deadline:
+                raise VehicleError(f"{self.url}: no heartbeat/position through MAVSDK within {timeout:g} s")
+            await asyncio.sleep(0.02)
+        return self.first_fix
+
+    async def _discover(self, timeout: float) -> None:
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
@@ -59,11 +81,6 @@ class MavsdkVehicle:
         self.direct = MavlinkDirectAsync(system)
         for name in ("HEARTBEAT", "GLOBAL_POSITION_INT", "EXTENDED_SYS_STATE"):
             self._tasks.append(asyncio.create_task(self._listen(name)))
-        deadline = time.perf_counter() + timeout
-        while self.flavour is None or self.telemetry.time_s != self.telemetry.time_s:
-            if time.perf_counter() > deadline:
-                raise VehicleError(f"{self.url}: no heartbeat/position through MAVSDK within {timeout:g} s")
-            await asyncio.sleep(0.02)
 
     async def _listen(self, name: str) -> None:
         async for m in self.direct.subscribe_message(name):
@@ -83,6 +100,12 @@ class MavsdkVehicle:
                 tel.armed = bool(int(f.base_mode) & 128)
                 tel.custom_mode = int(f.custom_mode)
             elif name == "GLOBAL_POSITION_INT":
+                if f.lat == 0 and f.lon == 0:   # no position estimate yet
+                    continue
+                if self.first_fix is None:
+                    self.first_fix = (f.lat * 1e-7, f.lon * 1e-7, (f.alt - f.relative_alt) * 1e-3)
+                if self.origin is None:
+                    continue
                 tel.position, tel.velocity, tel.rel_alt = global_position_int_to_enu(f, self.origin)
                 tel.time_s, tel.rx_wall = f.time_boot_ms * 1e-3, rx
                 for cb in self.position_listeners:

@@ -14,15 +14,17 @@ from pathlib import Path
 from .agent import Agent, AgentConfig
 from .fleet import Fleet, MissionConfig
 from .flightlog import FlightLog
-from .frames import PX4_DEFAULT_ORIGIN, GeodeticOrigin
+from .frames import GeodeticOrigin
 from .link import ChannelModel, LinkError, make_link
 from .link.relay import start_relay, stop_relay
 
 
-def make_vehicle(backend: str, url: str, origin, signing_key=None, tlog_path=None, link_id: int = 0):
+def make_vehicle(backend: str, url: str, origin, signing_key=None, tlog_path=None, link_id: int = 0,
+                 position_rate_hz: float = 20.0):
     if backend == "pymavlink":
         from .vehicle import MavlinkVehicle
-        return MavlinkVehicle(url, origin, signing_key=signing_key, tlog_path=tlog_path, link_id=link_id)
+        return MavlinkVehicle(url, origin, signing_key=signing_key, tlog_path=tlog_path, link_id=link_id,
+                              position_rate_hz=position_rate_hz)
     if backend == "mavsdk":
         from .mavsdk_vehicle import MavsdkVehicle
         return MavsdkVehicle(url, origin, tlog_path=tlog_path)
@@ -44,7 +46,9 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               ids: list[int] | None = None) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
-    ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state)."""
+    ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state).
+    ``origin`` (a GeodeticOrigin) is the geodetic point of ENU (0, 0, 0); None: the first vehicle's
+    home, from its first GLOBAL_POSITION_INT."""
     out = Path(out) if out is not None else None
     policies = [policy_factory() for _ in urls]
     cfg = agent_config_from_policy(policies[0], speedup, altitude)
@@ -55,7 +59,6 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
     mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
     mission.spacing = float(env.get("spacing", mission.spacing))
-    origin = origin or GeodeticOrigin(*PX4_DEFAULT_ORIGIN)
     link = make_link(link_url, channel, **(mqtt_options or {}))
     ids = ids or list(range(len(urls)))
     relay_task = None
@@ -69,8 +72,10 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
             await ep.start()
             log = FlightLog(out / f"drone{i}.jsonl") if out else None
             vehicle = make_vehicle(backend, url, origin, signing_key, out / f"drone{i}.tlog" if out else None,
-                                   link_id=k)
+                                   link_id=k, position_rate_hz=max(10.0, 2.0 / cfg.dt))
             agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
+        if origin is None:
+            origin = await first_home(agents, mission.connect_timeout)
         fleet = Fleet(agents, mission, progress)
         summary = await fleet.run()
     finally:
@@ -86,9 +91,23 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["packet_age_p95_ms"] = _percentile_ms(ages, 0.95, 1)
     summary["missed_deadlines"] = sum(a.missed for a in agents)
     summary["flavour"] = getattr(fleet, "flavour", None)
+    summary["origin"] = [origin.lat, origin.lon, origin.alt]
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary, fleet
+
+
+async def first_home(agents, timeout: float) -> GeodeticOrigin:
+    """The first vehicle's home as the origin of every vehicle's ENU frame; closes them on failure."""
+    try:
+        origin = GeodeticOrigin(*await agents[0].vehicle.home(timeout))
+    except BaseException:
+        for a in agents:
+            a.close()
+        raise
+    for a in agents:
+        a.vehicle.origin = origin
+    return origin
 
 
 def _percentile_ms(sorted_s: list, q: float, digits: int):

@@ -1,11 +1,13 @@
-"""One vehicle over pymavlink, on asyncio: a non-blocking UDP socket, pymavlink's parser/encoder.
+"""One vehicle over pymavlink, on asyncio: a transport (``bridge.transport``), pymavlink's parser/encoder.
 
-Nothing here blocks the event loop: datagrams arrive through an ``asyncio.DatagramProtocol``, are
-decoded with ``MAVLink.parse_buffer`` and update the latest telemetry; commands wait for their
-COMMAND_ACK on a future. Connection URLs (as MAVSDK / pymavlink spell them)::
+Nothing here blocks the event loop: bytes arrive from the transport (UDP, TCP or serial — this
+module does not know which), are decoded with ``MAVLink.parse_buffer`` and update the latest
+telemetry; commands wait for their COMMAND_ACK on a future. Connection URLs: see
+``bridge.transport`` (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``, ``/dev/ttyUSB0,57600``, ...).
 
-    udpin:0.0.0.0:14540   udpin://0.0.0.0:14540   udp://:14540    listen; reply to the sender
-    udpout:127.0.0.1:14580   udpout://127.0.0.1:14580            send to the vehicle first
+Autopilots stream only what a client asks for (ArduCopter's stream rates default to 0), so once a
+heartbeat names the vehicle, :meth:`MavlinkVehicle.wait_ready` requests GLOBAL_POSITION_INT and
+EXTENDED_SYS_STATE with SET_MESSAGE_INTERVAL, falling back to REQUEST_DATA_STREAM.
 
 Every frame in or out can be written to a ``.tlog`` (8-byte big-endian µs timestamp + the raw
 frame, the format MAVProxy writes and pymavlink / MAVExplorer read).
@@ -24,6 +26,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from . import flavours
 from .frames import GeodeticOrigin, enu_to_ned, global_position_int_to_enu
+from .transport import Address, TransportError, make_transport
+from .transport import parse_url as _parse_url
 
 ACCELERATION_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
                      | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
@@ -40,19 +44,20 @@ class VehicleError(Exception):
     """Something a person must fix (no heartbeat, command refused, port in use): one line."""
 
 
-def parse_url(url: str) -> tuple[str, str, int]:
-    """``(kind 'in'|'out', host, port)`` from a connection URL."""
-    text = url.strip()
-    for prefix, kind in (("udpin://", "in"), ("udpin:", "in"), ("udp://", "in"), ("udpout://", "out"),
-                         ("udpout:", "out")):
-        if text.startswith(prefix):
-            rest = text[len(prefix):]
-            host, sep, port = rest.rpartition(":")
-            if sep and port.isdigit() and 0 < int(port) < 65536:
-                return kind, host or "0.0.0.0", int(port)
-            break
-    raise VehicleError(f"bad connection URL {url!r}: expected udpin:HOST:PORT (listen, e.g. "
-                       "udpin:0.0.0.0:14540) or udpout:HOST:PORT")
+def parse_url(url: str) -> Address:
+    """The :class:`~bridge.transport.Address` of a connection URL; VehicleError for a bad one."""
+    try:
+        return _parse_url(url)
+    except TransportError as exc:
+        raise VehicleError(str(exc)) from None
+
+
+def result_name(result: int | None) -> str:
+    """``MAV_RESULT_ACCEPTED`` for 0, ..., "unanswered" for None."""
+    if result is None:
+        return "unanswered"
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"MAV_RESULT {result}"
 
 
 @dataclass
@@ -78,32 +83,21 @@ class _Sink:
         self.vehicle._send_raw(bytes(buf))
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, vehicle: "MavlinkVehicle"):
-        self.vehicle = vehicle
-
-    def datagram_received(self, data, addr):
-        self.vehicle._on_datagram(data, addr)
-
-    def error_received(self, exc):  # ICMP port unreachable: the vehicle is not there (yet)
-        pass
-
-
 class MavlinkVehicle:
     """The pymavlink backend: what one companion computer knows of its own vehicle."""
 
     backend = "pymavlink"
 
-    def __init__(self, url: str, origin: GeodeticOrigin, signing_key: bytes | None = None,
-                 tlog_path=None, link_id: int = 0):
+    def __init__(self, url: str, origin: GeodeticOrigin | None, signing_key: bytes | None = None,
+                 tlog_path=None, link_id: int = 0, position_rate_hz: float = 20.0):
         self.url = url
-        self.kind, self.host, self.port = parse_url(url)
-        self.origin = origin
+        self.address = parse_url(url)
+        self.origin = origin   #: None: positions wait until it is set (see :meth:`home`)
+        self.position_rate_hz = float(position_rate_hz)   #: GLOBAL_POSITION_INT rate to request
         self.telemetry = Telemetry()
         self.flavour: flavours.Flavour | None = None
         self.sysid: int | None = None
         self.compid = 1
-        self.remote: tuple | None = None if self.kind == "in" else (self.host, self.port)
         self.mav = mavlink.MAVLink(_Sink(self), srcSystem=GCS_SYSTEM, srcComponent=GCS_COMPONENT)
         self.mav.robust_parsing = True
         if signing_key is not None:   # the raw MAVLink object has no setup_signing(): set its fields
@@ -114,33 +108,41 @@ class MavlinkVehicle:
             sig.allow_unsigned_callback = lambda m, msgid: False
             # 10 µs units since 2015-01-01 (MAVLink 2 signing), rising per link.
             sig.timestamp = int((time.time() - 1420070400) * 1e5)
-        self.transport = None
+        self.transport = make_transport(self.address, self)
+        self._opened = False
         self.bad_frames = 0
         self.position_listeners: list = []   # f(telemetry) on every GLOBAL_POSITION_INT
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat = asyncio.Event()
         self._position = asyncio.Event()
+        self._fix = asyncio.Event()
+        self.first_fix: tuple | None = None   #: (lat°, lon°, home alt m AMSL) of the first valid fix
+        self.null_fixes = 0                   #: GLOBAL_POSITION_INT at lat = lon = 0 (no fix yet)
+        self._streams: asyncio.Task | None = None
+        self.stream_request = ""              #: how the streams were requested, for error messages
         self._tlog = open(tlog_path, "ab") if tlog_path else None
         self.statustext: list[str] = []
         self._flavour_error = ""
 
     # -- lifecycle ----------------------------------------------------------------------------------
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
-        local = (self.host, self.port) if self.kind == "in" else ("0.0.0.0", 0)
+        """Open the transport (once; a second call does nothing)."""
+        if self._opened:
+            return
         try:
-            self.transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=local)
-        except OSError as exc:
-            raise VehicleError(f"{self.url}: cannot listen on UDP {local[0]}:{local[1]} ({exc.strerror}); "
-                               "is another client using that port?") from None
-        if self.kind == "out":  # announce ourselves so the vehicle learns where to send
-            self.mav.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                                            mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+            await self.transport.open()
+        except TransportError as exc:
+            raise VehicleError(f"{self.url}: {exc}") from None
+        self._opened = True
+        # announce ourselves (a udpout vehicle learns where to send; elsewhere harmless)
+        self.mav.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                        mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
 
     def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
-            self.transport = None
+        self.transport.close()
+        self._opened = False
+        if self._streams is not None:
+            self._streams.cancel()
         for fut in self._acks.values():
             if not fut.done():
                 fut.cancel()
@@ -149,46 +151,94 @@ class MavlinkVehicle:
             self._tlog = None
 
     async def wait_ready(self, timeout: float) -> None:
-        """Wait for a heartbeat (flavour detection) and a first position."""
-        try:
-            await asyncio.wait_for(self._heartbeat.wait(), timeout)
-        except asyncio.TimeoutError:
-            raise VehicleError(f"{self.url}: no MAVLink heartbeat within {timeout:g} s; is the vehicle "
-                               "running and sending to this port?") from None
-        if self.flavour is None:
-            raise VehicleError(f"{self.url}: {self._flavour_error}")
+        """Wait for a heartbeat (flavour detection), request the streams, wait for a first position."""
+        await self.home(timeout)
+        if self.origin is None:
+            raise VehicleError(f"{self.url}: no geodetic origin set for the shared ENU frame")
         try:
             await asyncio.wait_for(self._position.wait(), timeout)
         except asyncio.TimeoutError:
-            raise VehicleError(f"{self.url}: heartbeat but no GLOBAL_POSITION_INT within {timeout:g} s "
-                               "(no GPS fix?)") from None
+            raise VehicleError(f"{self.url}: {self._position_missing(timeout)}") from None
+
+    async def home(self, timeout: float) -> tuple:
+        """``(lat°, lon°, alt m AMSL)`` of the vehicle's home, from its first GLOBAL_POSITION_INT
+        (its position less ``relative_alt``); waits for the heartbeat and requests the streams."""
+        await self.open()
+        try:
+            await asyncio.wait_for(self._heartbeat.wait(), timeout)
+        except asyncio.TimeoutError:
+            why = f" ({self.transport.problem})" if self.transport.problem else ""
+            raise VehicleError(f"{self.url}: no MAVLink heartbeat within {timeout:g} s{why}; is the vehicle "
+                               "running and sending to this port?") from None
+        if self.flavour is None:
+            raise VehicleError(f"{self.url}: {self._flavour_error}")
+        if self._streams is None:
+            self._streams = asyncio.ensure_future(self.request_streams())
+        try:
+            await asyncio.wait_for(self._fix.wait(), timeout)
+        except asyncio.TimeoutError:
+            raise VehicleError(f"{self.url}: {self._position_missing(timeout)}") from None
+        return self.first_fix
+
+    def _position_missing(self, timeout: float) -> str:
+        if self.null_fixes:
+            return (f"GLOBAL_POSITION_INT arrives but at lat/lon 0 ({self.null_fixes} times in {timeout:g} s): "
+                    "the vehicle has no position estimate yet; check the GPS fix / EKF origin")
+        request = self.stream_request or "before the stream request was answered"
+        return (f"heartbeat but no GLOBAL_POSITION_INT within {timeout:g} s after requesting it at "
+                f"{self.position_rate_hz:g} Hz ({request}); check SRx_POSITION / the GPS fix")
+
+    async def request_streams(self) -> None:
+        """GLOBAL_POSITION_INT at ``position_rate_hz`` and EXTENDED_SYS_STATE at 2 Hz (HEARTBEAT comes
+        anyway), by SET_MESSAGE_INTERVAL; where that is refused or unanswered, REQUEST_DATA_STREAM
+        (ArduPilot's SRx_ streams: POSITION carries GLOBAL_POSITION_INT, EXTRA3 EXTENDED_SYS_STATE)."""
+        results = []
+        for msgid, hz in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.position_rate_hz),
+                          (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)):
+            try:
+                results.append(await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msgid, 1e6 / hz), retries=2))
+            except VehicleError:
+                results.append(None)
+        self.stream_request = f"SET_MESSAGE_INTERVAL answered {result_name(results[0])}"
+        if all(r == mavlink.MAV_RESULT_ACCEPTED for r in results):
+            return
+        for stream, hz in ((mavlink.MAV_DATA_STREAM_POSITION, self.position_rate_hz),
+                           (mavlink.MAV_DATA_STREAM_EXTRA3, 2.0), (mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, 2.0)):
+            self.mav.send(mavlink.MAVLink_request_data_stream_message(self.sysid, self.compid, stream,
+                                                                      max(1, round(hz)), 1))
+        self.stream_request += ", then REQUEST_DATA_STREAM sent"
 
     # -- receive ------------------------------------------------------------------------------------
-    def _on_datagram(self, data: bytes, addr) -> None:
+    def data_received(self, data: bytes) -> bool:
+        """Bytes from the transport (a datagram, or a piece of a stream); True when they carried a
+        frame of this vehicle."""
         rx = time.perf_counter()
-        mav = self.mav
         try:
-            msgs = mav.parse_buffer(data) or []
+            msgs = self.mav.parse_buffer(data) or []
         except Exception:
             msgs = []
             self.bad_frames += 1
-        # A MAVLink frame never spans datagrams: drop whatever partial frame is left.
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        ours = False
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self.bad_frames += 1
                 continue
             if self.sysid is not None and m.get_srcSystem() != self.sysid:
                 continue
-            if self.kind == "in":
-                self.remote = addr
+            ours = True
             self._log_frame(m.get_msgbuf())
             try:
                 self._handle(m, rx)
             except (AttributeError, TypeError, ValueError, OverflowError):
                 self.bad_frames += 1   # garbage in a well-formed frame: ignore it, keep flying
+        return ours
+
+    def frame_boundary(self) -> None:
+        """No partial frame goes on (a datagram ended, a stream reconnected): drop what the parser holds."""
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
     def _handle(self, m, rx: float) -> None:
         kind = m.get_type()
@@ -209,6 +259,14 @@ class MavlinkVehicle:
         elif self.sysid is None:
             return
         elif kind == "GLOBAL_POSITION_INT":
+            if m.lat == 0 and m.lon == 0:   # what ArduPilot sends before it has a position
+                self.null_fixes += 1
+                return
+            if self.first_fix is None:
+                self.first_fix = (m.lat * 1e-7, m.lon * 1e-7, (m.alt - m.relative_alt) * 1e-3)
+                self._fix.set()
+            if self.origin is None:
+                return
             pos, vel, rel_alt = global_position_int_to_enu(m, self.origin)
             if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
                 return
@@ -229,10 +287,10 @@ class MavlinkVehicle:
 
     # -- send ---------------------------------------------------------------------------------------
     def _send_raw(self, buf: bytes) -> None:
-        if self.transport is None or self.remote is None:
+        if not self._opened:
             return
         self._log_frame(buf)
-        self.transport.sendto(buf, self.remote)
+        self.transport.send(buf)
 
     def _log_frame(self, buf: bytes) -> None:
         if self._tlog is not None:

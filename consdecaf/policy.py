@@ -120,6 +120,17 @@ class Policy:
         self.guard = None  # a consdecaf.safety.SeparationGuard applied to every action, or None
         self.reset()
 
+    @property
+    def fleet_range(self) -> tuple[int, int]:
+        """``(fewest, most)`` drones the policy was trained for: its env config's ``agents`` (n, or
+        [lo, hi] for a distilled student), else 1 to ``n_max``."""
+        agents = self.env_config.get("agents")
+        if isinstance(agents, (list, tuple)) and len(agents) == 2:
+            return int(agents[0]), int(agents[1])
+        if isinstance(agents, (int, float)):
+            return int(agents), int(agents)
+        return 1, self.n_max
+
     def reset(self) -> None:
         """Forget the own message (start of a flight, or after a drop-out)."""
         self.message = torch.zeros(self.message_size) if self.message_size else None

@@ -11,6 +11,7 @@ import argparse
 import asyncio
 
 from bridge.fleet import MissionConfig
+from bridge.frames import GeodeticOrigin
 from bridge.mission import fly
 from bridge.sim_process import SimProcess
 from consdecaf.policy import load_policy
@@ -36,7 +37,8 @@ def main() -> None:
 
     with SimProcess(args.drones, args.speedup, base_port=args.base_port, client_port=args.client_port) as sim:
         urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
-        summary, _ = asyncio.run(fly(policy_factory, urls, out=args.out, speedup=args.speedup,
+        origin = GeodeticOrigin(*sim.ready["origin"])   # the simulator's ENU frame is the swarm's
+        summary, _ = asyncio.run(fly(policy_factory, urls, out=args.out, speedup=args.speedup, origin=origin,
                                      mission=MissionConfig(drop_every=0, max_time_s=args.seconds)))
     print({k: summary[k] for k in ("formed", "final_hd_m", "collisions", "min_separation_m",
                                    "distance_to_destination_m")})

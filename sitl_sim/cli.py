@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drone i sends to CLIENT_HOST:CLIENT+i (default 14540, PX4 SITL)")
     parser.add_argument("--client-host", default="127.0.0.1", help="where telemetry goes (default 127.0.0.1)")
     parser.add_argument("--bind-host", default="0.0.0.0", help="address the drones bind (default 0.0.0.0)")
+    parser.add_argument("--tcp", nargs="?", type=int, const=5760, default=None, metavar="BASE",
+                        help="serve drone i on TCP BASE+10*i like ArduPilot SITL (BASE default 5760) "
+                             "instead of UDP; clients connect with tcp:127.0.0.1:5760, ...")
     parser.add_argument("--gcs-port", type=int, default=None,
                         help="also stream to CLIENT_HOST:PORT for a GCS (e.g. 14550); default off")
     parser.add_argument("--homes", type=_homes, default=None,
@@ -84,7 +87,9 @@ def make_simulator(args):
                   client_host=args.client_host, bind_host=args.bind_host, gcs_port=args.gcs_port,
                   homes=args.homes, home_spacing=args.home_spacing, signing_key=args.signing_key,
                   allow_unsigned=args.allow_unsigned, battery_mah=args.battery_capacity,
-                  gps_noise=args.gps_noise, kills=args.kill, seed=args.seed)
+                  gps_noise=args.gps_noise, kills=args.kill, seed=args.seed, tcp_base=args.tcp)
+    if args.tcp is not None and not 0 < args.tcp <= 65535 - 10 * (args.drones - 1):
+        raise UsageError(f"--tcp {args.tcp}: the ports BASE+10*i of {args.drones} drones must lie in 1..65535")
     if args.origin is not None:
         if len(args.origin) != 3:
             raise UsageError("--origin must be 'lat,lon,alt'")
@@ -129,17 +134,21 @@ def run(args) -> int:
         pass  # not the main thread
     try:
         ports = sim.ports()
+        host = "127.0.0.1" if args.bind_host in ("0.0.0.0", "") else args.bind_host
+        urls = [f"tcp:{host}:{v}" if c is None else f"udpin:0.0.0.0:{c}" for v, c in ports]
         if args.json:
             print(json.dumps({"ready": {"drones": sim.n, "autopilot": args.autopilot, "speedup": sim.speedup,
                                         "origin": [sim.origin.lat, sim.origin.lon, sim.origin.alt],
                                         "endpoints": [{"id": i, "sysid": i + 1, "vehicle_port": v,
-                                                       "client_port": c, "home_enu": sim.homes[i].tolist()}
-                                                      for i, (v, c) in enumerate(ports)]}}), flush=True)
+                                                       "client_port": c, "connect": url,
+                                                       "home_enu": sim.homes[i].tolist()}
+                                                      for i, ((v, c), url) in enumerate(zip(ports, urls))]}}),
+                  flush=True)
         else:
-            for i, (v, c) in enumerate(ports):
+            for i, ((v, c), url) in enumerate(zip(ports, urls)):
                 hx, hy, _ = sim.homes[i]
-                print(f"drone {i}: sysid {i + 1}, UDP {v} -> {args.client_host}:{c} "
-                      f"(connect udpin:0.0.0.0:{c}), home enu ({hx:.2f},{hy:.2f})", flush=True)
+                link = f"TCP {v}" if c is None else f"UDP {v} -> {args.client_host}:{c}"
+                print(f"drone {i}: sysid {i + 1}, {link} (connect {url}), home enu ({hx:.2f},{hy:.2f})", flush=True)
             print(f"ready: {sim.n} drones, autopilot {args.autopilot}, speedup {sim.speedup:g}", flush=True)
         period = args.status_period
         sim.run_forever(on_status=(lambda s: _status(s, args.json)) if period > 0 else None,

@@ -25,7 +25,7 @@ import numpy as np
 from .autopilot import Autopilot
 from .modes import LAND, TAKEOFF
 from .frames import DEFAULT_ORIGIN, GeodeticOrigin
-from .mavlink import Endpoint, PortInUseError
+from .mavlink import Endpoint, PortInUseError, TcpEndpoint
 from .mavlink.commands import CommandHandler
 from .mavlink.telemetry import Streams
 from .params import CF2X, QuadParams, ardupilot_defaults, px4_defaults
@@ -60,6 +60,8 @@ class Simulator:
         vehicle_base, client_base: drone i binds UDP ``vehicle_base + i`` and sends to
             ``client_host:client_base + i`` (PX4 SITL: 14580 and 14540).
         gcs_port: also send telemetry to ``client_host:gcs_port`` (e.g. 14550), None = off.
+        tcp_base: serve drone i on TCP ``tcp_base + 10·i`` instead of UDP (ArduPilot SITL: 5760);
+            None = UDP (vehicle_base / client_base / gcs_port).
         homes: (N, 2|3) ENU home positions in metres; default ``grid_homes(N, home_spacing)``.
         origin: (lat, lon, alt AMSL) of ENU (0, 0, 0); default PX4 SITL's Zürich home.
         signing_key: 32-byte MAVLink 2 signing secret (or hex string); unsigned/wrongly signed
@@ -76,7 +78,7 @@ class Simulator:
                  gps_noise: float = 0.0, kills=(), seed: int = 0, physics_rate: float = 240.0,
                  control_rate: float = 60.0, io_rate: float = 60.0,
                  physics_options: PhysicsOptions | None = None, quad: QuadParams = CF2X,
-                 params: dict | None = None):
+                 params: dict | None = None, tcp_base: int | None = None):
         if num_drones < 1:
             raise ValueError("num_drones must be at least 1")
         if speedup < 0 or not math.isfinite(speedup):
@@ -123,8 +125,10 @@ class Simulator:
         try:
             for i in range(num_drones):
                 gcs = (client_host, gcs_port) if gcs_port else None
-                self.endpoints.append(Endpoint(i, vehicle_base + i, (client_host, client_base + i),
-                                               bind_host, gcs, key, allow_unsigned))
+                self.endpoints.append(
+                    TcpEndpoint(i, tcp_base + 10 * i, bind_host, key, allow_unsigned) if tcp_base is not None
+                    else Endpoint(i, vehicle_base + i, (client_host, client_base + i), bind_host, gcs, key,
+                                  allow_unsigned))
         except Exception:
             self.close()
             raise
@@ -147,9 +151,9 @@ class Simulator:
     def time(self) -> float:
         return self.physics.time
 
-    def ports(self) -> list[tuple[int, int]]:
-        """(vehicle port, client port) per drone."""
-        return [(e.port, e.client[1]) for e in self.endpoints]
+    def ports(self) -> list[tuple[int, int | None]]:
+        """(vehicle port, client port) per drone; the client port is None on TCP (the client connects)."""
+        return [(e.port, e.client[1] if e.client else None) for e in self.endpoints]
 
     def alive(self) -> np.ndarray:
         return np.array([not e.silent for e in self.endpoints])

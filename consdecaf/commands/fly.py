@@ -8,6 +8,7 @@ progress line and a summary, and write logs to ``runs/fly-<timestamp>/``.
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 
@@ -37,7 +38,10 @@ def add_vehicle_arguments(p) -> None:
                    help="vehicle seconds per wall second (the simulator's speedup; default 1)")
     p.add_argument("--altitude", type=float, default=2.0, help="formation altitude above home, m (default 2)")
     p.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
-                   help="geodetic origin of the shared ENU frame (default PX4 SITL's home, as sitl_sim)")
+                   help="geodetic origin of the shared ENU frame, e.g. -35.363262,149.165237,584 (default: "
+                        "the simulator's origin; with --connect the first vehicle's home)")
+    # "-35.36,149.16,584" is a value, not an option: argparse's own pattern knows only "-35.36".
+    p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-\.?\d[\d.,]*$")
     p.add_argument("--signing-key", default=None, metavar="HEX", help="MAVLink 2 signing secret, 64 hex digits")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="wall s to wait for each vehicle")
     p.add_argument("--guard", type=float, default=0.4, metavar="M",
@@ -50,8 +54,9 @@ def register(sub) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--drones", type=int, default=8, help="simulated drones (default 8; ignored with --connect)")
     p.add_argument("--connect", default=None, metavar="URL,...",
-                   help="fly these MAVLink endpoints instead of starting the simulator "
-                        "(e.g. udpin:0.0.0.0:14540,udpin:0.0.0.0:14541)")
+                   help="fly these MAVLink endpoints instead of starting the simulator: udpin:HOST:PORT, "
+                        "udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial DEVICE[,BAUD] "
+                        "(e.g. udpin:0.0.0.0:14540,udpin:0.0.0.0:14541 or tcp:127.0.0.1:5760,tcp:127.0.0.1:5770)")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="simulator flavour (default px4)")
     p.add_argument("--base-port", type=int, default=14580, help="simulator: drone i binds BASE+i (default 14580)")
     p.add_argument("--client-port", type=int, default=14540, help="drone i talks to CLIENT+i (default 14540)")
@@ -86,6 +91,17 @@ def mqtt_options(args) -> dict:
                 tls_cert=args.mqtt_tls_cert, tls_key=args.mqtt_tls_key, tls_insecure=args.mqtt_tls_insecure)
 
 
+def connect_urls(text: str) -> list[str]:
+    """``--connect``'s comma-separated URLs; a serial ``DEVICE,BAUD`` keeps its baud rate."""
+    urls = []
+    for part in (p.strip() for p in text.split(",")):
+        if part.isdigit() and urls and urls[-1].startswith(("/", "serial:")) and "," not in urls[-1]:
+            urls[-1] += "," + part   # /dev/ttyUSB0,57600
+        elif part:
+            urls.append(part)
+    return urls
+
+
 def signing_key(args):
     from consdecaf.cli import CliError
 
@@ -110,6 +126,16 @@ def origin(args):
         return GeodeticOrigin.parse(args.origin)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+
+
+def check_fleet_size(n: int, policy, what: str) -> None:
+    """CliError unless ``n`` drones is a size the policy was trained for (``Policy.fleet_range``)."""
+    from consdecaf.cli import CliError
+
+    lo, hi = policy.fleet_range
+    if not lo <= n <= hi:
+        raise CliError(f"{what} {n} drones, but the policy was trained for {lo} to {hi}; "
+                       "fly a fleet in that range or choose another --policy")
 
 
 def load(args):
@@ -171,11 +197,12 @@ def run(args) -> int:
     out = Path(args.out or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     sim = None
+    home = origin(args)
     if args.connect:
-        urls = [u.strip() for u in args.connect.split(",") if u.strip()]
+        urls = connect_urls(args.connect)
+        check_fleet_size(len(urls), policy, "--connect names")
     else:
-        if not 2 <= args.drones <= policy.n_max:
-            raise CliError(f"--drones must be between 2 and the policy's n_max ({policy.n_max})")
+        check_fleet_size(args.drones, policy, "--drones asks for")
         kills = []
         for k in args.kill:
             try:
@@ -191,6 +218,9 @@ def run(args) -> int:
         except SimProcessError as exc:
             raise CliError(f"simulator: {exc}") from None
         urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
+        if home is None:   # the simulator's ENU frame is the swarm's
+            from bridge.frames import GeodeticOrigin
+            home = GeodeticOrigin(*sim.ready["origin"])
     mission = MissionConfig(drop_every=args.drop_every, drop_floor=args.drop_floor, max_time_s=args.max_time,
                             seed=args.seed, connect_timeout=args.connect_timeout,
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
@@ -201,7 +231,7 @@ def run(args) -> int:
         summary, fleet = asyncio.run(fly(
             factory, urls, out=out, speedup=args.speedup, link_url=args.link,
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
-            mission=mission, backend=args.backend, origin=origin(args), signing_key=key,
+            mission=mission, backend=args.backend, origin=home, signing_key=key,
             altitude=args.altitude, progress=progress))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None

@@ -1,5 +1,5 @@
-"""MAVLink side of the simulator: one UDP endpoint per drone (PX4 SITL ports), telemetry, commands."""
+"""MAVLink side of the simulator: one UDP (PX4 SITL ports) or TCP (ArduPilot SITL ports) endpoint per drone, telemetry, commands."""
 
-from .endpoint import Endpoint, PortInUseError
+from .endpoint import Endpoint, PortInUseError, TcpEndpoint
 
-__all__ = ["Endpoint", "PortInUseError"]
+__all__ = ["Endpoint", "PortInUseError", "TcpEndpoint"]
