@@ -20,7 +20,7 @@ from .link.relay import start_relay, stop_relay
 
 
 def make_vehicle(backend: str, url: str, origin, signing_key=None, tlog_path=None, link_id: int = 0,
-                 position_rate_hz: float = 20.0):
+                 position_rate_hz: float = 30.0):
     if backend == "pymavlink":
         from .vehicle import MavlinkVehicle
         return MavlinkVehicle(url, origin, signing_key=signing_key, tlog_path=tlog_path, link_id=link_id,
@@ -72,7 +72,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
             await ep.start()
             log = FlightLog(out / f"drone{i}.jsonl") if out else None
             vehicle = make_vehicle(backend, url, origin, signing_key, out / f"drone{i}.tlog" if out else None,
-                                   link_id=k, position_rate_hz=max(10.0, 2.0 / cfg.dt))
+                                   link_id=k, position_rate_hz=max(10.0, 3.0 / cfg.dt))
             agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
         if origin is None:
             origin = await first_home(agents, mission.connect_timeout)

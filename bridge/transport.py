@@ -161,43 +161,64 @@ class UdpTransport(Transport):
             self.sock = None
 
 
+class _StreamProtocol(asyncio.Protocol):
+    """One connection of a byte stream: bytes go to the receiver in the loop's own callback (no
+    task hop between telemetry in and setpoint out); ``closed`` resolves when the connection ends.
+    ``write_link``: where replies go when that is not the reading transport (serial)."""
+
+    def __init__(self, owner: "_Stream", write_link=None):
+        self.owner, self.write_link = owner, write_link
+        self.transport = None
+        self.closed = asyncio.get_running_loop().create_future()
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        self.owner._connected(self.write_link or transport)
+
+    def data_received(self, data: bytes) -> None:
+        self.owner.receiver.data_received(data)
+
+    def connection_lost(self, exc) -> None:
+        self.owner._lost(self.write_link or self.transport, exc)
+        if not self.closed.done():
+            self.closed.set_result(None)
+
+
 class _Stream(Transport):
-    """A byte stream (TCP, serial): bytes in order, frames may span reads."""
+    """A byte stream (TCP, serial): bytes in order, frames may span reads; one live connection."""
 
     def __init__(self, address: Address, receiver):
         super().__init__(address, receiver)
-        self.writer: asyncio.StreamWriter | None = None
+        self.link: asyncio.WriteTransport | None = None   #: the live connection's writing side
         self.task: asyncio.Task | None = None
 
-    async def _pump(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        """Feed one connection's bytes to the receiver until it ends."""
+    def _connected(self, link) -> None:
+        if self.link is not None and self.link is not link:
+            self.link.close()   # a newer connection replaces the old one
+        self.link = link
         self.connections += 1
         self.problem = ""
         self.receiver.frame_boundary()
-        self.writer = writer
-        try:
-            while data := await reader.read(65536):
-                self.receiver.data_received(data)
-            self.problem = "the connection was closed by the other end"
-        except OSError as exc:
-            self.problem = f"the connection failed ({exc.strerror or exc})"
-        finally:
-            if self.writer is writer:
-                self.writer = None
-            writer.close()
+
+    def _lost(self, link, exc) -> None:
+        if self.link is link:
+            self.link = None
+            self.problem = ("the connection was closed by the other end" if exc is None
+                            else f"the connection failed ({getattr(exc, 'strerror', None) or exc})")
+        link.close()
 
     def send(self, data: bytes) -> None:
-        w = self.writer
-        if w is not None and not w.is_closing() and w.transport.get_write_buffer_size() < MAX_WRITE_BUFFER:
-            w.write(data)
+        link = self.link
+        if link is not None and not link.is_closing() and link.get_write_buffer_size() < MAX_WRITE_BUFFER:
+            link.write(data)
 
     def close(self) -> None:
         if self.task is not None:
             self.task.cancel()
             self.task = None
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
+        if self.link is not None:
+            self.link.close()
+            self.link = None
 
 
 class _Reconnecting(_Stream):
@@ -208,30 +229,45 @@ class _Reconnecting(_Stream):
     async def open(self) -> None:
         self.task = asyncio.ensure_future(self._run())
 
-    async def _connect(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    async def _connect(self) -> _StreamProtocol:
+        """Open one connection; OSError when that fails."""
         raise NotImplementedError
+
+    protocol: _StreamProtocol | None = None
 
     async def _run(self) -> None:
         backoff = self.min_backoff_s
         while True:
             try:
-                reader, writer = await self._connect()
+                self.protocol = await self._connect()
             except OSError as exc:
                 self.problem = f"cannot connect ({exc.strerror or exc})"
             else:
                 backoff = self.min_backoff_s
-                await self._pump(reader, writer)
+                await self.protocol.closed
             await asyncio.sleep(backoff)
             backoff = min(2 * backoff, self.max_backoff_s)
+
+    def close(self) -> None:
+        super().close()
+        if self.protocol is not None and self.protocol.transport is not None:
+            self.protocol.transport.close()   # the reading side, where it is not the link
+
+
+def _no_delay(link) -> None:
+    sock = link.get_extra_info("socket")
+    if sock is not None:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
 class TcpClientTransport(_Reconnecting):
     """``tcp:HOST:PORT``: connect to a vehicle that listens, as MAVProxy does to ArduPilot SITL."""
 
     async def _connect(self):
-        reader, writer = await asyncio.open_connection(self.address.host, self.address.port)
-        writer.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return reader, writer
+        link, protocol = await asyncio.get_running_loop().create_connection(
+            lambda: _StreamProtocol(self), self.address.host, self.address.port)
+        _no_delay(link)
+        return protocol
 
 
 class TcpServerTransport(_Stream):
@@ -245,16 +281,15 @@ class TcpServerTransport(_Stream):
     async def open(self) -> None:
         a = self.address
         try:
-            self.server = await asyncio.start_server(self._client, a.host, a.port)
+            self.server = await asyncio.get_running_loop().create_server(lambda: _StreamProtocol(self),
+                                                                         a.host, a.port)
         except OSError as exc:
             raise TransportError(f"cannot listen on TCP {a.host}:{a.port} ({exc.strerror}); "
                                  "is another program using that port?") from None
 
-    async def _client(self, reader, writer) -> None:
-        if self.writer is not None:
-            self.writer.close()
-        writer.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        await self._pump(reader, writer)
+    def _connected(self, link) -> None:
+        _no_delay(link)
+        super()._connected(link)
 
     def close(self) -> None:
         super().close()
@@ -265,50 +300,41 @@ class TcpServerTransport(_Stream):
 
 class SerialTransport(_Reconnecting):
     """A serial port (a telemetry radio, a USB cable, a pseudo-terminal), opened with pyserial for
-    its line settings, then read and written non-blocking through the loop (``add_reader``); a port
-    that vanishes (unplugged USB) is reopened with the same backoff as TCP."""
+    its line settings, then read and written non-blocking by the loop's pipe transports (which
+    take any character device); a port that vanishes (unplugged USB) is reopened with the same
+    backoff as TCP."""
 
-    _port = _serial = _read_side = None
+    _port = _serial = None
 
     async def open(self) -> None:
-        await self._connect_once()   # a missing device or a bad baud rate: say so at once
+        self._port = self._open_port()   # a missing device or a bad baud rate: say so at once
         await super().open()
 
-    async def _connect_once(self):
+    def _open_port(self):
         import serial
 
         try:
-            port = serial.Serial(self.address.device, self.address.baud, timeout=0, exclusive=True)
+            return serial.Serial(self.address.device, self.address.baud, timeout=0, exclusive=True)
         except (serial.SerialException, ValueError, OSError) as exc:
             raise TransportError(f"cannot open serial port {self.address.device} at {self.address.baud} "
                                  f"baud ({getattr(exc, 'strerror', None) or exc})") from None
-        self._port = port
 
     async def _connect(self):
         port, self._port = self._port, None
         if port is None:
             try:
-                await self._connect_once()
+                port = self._open_port()
             except TransportError as exc:
                 raise OSError(errno.ENODEV, str(exc)) from None
-            port, self._port = self._port, None
-        loop = asyncio.get_running_loop()
-        fd = port.fileno()
-        reader = asyncio.StreamReader()
-        # The loop's pipe transports take any non-blocking character device: one reads, one
-        # writes, each on its own duplicate of the port's fd; closing them and the port ends it.
-        rfile, wfile = os.fdopen(os.dup(fd), "rb", buffering=0), os.fdopen(os.dup(fd), "wb", buffering=0)
-        self._read_side, _ = await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), rfile)
-        wtransport, wprotocol = await loop.connect_write_pipe(asyncio.streams.FlowControlMixin, wfile)
         self._serial = port
-        return reader, asyncio.StreamWriter(wtransport, wprotocol, reader, loop)
-
-    async def _pump(self, reader, writer) -> None:
-        try:
-            await super()._pump(reader, writer)
-        finally:
-            self._read_side.close()
-            self._serial.close()
+        loop = asyncio.get_running_loop()
+        # one pipe transport reads, one writes, each on its own duplicate of the port's descriptor
+        fd = port.fileno()
+        write_link, _ = await loop.connect_write_pipe(asyncio.Protocol, os.fdopen(os.dup(fd), "wb", buffering=0))
+        protocol = _StreamProtocol(self, write_link)
+        await loop.connect_read_pipe(lambda: protocol, os.fdopen(os.dup(fd), "rb", buffering=0))
+        protocol.closed.add_done_callback(lambda _: port.close())
+        return protocol
 
     def close(self) -> None:
         super().close()

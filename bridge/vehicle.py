@@ -89,7 +89,7 @@ class MavlinkVehicle:
     backend = "pymavlink"
 
     def __init__(self, url: str, origin: GeodeticOrigin | None, signing_key: bytes | None = None,
-                 tlog_path=None, link_id: int = 0, position_rate_hz: float = 20.0):
+                 tlog_path=None, link_id: int = 0, position_rate_hz: float = 30.0):
         self.url = url
         self.address = parse_url(url)
         self.origin = origin   #: None: positions wait until it is set (see :meth:`home`)

@@ -257,3 +257,117 @@ class UdpProxy:
         self._thread.join(5)
         self.outside.close()
         self.inside.close()
+
+
+def free_tcp_block(n: int, step: int = 10) -> int:
+    """A base port with ``base + step·i`` free for TCP for i < n (ArduPilot SITL's 5760 + 10·i)."""
+    for _ in range(200):
+        base = free_port()
+        if base + step * n >= 65000:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + step * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free TCP port block")
+
+
+class MavlinkResponder:
+    """A tiny ArduCopter-like vehicle on any byte stream, in a thread: real pymavlink frames.
+
+    It sends HEARTBEAT (ArduPilot, system 1, component 1) at 1 Hz and, like ArduCopter with its
+    default SRx_ rates of 0, GLOBAL_POSITION_INT only once a client asked for it — by
+    SET_MESSAGE_INTERVAL (answered ``interval_result``) or REQUEST_DATA_STREAM — at the asked rate
+    (never with ``streams=False``).
+    Every COMMAND_LONG gets a COMMAND_ACK. Each outgoing frame is written in two pieces, so a
+    reader that parsed every read on its own (as a UDP reader may) would lose them all.
+    ``read(n)`` / ``write(bytes)`` / ``fileno()`` are the stream's."""
+
+    def __init__(self, read, write, fileno, interval_result: int = 0, position=(47.3977, 8.5456, 490.0),
+                 streams: bool = True):
+        import threading
+
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.m = mavlink
+        self.read, self.write, self.fileno = read, write, fileno
+        self.interval_result = interval_result
+        self.streams = streams          # False: answers every request, streams nothing all the same
+        self.lat, self.lon, self.alt = position
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mavlink.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.position_hz = 0.0
+        self.requests: list[tuple] = []     # ("SET_MESSAGE_INTERVAL", msgid, interval_us) / ("REQUEST_DATA_STREAM", ...)
+        self.commands: list[int] = []
+        self.received: set[str] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    # pymavlink writes packed frames here
+    def _put(self, buf: bytes) -> None:
+        half = max(1, len(buf) // 2)
+        try:
+            self.write(buf[:half])
+            time.sleep(0.001)
+            self.write(buf[half:])
+        except OSError:
+            pass
+
+    def _run(self) -> None:
+        import select
+
+        m = self.m
+        next_hb = next_pos = 0.0
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0
+                self._put(m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                      m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                                                      m.MAV_STATE_STANDBY, 3).pack(self.mav))
+            if self.streams and self.position_hz > 0 and now >= next_pos:
+                next_pos = now + 1.0 / self.position_hz
+                self._put(m.MAVLink_global_position_int_message(
+                    int((now - t0) * 1000), int(self.lat * 1e7), int(self.lon * 1e7), int(self.alt * 1000),
+                    2000, 0, 0, 0, 0).pack(self.mav))
+            try:
+                ready, _, _ = select.select([self.fileno()], [], [], 0.005)
+                data = self.read(4096) if ready else b""
+            except OSError:
+                return
+            for msg in self.rx.parse_buffer(data) or []:
+                self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        m = self.m
+        kind = msg.get_type()
+        self.received.add(kind)
+        if kind == "COMMAND_LONG":
+            self.commands.append(msg.command)
+            result = m.MAV_RESULT_ACCEPTED
+            if msg.command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.requests.append(("SET_MESSAGE_INTERVAL", int(msg.param1), msg.param2))
+                result = self.interval_result
+                if result == m.MAV_RESULT_ACCEPTED and int(msg.param1) == m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+                    self.position_hz = 1e6 / msg.param2
+            self._put(m.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                    msg.get_srcComponent()).pack(self.mav))
+        elif kind == "REQUEST_DATA_STREAM":
+            self.requests.append(("REQUEST_DATA_STREAM", msg.req_stream_id, msg.req_message_rate))
+            if msg.req_stream_id == m.MAV_DATA_STREAM_POSITION and msg.start_stop:
+                self.position_hz = float(msg.req_message_rate)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)

@@ -40,7 +40,37 @@ def test_fly_port_in_use(tmp_path):
 def test_fly_bad_url(tmp_path):
     r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "tcp:nowhere",
                   "--out", tmp_path / "o", "--quiet")
-    _one_line_error(r, "bad connection URL")
+    _one_line_error(r, "bad connection URL", "udpin:HOST:PORT", "tcp:HOST:PORT", "tcpin:HOST:PORT", "DEVICE[,BAUD]")
+
+
+def test_fly_tcp_nobody_listening(tmp_path):
+    port = free_port()
+    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"tcp:127.0.0.1:{port}",
+                  "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "no MAVLink heartbeat", str(port), "cannot connect")
+
+
+def test_fly_negative_origin_parses(tmp_path):
+    """``--origin -35.36,...`` (ArduPilot SITL's Canberra home) is a value, not an unknown option:
+    the run gets as far as waiting for the vehicle."""
+    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:127.0.0.1:{free_udp_block(1)}",
+                  "--origin", "-35.363262,149.165237,584", "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "no MAVLink heartbeat")
+    r = consdecaf("agent", "--id", 0, "--policy", tiny_policy(tmp_path / "p.pt"), "--origin", "-35.36,-149.16,584",
+                  "--connect", f"udpin:127.0.0.1:{free_udp_block(1)}", "--connect-timeout", 1)
+    _one_line_error(r, "no MAVLink heartbeat")
+    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "udpin:127.0.0.1:1",
+                  "--origin", "-95,1,2", "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "origin must be 'lat,lon,alt'")
+
+
+def test_fleet_size_outside_the_trained_range(tmp_path):
+    """The bundled student was distilled for 5 to 8 drones: 3 are refused, by --drones or --connect."""
+    r = consdecaf("fly", "--drones", 3, "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "--drones asks for 3 drones", "trained for 5 to 8")
+    urls = ",".join(f"udpin:0.0.0.0:{14540 + i}" for i in range(9))
+    r = consdecaf("fly", "--connect", urls, "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "--connect names 9 drones", "trained for 5 to 8")
 
 
 def test_fly_negative_guard(tmp_path):

@@ -142,3 +142,34 @@ def test_fly_with_mavlink2_signing(tmp_path):
     # The simulator rejects unsigned commands, so arming and landing prove the signatures.
     summary, out, _ = _fly(tmp_path, "--signing-key", "ab" * 32, "--drop-every", 0, "--max-time", 2, drones=2)
     assert _events(out / "drone0.jsonl")[-1] == "landed"
+
+
+@pytest.mark.slow
+def test_fly_connect_tcp_ardupilot_sitl_ports(tmp_path):
+    """``fly --connect tcp:...`` to the simulator served on TCP 5760 + 10·i like ArduPilot SITL;
+    with no --origin the first vehicle's home is the origin of the shared frame."""
+    from bridge.frames import GeodeticOrigin
+    from bridge.sim_process import SimProcess
+    from consdecaf.commands.fly import start_positions
+
+    from bridge_helpers import free_tcp_block
+
+    drones, base = 3, free_tcp_block(3)
+    homes = start_positions(drones, 0)
+    out = tmp_path / "run"
+    with SimProcess(drones, 8, "ardupilot", free_udp_block(drones), free_udp_block(drones), homes=homes,
+                    extra=("--tcp", str(base))) as sim:
+        urls = [e["connect"] for e in sim.ready["endpoints"]]
+        assert urls == [f"tcp:127.0.0.1:{base + 10 * i}" for i in range(drones)]
+        r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "tiny.pt"), "--connect", ",".join(urls),
+                      "--speedup", 8, "--drop-every", 0, "--max-time", 4, "--out", out, "--quiet", "--no-plot")
+        sim_origin = GeodeticOrigin(*sim.ready["origin"])
+    assert r.returncode == 0, r.stderr + r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["flavour"] == "ardupilot" and summary["drones_end"] == drones
+    assert summary["decisions"] > drones * 30
+    origin_enu = sim_origin.to_enu(*summary["origin"])
+    assert abs(origin_enu[0] - homes[0][0]) < 0.05 and abs(origin_enu[1] - homes[0][1]) < 0.05
+    for i in range(drones):
+        ev = _events(out / f"drone{i}.jsonl")
+        assert ev[:5] == ["connected", "armed", "takeoff", "offboard", "policy"] and ev[-1] == "landed"
