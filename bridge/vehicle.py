@@ -111,7 +111,10 @@ class MavlinkVehicle:
         self.transport = make_transport(self.address, self)
         self._opened = False
         self.bad_frames = 0
-        self.position_listeners: list = []   # f(telemetry) on every GLOBAL_POSITION_INT
+        # f(telemetry) on every GLOBAL_POSITION_INT — on the newest only, where one read brings several
+        # (a stream read after a stall): deciding on the older ones would only be overwritten
+        self.position_listeners: list = []
+        self._new_position = False
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat = asyncio.Event()
         self._position = asyncio.Event()
@@ -219,6 +222,7 @@ class MavlinkVehicle:
             msgs = []
             self.bad_frames += 1
         ours = False
+        self._new_position = False
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self.bad_frames += 1
@@ -231,6 +235,9 @@ class MavlinkVehicle:
                 self._handle(m, rx)
             except (AttributeError, TypeError, ValueError, OverflowError):
                 self.bad_frames += 1   # garbage in a well-formed frame: ignore it, keep flying
+        if self._new_position:
+            for f in self.position_listeners:
+                f(self.telemetry)
         return ours
 
     def frame_boundary(self) -> None:
@@ -273,8 +280,7 @@ class MavlinkVehicle:
             tel.time_s, tel.position, tel.velocity, tel.rel_alt = m.time_boot_ms * 1e-3, pos, vel, rel_alt
             tel.rx_wall = tel.last_wall = rx
             self._position.set()
-            for f in self.position_listeners:
-                f(tel)
+            self._new_position = True
         elif kind == "EXTENDED_SYS_STATE":
             tel.landed_state = int(m.landed_state)
             tel.last_wall = rx

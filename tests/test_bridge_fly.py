@@ -167,7 +167,7 @@ def test_fly_connect_tcp_ardupilot_sitl_ports(tmp_path):
     assert r.returncode == 0, r.stderr + r.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["flavour"] == "ardupilot" and summary["drones_end"] == drones
-    assert summary["decisions"] > drones * 30
+    assert summary["decisions"] > drones * 10   # a vehicle second of decisions each, even on a loaded machine
     origin_enu = sim_origin.to_enu(*summary["origin"])
     assert abs(origin_enu[0] - homes[0][0]) < 0.05 and abs(origin_enu[1] - homes[0][1]) < 0.05
     for i in range(drones):
