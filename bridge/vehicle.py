@@ -335,9 +335,13 @@ class MavlinkVehicle:
         raise VehicleError(f"{self.url}: no COMMAND_ACK for command {command} after {retries} tries")
 
     async def _expect(self, what: str, command: int, params) -> None:
+        said = len(self.statustext)
         result = await self.command(command, params)
         if result != mavlink.MAV_RESULT_ACCEPTED:
-            raise VehicleError(f"{self.url}: {what} refused by the vehicle (MAV_RESULT {result})")
+            await asyncio.sleep(0.3)   # the reason, where the autopilot gives one, follows as STATUSTEXT
+            reason = "; ".join(self.statustext[said:][-3:])
+            raise VehicleError(f"{self.url}: {what} refused by the vehicle ({result_name(result)}"
+                               + (f": {reason!r})" if reason else ")"))
 
     # -- mission primitives (the same on every backend) ---------------------------------------------
     async def set_mode(self, pair: tuple) -> None:

@@ -371,3 +371,88 @@ class MavlinkResponder:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(5)
+
+
+ROOT = Path(__file__).resolve().parent.parent
+ARDUPILOT_SITL = os.environ.get("ARDUPILOT_SITL") or str(ROOT.parent / "shared" / "ardupilot-sitl" / "arducopter")
+ARDUPILOT_HOME = (-35.363261, 149.165230, 584.0)   # ArduPilot's default SITL site
+
+
+class ArduCopterSitl:
+    """``n`` real ArduCopter SITL instances (``$ARDUPILOT_SITL``, default ../shared/ardupilot-sitl/
+    arducopter), with default parameters but ARMING_CHECK 0, each serving MAVLink on TCP
+    5760 + 10·I. Instance numbers I start at a free offset, so runs beside other SITLs do not clash;
+    homes are ArduPilot's default site shifted east by ``spacing`` metres per instance."""
+
+    def __init__(self, tmp: Path, n: int, spacing: float = 1.5):
+        import math
+
+        if not os.access(ARDUPILOT_SITL, os.X_OK):
+            pytest.skip(f"no ArduCopter SITL binary at {ARDUPILOT_SITL} (set ARDUPILOT_SITL to 'arducopter')")
+        self.n, self.tmp = n, tmp
+        self.offset = next(k for k in range(40, 400, n) if all(
+            _tcp_free(5760 + 10 * (k + i) + d) for i in range(n) for d in (0, 2, 3)))
+        lat, lon, alt = ARDUPILOT_HOME
+        m_lon = 111319.4908 * math.cos(math.radians(lat))
+        self.homes = [(lat, lon + spacing * i / m_lon, alt) for i in range(n)]
+        parm = Path(ARDUPILOT_SITL).with_name("copter.parm")
+        (tmp / "base.parm").write_text("ARMING_CHECK 0\n")
+        self.defaults = ",".join(str(p) for p in ([parm] if parm.exists() else []) + [tmp / "base.parm"])
+        self.procs: list[subprocess.Popen] = []
+
+    @property
+    def urls(self) -> list[str]:
+        return [f"tcp:127.0.0.1:{5760 + 10 * (self.offset + i)}" for i in range(self.n)]
+
+    def start(self) -> "ArduCopterSitl":
+        for i, (lat, lon, alt) in enumerate(self.homes):
+            d = self.tmp / f"sitl{i}"
+            d.mkdir(exist_ok=True)
+            self.procs.append(subprocess.Popen(
+                [ARDUPILOT_SITL, "--model", "quad", "--speedup", "1", "-I", str(self.offset + i),
+                 "--home", f"{lat:.8f},{lon:.8f},{alt},0", "--defaults", self.defaults, "--serial0", "tcp:0"],
+                cwd=d, stdout=(d / "out.log").open("w"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
+        return self
+
+    def wait_armable(self, timeout: float = 180.0) -> None:
+        """Until every instance's EKF has an absolute position (ArduCopter refuses to arm in GUIDED
+        before: 'Need Position Estimate'), asked over each one's TCP port, which is then freed."""
+        from pymavlink import mavutil
+
+        m = mavutil.mavlink
+        ready = m.EKF_POS_HORIZ_ABS | m.EKF_PRED_POS_HORIZ_ABS
+        deadline = time.monotonic() + timeout
+        for url in self.urls:
+            conn = mavutil.mavlink_connection(url, source_system=254, retries=60)
+            try:
+                while True:
+                    if time.monotonic() > deadline:
+                        raise AssertionError(f"{url}: no EKF position within {timeout:g} s")
+                    conn.mav.command_long_send(1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               m.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 200000, 0, 0, 0, 0, 0)
+                    msg = conn.recv_match(type="EKF_STATUS_REPORT", blocking=True, timeout=1)
+                    if msg is not None and msg.flags & ready == ready and not msg.flags & m.EKF_CONST_POS_MODE:
+                        break
+            finally:
+                conn.close()
+
+    def stop(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        self.procs = []
+
+
+def _tcp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+            return True
+        except OSError:
+            return False

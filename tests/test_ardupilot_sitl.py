@@ -1,0 +1,43 @@
+"""``consdecaf fly`` against real ArduCopter SITL (``$ARDUPILOT_SITL``, skipped where absent): five
+instances with default parameters (ARMING_CHECK 0 aside) over TCP 5760 + 10·I, the bundled policy.
+
+ArduCopter streams nothing until asked (the bridge sends SET_MESSAGE_INTERVAL), reports lat/lon 0
+before its EKF has a position, and every instance is system id 1 on its own link. This checks the
+machinery — connect, GUIDED, arm, take off, the policy's acceleration setpoints, land — not the
+formation: ArduCopter shapes acceleration targets much more slowly than the training model."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bridge.flightlog import read_log
+from bridge_helpers import ARDUPILOT_HOME, ArduCopterSitl, consdecaf
+
+
+@pytest.mark.slow
+def test_fly_real_arducopter_sitl_over_tcp(tmp_path):
+    sitl = ArduCopterSitl(tmp_path, 5).start()
+    out = tmp_path / "run"
+    try:
+        sitl.wait_armable()
+        r = consdecaf("fly", "--connect", ",".join(sitl.urls), "--drop-every", 0, "--max-time", 20,
+                      "--connect-timeout", 60, "--out", out, "--quiet", "--no-plot", timeout=400)
+    finally:
+        sitl.stop()
+    assert r.returncode == 0, r.stderr + r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    print(json.dumps({k: summary.get(k) for k in ("formed", "final_hd_m", "min_separation_m", "collisions",
+                                                   "distance_to_destination_m", "decisions", "latency_p50_ms",
+                                                   "missed_deadlines")}))
+    assert summary["flavour"] == "ardupilot" and summary["drones_end"] == 5
+    # instance 0's home (its altitude as the EKF reports it, within a few centimetres of the site's)
+    assert summary["origin"][:2] == pytest.approx(ARDUPILOT_HOME[:2], abs=2e-6)
+    assert summary["origin"][2] == pytest.approx(ARDUPILOT_HOME[2], abs=0.5)
+    for i in range(5):
+        log = read_log(out / f"drone{i}.jsonl")
+        events = [e["event"] for e in log if e["kind"] == "event"]
+        assert events[:5] == ["connected", "armed", "takeoff", "offboard", "policy"] and events[-1] == "landed"
+        alt = [e["pos"][2] for e in log if e["kind"] == "decision" and e["state"] == "policy"]
+        assert alt and min(alt) > 1.0   # held near the 2 m formation altitude in GUIDED
