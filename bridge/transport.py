@@ -240,8 +240,9 @@ class _Reconnecting(_Stream):
         while True:
             try:
                 self.protocol = await self._connect()
-            except OSError as exc:
-                self.problem = f"cannot connect ({exc.strerror or exc})"
+            except OSError as exc:   # asyncio's message repeats the address: say the cause
+                why = os.strerror(exc.errno) if (exc.errno or 0) > 0 else (exc.strerror or str(exc))
+                self.problem = f"cannot connect ({why})"
             else:
                 backoff = self.min_backoff_s
                 await self.protocol.closed
