@@ -5,9 +5,10 @@ module does not know which), are decoded with ``MAVLink.parse_buffer`` and updat
 telemetry; commands wait for their COMMAND_ACK on a future. Connection URLs: see
 ``bridge.transport`` (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``, ``/dev/ttyUSB0,57600``, ...).
 
-Autopilots stream only what a client asks for (ArduCopter's stream rates default to 0), so once a
-heartbeat names the vehicle, :meth:`MavlinkVehicle.wait_ready` requests GLOBAL_POSITION_INT and
-EXTENDED_SYS_STATE with SET_MESSAGE_INTERVAL, falling back to REQUEST_DATA_STREAM.
+Some autopilots stream only what a client asks for (ArduCopter's stream rates default to 0), so
+once a heartbeat names the vehicle, :meth:`MavlinkVehicle.wait_ready` watches for a second and
+requests whatever of GLOBAL_POSITION_INT and EXTENDED_SYS_STATE does not come by itself fast
+enough, with SET_MESSAGE_INTERVAL, falling back to REQUEST_DATA_STREAM.
 
 Every frame in or out can be written to a ``.tlog`` (8-byte big-endian µs timestamp + the raw
 frame, the format MAVProxy writes and pymavlink / MAVExplorer read).
@@ -123,6 +124,9 @@ class MavlinkVehicle:
         self.null_fixes = 0                   #: GLOBAL_POSITION_INT at lat = lon = 0 (no fix yet)
         self._streams: asyncio.Task | None = None
         self.stream_request = ""              #: how the streams were requested, for error messages
+        self.stream_watch_s = 1.0             #: wall s to watch what streams by itself before asking
+        self._gpi_seen = [0, math.nan, math.nan]   # GLOBAL_POSITION_INT: count, first and last time_boot_ms (s)
+        self._ess_seen = 0
         self._tlog = open(tlog_path, "ab") if tlog_path else None
         self.statustext: list[str] = []
         self._flavour_error = ""
@@ -191,13 +195,29 @@ class MavlinkVehicle:
         return (f"heartbeat but no GLOBAL_POSITION_INT within {timeout:g} s after requesting it at "
                 f"{self.position_rate_hz:g} Hz ({request}); check SRx_POSITION / the GPS fix")
 
+    def _position_rate_hz(self) -> float:
+        """GLOBAL_POSITION_INT per vehicle second so far (0 before two of them)."""
+        n, first, last = self._gpi_seen
+        return (n - 1) / (last - first) if n >= 2 and last > first else 0.0
+
     async def request_streams(self) -> None:
-        """GLOBAL_POSITION_INT at ``position_rate_hz`` and EXTENDED_SYS_STATE at 2 Hz (HEARTBEAT comes
-        anyway), by SET_MESSAGE_INTERVAL; where that is refused or unanswered, REQUEST_DATA_STREAM
-        (ArduPilot's SRx_ streams: POSITION carries GLOBAL_POSITION_INT, EXTRA3 EXTENDED_SYS_STATE)."""
+        """After watching ``stream_watch_s``, ask for what is missing: GLOBAL_POSITION_INT at
+        ``position_rate_hz`` unless it comes at 80 % of that already, EXTENDED_SYS_STATE at 2 Hz
+        unless it comes at all (HEARTBEAT comes anyway). PX4 and sitl_sim stream both by default
+        and keep their own rates; ArduCopter sends neither until asked. By SET_MESSAGE_INTERVAL;
+        where that is refused or unanswered, also REQUEST_DATA_STREAM (ArduPilot's SRn_ streams:
+        POSITION carries GLOBAL_POSITION_INT, EXTRA3 / EXTENDED_STATUS the rest)."""
+        await asyncio.sleep(self.stream_watch_s)
+        wanted = []
+        if self._position_rate_hz() < 0.8 * self.position_rate_hz:
+            wanted.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.position_rate_hz))
+        if not self._ess_seen:
+            wanted.append((mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0))
+        if not wanted:
+            self.stream_request = "not needed: it streamed by itself"
+            return
         results = []
-        for msgid, hz in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.position_rate_hz),
-                          (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)):
+        for msgid, hz in wanted:
             try:
                 results.append(await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msgid, 1e6 / hz), retries=2))
             except VehicleError:
@@ -266,6 +286,10 @@ class MavlinkVehicle:
         elif self.sysid is None:
             return
         elif kind == "GLOBAL_POSITION_INT":
+            seen = self._gpi_seen
+            seen[0] += 1
+            seen[1] = m.time_boot_ms * 1e-3 if seen[0] == 1 else seen[1]
+            seen[2] = m.time_boot_ms * 1e-3
             if m.lat == 0 and m.lon == 0:   # what ArduPilot sends before it has a position
                 self.null_fixes += 1
                 return
@@ -282,6 +306,7 @@ class MavlinkVehicle:
             self._position.set()
             self._new_position = True
         elif kind == "EXTENDED_SYS_STATE":
+            self._ess_seen += 1
             tel.landed_state = int(m.landed_state)
             tel.last_wall = rx
         elif kind == "COMMAND_ACK":
