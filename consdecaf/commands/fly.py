@@ -276,7 +276,7 @@ def sim_to_sim(policy, record):
     from training.sim2sim import env_trace
 
     flight = np.asarray(record.hd, dtype=float)
-    if record.start_positions is None or not len(flight):
+    if record.start_positions is None or not len(flight) or len(record.start_positions) < 2:   # no env of one
         return {}, np.zeros(0)
     dt = float(policy.env_config.get("dt", 0.1))
     t0 = record.t[0]
