@@ -151,3 +151,25 @@ def test_port_in_use_is_one_clear_error():
     finally:
         blocker.close()
     Simulator(num_drones=2, vehicle_base=vb, client_base=cb).close()   # everything was released
+
+
+def test_tcp_like_ardupilot_sitl_pymavlink_and_a_second_client():
+    """``tcp_base``: drone i serves TCP tcp_base + 10·i; pymavlink's own ``tcp:`` client gets the
+    heartbeat and a COMMAND_ACK, and again after it disconnected and connected anew."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        base = s.getsockname()[1]
+    sim = Simulator(num_drones=2, speedup=SPEEDUP, autopilot="ardupilot", tcp_base=base, bind_host="127.0.0.1").start()
+    try:
+        assert sim.ports() == [(base, None), (base + 10, None)]
+        for _ in range(2):
+            m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{base + 10}", source_system=255)
+            hb = m.wait_heartbeat(timeout=5)
+            assert hb is not None and m.target_system == 2 and hb.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+            m.mav.command_long_send(2, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0)
+            ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+            assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+            m.close()
+        assert sim.endpoints[1].connections == 2 and sim.endpoints[1].bad_frames == 0
+    finally:
+        sim.stop()
