@@ -1,11 +1,14 @@
-"""One vehicle over pymavlink, on asyncio: a non-blocking UDP socket, pymavlink's parser/encoder.
+"""One vehicle over pymavlink, on asyncio: a transport (``bridge.transport``), pymavlink's parser/encoder.
 
-Nothing here blocks the event loop: datagrams arrive on a non-blocking socket, all that are waiting
-at once (a controller that fell behind skips to the newest state), are decoded with ``MAVLink.parse_buffer`` and update the latest telemetry; commands wait for their
-COMMAND_ACK on a future. Connection URLs (as MAVSDK / pymavlink spell them)::
+Nothing here blocks the event loop: bytes arrive from the transport (UDP, TCP or serial — this
+module does not know which), are decoded with ``MAVLink.parse_buffer`` and update the latest
+telemetry; commands wait for their COMMAND_ACK on a future. Connection URLs: see
+``bridge.transport`` (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``, ``/dev/ttyUSB0,57600``, ...).
 
-    udpin:0.0.0.0:14540   udpin://0.0.0.0:14540   udp://:14540    listen; reply to the sender
-    udpout:127.0.0.1:14580   udpout://127.0.0.1:14580            send to the vehicle first
+Some autopilots stream only what a client asks for (ArduCopter's stream rates default to 0), so
+once a heartbeat names the vehicle, :meth:`MavlinkVehicle.wait_ready` watches for a second and
+requests whatever of GLOBAL_POSITION_INT and EXTENDED_SYS_STATE does not come by itself fast
+enough, with SET_MESSAGE_INTERVAL, falling back to REQUEST_DATA_STREAM.
 
 Every frame in or out can be written to a ``.tlog`` (8-byte big-endian µs timestamp + the raw
 frame, the format MAVProxy writes and pymavlink / MAVExplorer read).
@@ -15,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 import struct
 import time
 from dataclasses import dataclass, field
@@ -25,6 +27,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from . import flavours
 from .frames import GeodeticOrigin, enu_to_ned, global_position_int_to_enu
+from .transport import Address, TransportError, make_transport
+from .transport import parse_url as _parse_url
 
 ACCELERATION_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
                      | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
@@ -48,19 +52,20 @@ class VehicleError(Exception):
     """Something a person must fix (no heartbeat, command refused, port in use): one line."""
 
 
-def parse_url(url: str) -> tuple[str, str, int]:
-    """``(kind 'in'|'out', host, port)`` from a connection URL."""
-    text = url.strip()
-    for prefix, kind in (("udpin://", "in"), ("udpin:", "in"), ("udp://", "in"), ("udpout://", "out"),
-                         ("udpout:", "out")):
-        if text.startswith(prefix):
-            rest = text[len(prefix):]
-            host, sep, port = rest.rpartition(":")
-            if sep and port.isdigit() and 0 < int(port) < 65536:
-                return kind, host or "0.0.0.0", int(port)
-            break
-    raise VehicleError(f"bad connection URL {url!r}: expected udpin:HOST:PORT (listen, e.g. "
-                       "udpin:0.0.0.0:14540) or udpout:HOST:PORT")
+def parse_url(url: str) -> Address:
+    """The :class:`~bridge.transport.Address` of a connection URL; VehicleError for a bad one."""
+    try:
+        return _parse_url(url)
+    except TransportError as exc:
+        raise VehicleError(str(exc)) from None
+
+
+def result_name(result: int | None) -> str:
+    """``MAV_RESULT_ACCEPTED`` for 0, ..., "unanswered" for None."""
+    if result is None:
+        return "unanswered"
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"MAV_RESULT {result}"
 
 
 @dataclass
@@ -86,56 +91,21 @@ class _Sink:
         self.vehicle._send_raw(bytes(buf))
 
 
-class _Datagrams:
-    """A non-blocking UDP socket on the event loop that hands over *every* datagram waiting
-    in the kernel at once (``receive(batch)``): a controller that fell behind then decides on
-    the newest telemetry and skips the backlog, instead of working through old states."""
-
-    def __init__(self, sock, receive):
-        self.sock, self.receive = sock, receive
-        self.loop = asyncio.get_running_loop()
-        self.loop.add_reader(sock.fileno(), self._readable)
-
-    def _readable(self) -> None:
-        batch = []
-        while len(batch) < 4096:
-            try:
-                batch.append(self.sock.recvfrom(65535))
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:   # ICMP port unreachable: the vehicle is not there (yet)
-                break
-        if batch:
-            self.receive(batch)
-
-    def sendto(self, data: bytes, addr) -> None:
-        try:
-            self.sock.sendto(data, addr)
-        except (BlockingIOError, InterruptedError, OSError):
-            pass   # a full buffer or an unreachable vehicle: MAVLink is lossy, the next one follows
-
-    def close(self) -> None:
-        if self.sock is not None:
-            self.loop.remove_reader(self.sock.fileno())
-            self.sock.close()
-            self.sock = None
-
-
 class MavlinkVehicle:
     """The pymavlink backend: what one companion computer knows of its own vehicle."""
 
     backend = "pymavlink"
 
-    def __init__(self, url: str, origin: GeodeticOrigin, signing_key: bytes | None = None,
-                 tlog_path=None, link_id: int = 0):
+    def __init__(self, url: str, origin: GeodeticOrigin | None, signing_key: bytes | None = None,
+                 tlog_path=None, link_id: int = 0, position_rate_hz: float = 30.0):
         self.url = url
-        self.kind, self.host, self.port = parse_url(url)
-        self.origin = origin
+        self.address = parse_url(url)
+        self.origin = origin   #: None: positions wait until it is set (see :meth:`home`)
+        self.position_rate_hz = float(position_rate_hz)   #: GLOBAL_POSITION_INT rate to request
         self.telemetry = Telemetry()
         self.flavour: flavours.Flavour | None = None
         self.sysid: int | None = None
         self.compid = 1
-        self.remote: tuple | None = None if self.kind == "in" else (self.host, self.port)
         self.mav = mavlink.MAVLink(_Sink(self), srcSystem=GCS_SYSTEM, srcComponent=GCS_COMPONENT)
         self.mav.robust_parsing = True
         if signing_key is not None:   # the raw MAVLink object has no setup_signing(): set its fields
@@ -146,40 +116,47 @@ class MavlinkVehicle:
             sig.allow_unsigned_callback = lambda m, msgid: False
             # 10 µs units since 2015-01-01 (MAVLink 2 signing), rising per link.
             sig.timestamp = int((time.time() - 1420070400) * 1e5)
-        self.transport = None
+        self.transport = make_transport(self.address, self)
+        self._opened = False
         self.bad_frames = 0
-        self.position_listeners: list = []   # f(telemetry) on the newest GLOBAL_POSITION_INT
-        self._fresh_position = False
+        # f(telemetry) on every GLOBAL_POSITION_INT — on the newest only, where one read brings several
+        # (a stream read after a stall): deciding on the older ones would only be overwritten
+        self.position_listeners: list = []
+        self._new_position = False
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat = asyncio.Event()
         self._position = asyncio.Event()
+        self._fix = asyncio.Event()
+        self.first_fix: tuple | None = None   #: (lat°, lon°, home alt m AMSL) of the first valid fix
+        self.null_fixes = 0                   #: GLOBAL_POSITION_INT at lat = lon = 0 (no fix yet)
+        self._streams: asyncio.Task | None = None
+        self.stream_request = ""              #: how the streams were requested, for error messages
+        self.stream_watch_s = 1.0             #: wall s to watch what streams by itself before asking
+        self._gpi_seen = [0, math.nan, math.nan]   # GLOBAL_POSITION_INT: count, first and last time_boot_ms (s)
+        self._ess_seen = 0
         self._tlog = open(tlog_path, "ab") if tlog_path else None
         self.statustext: list[str] = []
         self._flavour_error = ""
 
     # -- lifecycle ----------------------------------------------------------------------------------
     async def open(self) -> None:
-        local = (self.host, self.port) if self.kind == "in" else ("0.0.0.0", 0)
+        """Open the transport (once; a second call does nothing)."""
+        if self._opened:
+            return
         try:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                sock.setblocking(False)
-                sock.bind(local)
-            except OSError:
-                sock.close()
-                raise
-            self.transport = _Datagrams(sock, self._on_datagrams)
-        except OSError as exc:
-            raise VehicleError(f"{self.url}: cannot listen on UDP {local[0]}:{local[1]} ({exc.strerror}); "
-                               "is another client using that port?") from None
-        if self.kind == "out":  # announce ourselves so the vehicle learns where to send
-            self.mav.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                                            mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+            await self.transport.open()
+        except TransportError as exc:
+            raise VehicleError(f"{self.url}: {exc}") from None
+        self._opened = True
+        # announce ourselves (a udpout vehicle learns where to send; elsewhere harmless)
+        self.mav.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                        mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
 
     def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
-            self.transport = None
+        self.transport.close()
+        self._opened = False
+        if self._streams is not None:
+            self._streams.cancel()
         for fut in self._acks.values():
             if not fut.done():
                 fut.cancel()
@@ -188,55 +165,120 @@ class MavlinkVehicle:
             self._tlog = None
 
     async def wait_ready(self, timeout: float) -> None:
-        """Wait for a heartbeat (flavour detection) and a first position."""
-        try:
-            await asyncio.wait_for(self._heartbeat.wait(), timeout)
-        except asyncio.TimeoutError:
-            raise VehicleError(f"{self.url}: no MAVLink heartbeat within {timeout:g} s; is the vehicle "
-                               "running and sending to this port?") from None
-        if self.flavour is None:
-            raise VehicleError(f"{self.url}: {self._flavour_error}")
+        """Wait for a heartbeat (flavour detection), request the streams, wait for a first position."""
+        await self.home(timeout)
+        if self.origin is None:
+            raise VehicleError(f"{self.url}: no geodetic origin set for the shared ENU frame")
         try:
             await asyncio.wait_for(self._position.wait(), timeout)
         except asyncio.TimeoutError:
-            raise VehicleError(f"{self.url}: heartbeat but no GLOBAL_POSITION_INT within {timeout:g} s "
-                               "(no GPS fix?)") from None
+            raise VehicleError(f"{self.url}: {self._position_missing(timeout)}") from None
+
+    async def home(self, timeout: float) -> tuple:
+        """``(lat°, lon°, alt m AMSL)`` of the vehicle's home, from its first GLOBAL_POSITION_INT
+        (its position less ``relative_alt``); waits for the heartbeat and requests the streams."""
+        await self.open()
+        try:
+            await asyncio.wait_for(self._heartbeat.wait(), timeout)
+        except asyncio.TimeoutError:
+            why = f" ({self.transport.problem})" if self.transport.problem else ""
+            raise VehicleError(f"{self.url}: no MAVLink heartbeat within {timeout:g} s{why}; is the vehicle "
+                               "running and sending to this port?") from None
+        if self.flavour is None:
+            raise VehicleError(f"{self.url}: {self._flavour_error}")
+        if self._streams is None:
+            self._streams = asyncio.ensure_future(self.request_streams())
+        try:
+            await asyncio.wait_for(self._fix.wait(), timeout)
+        except asyncio.TimeoutError:
+            raise VehicleError(f"{self.url}: {self._position_missing(timeout)}") from None
+        return self.first_fix
+
+    def _position_missing(self, timeout: float) -> str:
+        if self.null_fixes:
+            return (f"GLOBAL_POSITION_INT arrives but at lat/lon 0 ({self.null_fixes} times in {timeout:g} s): "
+                    "the vehicle has no position estimate yet; check the GPS fix / EKF origin")
+        request = self.stream_request or "before the stream request was answered"
+        return (f"heartbeat but no GLOBAL_POSITION_INT within {timeout:g} s after requesting it at "
+                f"{self.position_rate_hz:g} Hz ({request}); check SRx_POSITION / the GPS fix")
+
+    def _position_rate_hz(self) -> float:
+        """GLOBAL_POSITION_INT per vehicle second so far (0 before two of them)."""
+        n, first, last = self._gpi_seen
+        return (n - 1) / (last - first) if n >= 2 and last > first else 0.0
+
+    async def request_streams(self) -> None:
+        """After watching ``stream_watch_s``, ask for what is missing: GLOBAL_POSITION_INT at
+        ``position_rate_hz`` unless it comes at 80 % of that already, EXTENDED_SYS_STATE at 2 Hz
+        unless it comes at all (HEARTBEAT comes anyway). PX4 and sitl_sim stream both by default
+        and keep their own rates; ArduCopter sends neither until asked. By SET_MESSAGE_INTERVAL;
+        where that is refused or unanswered, also REQUEST_DATA_STREAM (ArduPilot's SRn_ streams:
+        POSITION carries GLOBAL_POSITION_INT, EXTRA3 / EXTENDED_STATUS the rest)."""
+        await asyncio.sleep(self.stream_watch_s)
+        wanted = []
+        if self._position_rate_hz() < 0.8 * self.position_rate_hz:
+            wanted.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.position_rate_hz))
+        if not self._ess_seen:
+            wanted.append((mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0))
+        if not wanted:
+            self.stream_request = "not needed: it streamed by itself"
+            return
+        results = []
+        for msgid, hz in wanted:
+            try:
+                results.append(await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msgid, 1e6 / hz), retries=2))
+            except VehicleError:
+                results.append(None)
+        self.stream_request = f"SET_MESSAGE_INTERVAL answered {result_name(results[0])}"
+        if all(r == mavlink.MAV_RESULT_ACCEPTED for r in results):
+            return
+        for stream, hz in ((mavlink.MAV_DATA_STREAM_POSITION, self.position_rate_hz),
+                           (mavlink.MAV_DATA_STREAM_EXTRA3, 2.0), (mavlink.MAV_DATA_STREAM_EXTENDED_STATUS, 2.0)):
+            self.mav.send(mavlink.MAVLink_request_data_stream_message(self.sysid, self.compid, stream,
+                                                                      max(1, round(hz)), 1))
+        self.stream_request += ", then REQUEST_DATA_STREAM sent"
 
     # -- receive ------------------------------------------------------------------------------------
-    def _on_datagrams(self, batch) -> None:
-        """Everything that was waiting; the position listeners run once, on the newest position."""
-        self._fresh_position = False
-        for data, addr in batch:
-            self._on_datagram(data, addr)
-        if self._fresh_position:
-            for f in self.position_listeners:
-                f(self.telemetry)
-
-    def _on_datagram(self, data: bytes, addr) -> None:
+    def data_received(self, data: bytes, notify: bool = True) -> bool:
+        """Bytes from the transport (a datagram, or a piece of a stream); True when they carried a
+        frame of this vehicle. ``notify=False``: more follow at once (a drained socket), the
+        position listeners run in :meth:`notify_position`, once, on the newest position."""
         rx = time.perf_counter()
-        mav = self.mav
         try:
-            msgs = mav.parse_buffer(data) or []
+            msgs = self.mav.parse_buffer(data) or []
         except Exception:
             msgs = []
             self.bad_frames += 1
-        # A MAVLink frame never spans datagrams: drop whatever partial frame is left.
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        ours = False
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self.bad_frames += 1
                 continue
             if self.sysid is not None and m.get_srcSystem() != self.sysid:
                 continue
-            if self.kind == "in":
-                self.remote = addr
+            ours = True
             self._log_frame(m.get_msgbuf())
             try:
                 self._handle(m, rx)
             except (AttributeError, TypeError, ValueError, OverflowError):
                 self.bad_frames += 1   # garbage in a well-formed frame: ignore it, keep flying
+        if notify:
+            self.notify_position()
+        return ours
+
+    def notify_position(self) -> None:
+        """Run the position listeners if a new GLOBAL_POSITION_INT came since the last call."""
+        if self._new_position:
+            self._new_position = False
+            for f in self.position_listeners:
+                f(self.telemetry)
+
+    def frame_boundary(self) -> None:
+        """No partial frame goes on (a datagram ended, a stream reconnected): drop what the parser holds."""
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
     def _handle(self, m, rx: float) -> None:
         kind = m.get_type()
@@ -257,14 +299,27 @@ class MavlinkVehicle:
         elif self.sysid is None:
             return
         elif kind == "GLOBAL_POSITION_INT":
+            seen = self._gpi_seen
+            seen[0] += 1
+            seen[1] = m.time_boot_ms * 1e-3 if seen[0] == 1 else seen[1]
+            seen[2] = m.time_boot_ms * 1e-3
+            if m.lat == 0 and m.lon == 0:   # what ArduPilot sends before it has a position
+                self.null_fixes += 1
+                return
+            if self.first_fix is None:
+                self.first_fix = (m.lat * 1e-7, m.lon * 1e-7, (m.alt - m.relative_alt) * 1e-3)
+                self._fix.set()
+            if self.origin is None:
+                return
             pos, vel, rel_alt = global_position_int_to_enu(m, self.origin)
             if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
                 return
             tel.time_s, tel.position, tel.velocity, tel.rel_alt = m.time_boot_ms * 1e-3, pos, vel, rel_alt
             tel.rx_wall = tel.last_wall = rx
             self._position.set()
-            self._fresh_position = True
+            self._new_position = True
         elif kind == "EXTENDED_SYS_STATE":
+            self._ess_seen += 1
             tel.landed_state = int(m.landed_state)
             tel.last_wall = rx
         elif kind == "COMMAND_ACK":
@@ -276,10 +331,10 @@ class MavlinkVehicle:
 
     # -- send ---------------------------------------------------------------------------------------
     def _send_raw(self, buf: bytes) -> None:
-        if self.transport is None or self.remote is None:
+        if not self._opened:
             return
         self._log_frame(buf)
-        self.transport.sendto(buf, self.remote)
+        self.transport.send(buf)
 
     def _log_frame(self, buf: bytes) -> None:
         if self._tlog is not None:
@@ -334,9 +389,13 @@ class MavlinkVehicle:
         raise VehicleError(f"{self.url}: no COMMAND_ACK for command {command} after {retries} tries")
 
     async def _expect(self, what: str, command: int, params) -> None:
+        said = len(self.statustext)
         result = await self.command(command, params)
         if result != mavlink.MAV_RESULT_ACCEPTED:
-            raise VehicleError(f"{self.url}: {what} refused by the vehicle (MAV_RESULT {result})")
+            await asyncio.sleep(0.3)   # the reason, where the autopilot gives one, follows as STATUSTEXT
+            reason = "; ".join(self.statustext[said:][-3:])
+            raise VehicleError(f"{self.url}: {what} refused by the vehicle ({result_name(result)}"
+                               + (f": {reason!r})" if reason else ")"))
 
     # -- mission primitives (the same on every backend) ---------------------------------------------
     async def set_mode(self, pair: tuple) -> None:

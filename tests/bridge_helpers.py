@@ -263,3 +263,202 @@ class UdpProxy:
         self._thread.join(5)
         self.outside.close()
         self.inside.close()
+
+
+def free_tcp_block(n: int, step: int = 10) -> int:
+    """A base port with ``base + step·i`` free for TCP for i < n (ArduPilot SITL's 5760 + 10·i)."""
+    for _ in range(200):
+        base = free_port()
+        if base + step * n >= 65000:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + step * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free TCP port block")
+
+
+class MavlinkResponder:
+    """A tiny ArduCopter-like vehicle on any byte stream, in a thread: real pymavlink frames.
+
+    It sends HEARTBEAT (ArduPilot, system 1, component 1) at 1 Hz and, like ArduCopter with its
+    default SRx_ rates of 0, GLOBAL_POSITION_INT only once a client asked for it — by
+    SET_MESSAGE_INTERVAL (answered ``interval_result``) or REQUEST_DATA_STREAM — at the asked rate
+    (never with ``streams=False``).
+    Every COMMAND_LONG gets a COMMAND_ACK. Each outgoing frame is written in two pieces, so a
+    reader that parsed every read on its own (as a UDP reader may) would lose them all.
+    ``read(n)`` / ``write(bytes)`` / ``fileno()`` are the stream's."""
+
+    def __init__(self, read, write, fileno, interval_result: int = 0, position=(47.3977, 8.5456, 490.0),
+                 streams: bool = True):
+        import threading
+
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.m = mavlink
+        self.read, self.write, self.fileno = read, write, fileno
+        self.interval_result = interval_result
+        self.streams = streams          # False: answers every request, streams nothing all the same
+        self.lat, self.lon, self.alt = position
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mavlink.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.position_hz = 0.0
+        self.requests: list[tuple] = []     # ("SET_MESSAGE_INTERVAL", msgid, interval_us) / ("REQUEST_DATA_STREAM", ...)
+        self.commands: list[int] = []
+        self.received: set[str] = set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    # pymavlink writes packed frames here
+    def _put(self, buf: bytes) -> None:
+        half = max(1, len(buf) // 2)
+        try:
+            self.write(buf[:half])
+            time.sleep(0.001)
+            self.write(buf[half:])
+        except OSError:
+            pass
+
+    def _run(self) -> None:
+        import select
+
+        m = self.m
+        next_hb = next_pos = 0.0
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0
+                self._put(m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                      m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                                                      m.MAV_STATE_STANDBY, 3).pack(self.mav))
+            if self.streams and self.position_hz > 0 and now >= next_pos:
+                next_pos = now + 1.0 / self.position_hz
+                self._put(m.MAVLink_global_position_int_message(
+                    int((now - t0) * 1000), int(self.lat * 1e7), int(self.lon * 1e7), int(self.alt * 1000),
+                    2000, 0, 0, 0, 0).pack(self.mav))
+            try:
+                ready, _, _ = select.select([self.fileno()], [], [], 0.005)
+                data = self.read(4096) if ready else b""
+            except OSError:
+                return
+            for msg in self.rx.parse_buffer(data) or []:
+                self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        m = self.m
+        kind = msg.get_type()
+        self.received.add(kind)
+        if kind == "COMMAND_LONG":
+            self.commands.append(msg.command)
+            result = m.MAV_RESULT_ACCEPTED
+            if msg.command == m.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.requests.append(("SET_MESSAGE_INTERVAL", int(msg.param1), msg.param2))
+                result = self.interval_result
+                if result == m.MAV_RESULT_ACCEPTED and int(msg.param1) == m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+                    self.position_hz = 1e6 / msg.param2
+            self._put(m.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                    msg.get_srcComponent()).pack(self.mav))
+        elif kind == "REQUEST_DATA_STREAM":
+            self.requests.append(("REQUEST_DATA_STREAM", msg.req_stream_id, msg.req_message_rate))
+            if msg.req_stream_id == m.MAV_DATA_STREAM_POSITION and msg.start_stop:
+                self.position_hz = float(msg.req_message_rate)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+ROOT = Path(__file__).resolve().parent.parent
+ARDUPILOT_SITL = os.environ.get("ARDUPILOT_SITL") or str(ROOT.parent / "shared" / "ardupilot-sitl" / "arducopter")
+ARDUPILOT_HOME = (-35.363261, 149.165230, 584.0)   # ArduPilot's default SITL site
+
+
+class ArduCopterSitl:
+    """``n`` real ArduCopter SITL instances (``$ARDUPILOT_SITL``, default ../shared/ardupilot-sitl/
+    arducopter), with default parameters but ARMING_CHECK 0, each serving MAVLink on TCP
+    5760 + 10·I. Instance numbers I start at a free offset, so runs beside other SITLs do not clash;
+    homes are ArduPilot's default site shifted east by ``spacing`` metres per instance."""
+
+    def __init__(self, tmp: Path, n: int, spacing: float = 1.5):
+        import math
+
+        if not os.access(ARDUPILOT_SITL, os.X_OK):
+            pytest.skip(f"no ArduCopter SITL binary at {ARDUPILOT_SITL} (set ARDUPILOT_SITL to 'arducopter')")
+        self.n, self.tmp = n, tmp
+        self.offset = next(k for k in range(40, 400, n) if all(
+            _tcp_free(5760 + 10 * (k + i) + d) for i in range(n) for d in (0, 2, 3)))
+        lat, lon, alt = ARDUPILOT_HOME
+        m_lon = 111319.4908 * math.cos(math.radians(lat))
+        self.homes = [(lat, lon + spacing * i / m_lon, alt) for i in range(n)]
+        parm = Path(ARDUPILOT_SITL).with_name("copter.parm")
+        (tmp / "base.parm").write_text("ARMING_CHECK 0\n")
+        self.defaults = ",".join(str(p) for p in ([parm] if parm.exists() else []) + [tmp / "base.parm"])
+        self.procs: list[subprocess.Popen] = []
+
+    @property
+    def urls(self) -> list[str]:
+        return [f"tcp:127.0.0.1:{5760 + 10 * (self.offset + i)}" for i in range(self.n)]
+
+    def start(self) -> "ArduCopterSitl":
+        for i, (lat, lon, alt) in enumerate(self.homes):
+            d = self.tmp / f"sitl{i}"
+            d.mkdir(exist_ok=True)
+            self.procs.append(subprocess.Popen(
+                [ARDUPILOT_SITL, "--model", "quad", "--speedup", "1", "-I", str(self.offset + i),
+                 "--home", f"{lat:.8f},{lon:.8f},{alt},0", "--defaults", self.defaults, "--serial0", "tcp:0"],
+                cwd=d, stdout=(d / "out.log").open("w"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
+        return self
+
+    def wait_armable(self, timeout: float = 180.0) -> None:
+        """Until every instance's EKF has an absolute position (ArduCopter refuses to arm in GUIDED
+        before: 'Need Position Estimate'), asked over each one's TCP port, which is then freed."""
+        from pymavlink import mavutil
+
+        m = mavutil.mavlink
+        ready = m.EKF_POS_HORIZ_ABS | m.EKF_PRED_POS_HORIZ_ABS
+        deadline = time.monotonic() + timeout
+        for url in self.urls:
+            conn = mavutil.mavlink_connection(url, source_system=254, retries=60)
+            try:
+                while True:
+                    if time.monotonic() > deadline:
+                        raise AssertionError(f"{url}: no EKF position within {timeout:g} s")
+                    conn.mav.command_long_send(1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               m.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 200000, 0, 0, 0, 0, 0)
+                    msg = conn.recv_match(type="EKF_STATUS_REPORT", blocking=True, timeout=1)
+                    if msg is not None and msg.flags & ready == ready and not msg.flags & m.EKF_CONST_POS_MODE:
+                        break
+            finally:
+                conn.close()
+
+    def stop(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        self.procs = []
+
+
+def _tcp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+            return True
+        except OSError:
+            return False
