@@ -184,7 +184,13 @@ def bundled_policy_path(name: str = "bundled") -> Path:
 
 def load_policy(path) -> Policy:
     """Load a policy (or the policy inside a training checkpoint); ``PolicyError`` if it is not one.
-    ``"bundled"`` loads the policy shipped with the package (``bundled_policy_path``)."""
+    ``"bundled"`` loads the policy shipped with the package (``bundled_policy_path``);
+    ``"classical"`` (with options, ``"classical:kp=2"``) builds the classical controller
+    (``consdecaf.controllers``), which has no file."""
+    from consdecaf.controllers import classical_policy, is_classical
+
+    if is_classical(path):
+        return classical_policy(str(path))
     if str(path) == "bundled":
         path = bundled_policy_path()
     data = read_policy_file(path)

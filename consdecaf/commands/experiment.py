@@ -1,4 +1,5 @@
-"""``consdecaf experiment {table2,adaptive}``: reproduce the paper's Table II and Fig. 5."""
+"""``consdecaf experiment {table2,adaptive,ablate}``: reproduce the paper's Table II and Fig. 5, and
+ablate a policy's hand-coded inputs."""
 
 from __future__ import annotations
 
@@ -41,6 +42,18 @@ def register(sub) -> None:
                          "does (default 0: the raw policies)")
     ad.add_argument("--out", default="docs/results")
     ad.set_defaults(func=_adaptive)
+
+    ab = exp.add_parser("ablate", help="a policy with each hand-coded input switched off in turn, beside the "
+                        "classical controller")
+    ab.add_argument("policy", metavar="POLICY", help="policy file, 'bundled', or 'classical[:OPTIONS]'")
+    ab.add_argument("--episodes", type=int, default=200, help="evaluation episodes per row (default 200)")
+    ab.add_argument("--agents", default=None, metavar="N[,N...]",
+                    help="swarm sizes (default: the policy's training size, or both ends of its range)")
+    ab.add_argument("--seed", type=int, default=12345, help="evaluation seed (default 12345)")
+    ab.add_argument("--guard", type=float, default=0.4, metavar="M",
+                    help="separation of the guarded rows, m (default 0.4, as `consdecaf fly`)")
+    ab.add_argument("--out", default="docs/results/ablations", help="where <policy>.md and .json go")
+    ab.set_defaults(func=_ablate)
 
 
 def _parse_set(items):
@@ -112,4 +125,35 @@ def _adaptive(args) -> int:
     except PolicyError as exc:
         raise CliError(str(exc)) from None
     print(f"wrote {args.out}/adaptive.csv, adaptive_summary.md and adaptive.png")
+    return 0
+
+
+def _ablate(args) -> int:
+    import shlex
+    import sys
+
+    import torch
+
+    from consdecaf.cli import CliError
+    from consdecaf.policy import PolicyError
+    from training.experiments.ablate import run_ablation, write_ablation
+
+    torch.set_num_threads(1)
+    if args.episodes < 1:
+        raise CliError(f"--episodes must be >= 1, got {args.episodes}")
+    if not args.guard > 0:
+        raise CliError(f"--guard must be a separation > 0 m for the guarded rows, got {args.guard}")
+    try:
+        sizes = [int(s) for s in args.agents.split(",")] if args.agents else None
+    except ValueError:
+        raise CliError(f"--agents must be comma-separated integers, got {args.agents!r}") from None
+    try:
+        result = run_ablation(args.policy, args.episodes, sizes, args.seed, args.guard)
+    except (PolicyError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    command = "consdecaf " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["experiment"] \
+        else f"consdecaf experiment ablate {shlex.quote(args.policy)} --episodes {args.episodes}" + \
+        (f" --agents {args.agents}" if args.agents else "") + f" --seed {args.seed} --out {args.out}"
+    md, js = write_ablation(result, args.out, command)
+    print(f"wrote {md} and {js}")
     return 0

@@ -104,6 +104,10 @@ class FormationModel(nn.Module):
             self.register_buffer("match_targets", targets, persistent=False)
             self.register_buffer("match_valid", valid, persistent=False)
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
+        #: inputs switched off at inference, for ablations (``consdecaf.ablation``): "hint" (the slot or
+        #: match hint reads zero), "relay" (relayed rank and size replaced by the drone's local
+        #: estimates: rank among and count of what it sees), "rank" (the local-rank one-hot reads zero)
+        self.ablations: frozenset[str] = frozenset()
         self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
     def precompute(self, obs: Observation) -> Observation:
@@ -146,7 +150,8 @@ class FormationModel(nn.Module):
             parts.append(nn.functional.one_hot(agent_index.long(), self.n_max).to(own.dtype) * act)
         if self.local_rank_input:
             rank = local_rank(obs)
-            parts.append(nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act)
+            on = act * (0.0 if "rank" in self.ablations else 1.0)
+            parts.append(nn.functional.one_hot(rank, self.n_max).to(own.dtype) * on)
         if self.relay:
             rank, size, _ = self._relayed(obs, agent_index)
             parts += [nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act,
@@ -157,6 +162,8 @@ class FormationModel(nn.Module):
             else:
                 point = obs.own_point if obs.own_point is not None else self.own_point(obs, agent_index)
             error = obs.own[..., :2] - point  # own position - own point at the destination
+            if "hint" in self.ablations:
+                error = torch.zeros_like(error)
             parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
         return torch.cat(parts, dim=-1)
 
@@ -193,6 +200,8 @@ class FormationModel(nn.Module):
         else:
             rank, size = relay_consensus(obs, self.learned_size, self.n_max)
             result = rank, size, torch.stack([rank, size], dim=-1).to(obs.own.dtype)
+        if "relay" in self.ablations:  # what the drone knows without the relay; it still sends its own
+            result = local_rank(obs), (obs.visible.sum(-1) + 1).clamp(max=self.n_max), result[2]
         self._relay_cache = (obs, result)
         return result
 

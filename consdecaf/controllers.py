@@ -1,0 +1,121 @@
+"""The classical formation controller: no learning, the baseline of every comparison.
+
+Each drone, every control period, from what it alone knows (its own state, the neighbours it
+sees within ``delta_obs`` and their messages):
+
+1. **map flooding** — its message is the swarm map of ``relay_map`` (every drone's last known
+   position by id, flooded hop by hop), exactly what a ``relay_map`` policy sends; the swarm size
+   ``n`` is the number of ids on its map;
+2. **matching** — its own point is its partner in the min-sum matching of itself and its visible
+   neighbours to the points of ``formation(n)`` placed at the destination (``matched_point``, the
+   ``match_hint`` of the learned policies), solved by every drone for itself;
+3. **PD** — ``a = -kp (p - point) - kd v`` (m/s², ENU), clipped per axis to the scenario's limit
+   by the ``Policy`` wrapper; the separation guard (``consdecaf.safety``) goes after it when the
+   caller sets one (``--guard``), as for any policy.
+
+The gains: the simulator's PX4-style cascade answers an acceleration command with a first-order
+lag of about 0.15 s (``EnvConfig.accel_lag``). With that lag the loop is ``tau s^3 + s^2 + kd s +
+kp``; ``kp = 1.5``, ``kd = 2`` give damping 0.82 without the lag (1.2 % linear overshoot) and
+stay well damped with it (stable for ``kd > tau kp``, here 2 > 0.23). ``scripts/classical_gains.py``
+sweeps the gains in ``FormationEnv`` with and without the lag and measures overshoot, success
+and contacts (docs/classical.md); these gains form without overshoot past the 0.15 m tolerance.
+
+It is a ``FormationModel`` without weights, so ``consdecaf.policy.Policy`` wraps it unchanged:
+the same ``step`` (flight, one drone), the same batched forward (``training.evaluate``), the same
+message (the map) through the bridge's link. ``load_policy("classical")`` builds it;
+``"classical:kp=2,kd=2.5,delta_obs=2,n_max=12,env=PATH"`` sets gains, range, agent slots, or
+takes the whole scenario (``env_config``) of the policy file at ``PATH``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from consdecaf.models.base import FormationModel, ModelConfig
+from consdecaf.observation import Observation
+
+NAME = "classical"
+KP, KD = 1.5, 2.0  #: PD gains, (m/s²)/m and (m/s²)/(m/s); see the module docstring
+N_MAX = 16  #: agent slots by default: swarms of 2..16 drones (the map sends 3 numbers per slot)
+
+#: the scenario ``consdecaf eval classical`` flies by default: the bundled student's (accelerations
+#: to 2 m/s² through the simulator's 0.15 s lag, 200-step episodes, delta_obs 3 m), 5..8 drones;
+#: fields not named keep ``training.env.EnvConfig``'s defaults (Table I)
+DEFAULT_ENV = {"n_max": N_MAX, "agents": [5, 8], "dt": 0.1, "accel_limit": 2.0, "speed_limit": 2.0,
+               "drag": 0.0, "accel_lag": 0.15, "episode_length": 200, "spawn_half_width": 2.0,
+               "destination": [0.0, 10.0], "spacing": 1.0, "delta_obs": 3.0, "delta_safe": 0.3,
+               "metric": "hd", "formed_tol": 0.15, "arrive_tol": 0.5}
+
+
+class ClassicalController(FormationModel):
+    """Flooded map + per-drone min-sum matching + PD (module docstring); no parameters.
+
+    ``forward(obs, agent_index)`` returns ``(acceleration (B, A, 2), map message (B, A, 3 n_max),
+    None, None)`` like every ``FormationModel``; ``agent_index (B, A)`` is each drone's id on the
+    map (its slot in a batch of whole swarms, its own id in flight)."""
+
+    relay_only = True  # its messages are the relayed map alone
+
+    def __init__(self, n_max: int = N_MAX, kp: float = KP, kd: float = KD, spacing: float = 1.0):
+        super().__init__(n_max, ModelConfig(relay_map=True, match_hint=True, slot_spacing=spacing))
+        for name, value in (("kp", kp), ("kd", kd)):
+            if not (isinstance(value, (int, float)) and value > 0):
+                raise ValueError(f"{name} must be a positive gain, got {value!r}")
+        self.kp, self.kd = float(kp), float(kd)
+
+    def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
+        point = self.own_point(obs, agent_index)          # relative to the destination, as obs.own
+        accel = -self.kp * (obs.own[..., :2] - point) - self.kd * obs.own[..., 2:4]
+        message = accel.new_zeros(*accel.shape[:2], 0)    # ``finish`` appends the map
+        return self.finish(obs, accel, message, None, None)
+
+
+def is_classical(spec) -> bool:
+    """Whether ``spec`` (a ``--policy`` / ``CKPT`` argument) names the classical controller."""
+    return str(spec).split(":", 1)[0] == NAME
+
+
+def parse_options(spec: str) -> dict:
+    """``"classical:kp=2,delta_obs=2"`` → ``{"kp": 2.0, "delta_obs": 2.0}``; ``PolicyError`` naming
+    the bad option otherwise."""
+    from consdecaf.policy import PolicyError
+
+    kinds = {"kp": float, "kd": float, "delta_obs": float, "n_max": int, "env": str}
+    _, _, rest = str(spec).partition(":")
+    out = {}
+    for item in filter(None, (s.strip() for s in rest.split(","))):
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in kinds:
+            raise PolicyError(f"{spec}: bad classical option {item!r}; use KEY=VALUE with KEY one of "
+                              f"{', '.join(kinds)} (e.g. classical:kp=1.5,kd=2)")
+        try:
+            out[key] = kinds[key](value.strip())
+        except ValueError:
+            raise PolicyError(f"{spec}: option {key} needs a {kinds[key].__name__}, got {value.strip()!r}") from None
+    return out
+
+
+def classical_policy(spec: str = NAME):
+    """The classical controller behind the ``consdecaf.policy.Policy`` interface (``load_policy``)."""
+    from consdecaf.policy import Policy, PolicyError, read_policy_file
+
+    options = parse_options(spec)
+    env = dict(DEFAULT_ENV)
+    if "env" in options:
+        env = dict(read_policy_file(options.pop("env"))["env_config"])
+    for key in ("delta_obs", "n_max"):
+        if key in options:
+            env[key] = options.pop(key)
+    if env["n_max"] < 2:
+        raise PolicyError(f"{spec}: n_max must be >= 2, got {env['n_max']}")
+    if not env["delta_obs"] > 0:
+        raise PolicyError(f"{spec}: delta_obs must be a positive distance (m), got {env['delta_obs']}")
+    lo, hi = env.get("agents", (2, env["n_max"]))
+    env["agents"] = [min(lo, env["n_max"]), min(hi, env["n_max"])]
+    try:
+        model = ClassicalController(int(env["n_max"]), spacing=float(env.get("spacing", 1.0)), **options)
+    except ValueError as exc:
+        raise PolicyError(f"{spec}: {exc}") from None
+    return Policy(model.eval(), NAME, env, action_scale=1.0,
+                  provenance={"controller": "classical", "spec": str(spec), "kp": model.kp, "kd": model.kd})
