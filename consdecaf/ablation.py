@@ -46,6 +46,8 @@ SWITCHES: dict[str, str] = {
 
 def _has(model: FormationModel, switch: str) -> bool:
     c = model.config
+    if getattr(model, "ablation_inputs", None) is not None and switch not in model.ablation_inputs:
+        return False
     return {"hint": bool(c.match_hint or c.slot_hint), "relay": bool(model.relay),
             "messages": model.learned_size > 0, "h": _h_layer(model) is not None,
             "rank": bool(model.local_rank_input)}[switch]

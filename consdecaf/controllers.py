@@ -55,6 +55,9 @@ class ClassicalController(FormationModel):
     map (its slot in a batch of whole swarms, its own id in flight)."""
 
     relay_only = True  # its messages are the relayed map alone
+    #: ``consdecaf.ablation`` switches that change it: the point it steers to IS the match, so
+    #: there is no hint input to zero; the map can be replaced by the local count
+    ablation_inputs = ("relay",)
 
     def __init__(self, n_max: int = N_MAX, kp: float = KP, kd: float = KD, spacing: float = 1.0):
         super().__init__(n_max, ModelConfig(relay_map=True, match_hint=True, slot_spacing=spacing))

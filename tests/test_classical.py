@@ -1,0 +1,149 @@
+"""The classical controller (``consdecaf.controllers``): a policy like any other, no learning."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from consdecaf.controllers import classical_policy
+from consdecaf.formations import formation
+from consdecaf.metrics import hausdorff
+from consdecaf.policy import PolicyError, load_policy
+from training.env import EnvConfig
+from training.evaluate import evaluate
+
+
+def _map_ids(message: torch.Tensor, n_max: int) -> set[int]:
+    """Ids on a classical message's map (rows with freshness > 0)."""
+    return {int(i) for i in torch.nonzero(message.view(n_max, 3)[:, 2] > 0).flatten()}
+
+
+@pytest.mark.parametrize("n", [5, 12])
+def test_classical_forms_in_the_evaluation_protocol(n):
+    policy = load_policy("classical")
+    assert policy.algo == "classical" and policy.n_max >= 12 and policy.message_size == 3 * policy.n_max
+    result = evaluate(policy.model, EnvConfig(**policy.env_config), policy.action_scale, episodes=4, agents=n)
+    assert result["success_rate"] == 1.0 and result["final_hd"] < 0.15, result
+
+
+def test_without_the_map_the_classical_controller_counts_only_what_it_sees_and_fails():
+    """The map is what lets it count the swarm: ablated to the local count at delta_obs 2 m, drones
+    match to the formation of too few drones (so this ablation row can fail, and does)."""
+    from consdecaf.ablation import ablated, switches_of
+
+    policy = load_policy("classical:delta_obs=2")
+    assert switches_of(policy.model) == ["relay"]
+    env = EnvConfig(**policy.env_config)
+    with ablated(policy.model, ["relay"]):
+        off = evaluate(policy.model, env, 1.0, episodes=8, agents=8)
+    on = evaluate(policy.model, env, 1.0, episodes=8, agents=8)
+    assert on["success_rate"] == 1.0 and off["success_rate"] < 0.5, (on, off)
+
+
+def test_a_drone_beyond_delta_obs_is_counted_through_the_relay():
+    """Three drones in a line 1.5 m apart, delta_obs 2 m: drone 0 never sees drone 2, yet after two
+    hops of messages (what the bridge's link carries) drone 2 is on its map and it steers to
+    its point of the 3-drone formation, not the 2-drone one."""
+    policies = [classical_policy("classical:delta_obs=2,n_max=8") for _ in range(3)]
+    for p in policies:
+        p.reset()
+    pos = np.array([[0.0, 10.0], [1.5, 10.0], [3.0, 10.0]])
+    vel = np.zeros_like(pos)
+    dest = (1.5, 10.0)
+    messages = [None] * 3
+    known = []
+    for _ in range(3):
+        out = []
+        for i, p in enumerate(policies):
+            seen = [j for j in range(3) if j != i and np.hypot(*(pos[j] - pos[i])) < 2.0]
+            nbr_msgs = torch.stack([messages[j] for j in seen]) if messages[0] is not None else None
+            out.append(p.step(pos[i], vel[i], pos[seen], vel[seen], nbr_msgs, dest, agent_index=i))
+        messages = [m for _, m in out]
+        known.append(_map_ids(messages[0], 8))
+    assert known == [{0}, {0, 1}, {0, 1, 2}]  # its own row, then one hop per exchange
+    # drone 0 now solves the matching for 3 drones: the 3-ring's westmost point is its partner
+    ring = formation(3) + torch.tensor(dest)
+    west = ring[torch.argmin(ring[:, 0])].numpy()
+    accel, _ = policies[0].step(pos[0], vel[0], pos[[1]], vel[[1]], messages[1][None], dest, agent_index=0)
+    expected = np.clip(-1.5 * (pos[0] - west), -2.0, 2.0)
+    np.testing.assert_allclose(accel, expected, atol=1e-5)
+
+
+class _FakeVehicle:
+    """Just what ``bridge.agent.Agent`` touches in formation flight, as a double integrator."""
+
+    def __init__(self, xy):
+        from bridge.vehicle import Telemetry
+
+        self.telemetry = Telemetry(time_s=0.0, position=np.array([*xy, 2.0]), velocity=np.zeros(3),
+                                   rel_alt=2.0, last_wall=time.perf_counter())
+        self.position_listeners = []
+        self.command = np.zeros(3)
+
+    def send_acceleration(self, accel, altitude=None):
+        self.command = np.asarray(accel, float)
+
+    def advance(self, dt):
+        tel = self.telemetry
+        tel.velocity = tel.velocity + np.r_[self.command[:2], 0.0] * dt
+        tel.position = tel.position + tel.velocity * dt
+        tel.time_s += dt
+        tel.rx_wall = tel.last_wall = time.perf_counter()
+        for listener in self.position_listeners:
+            listener(tel)
+
+
+def test_classical_flies_through_the_bridge_controllers_and_local_link():
+    """The bridge's own per-drone controllers (``bridge.agent.Agent``) over the in-process link,
+    each with its own classical policy, its messages only what the link delivers within range."""
+    from bridge.agent import Agent, AgentConfig
+    from bridge.link import ChannelModel, make_link
+
+    n, dt = 6, 0.1
+    policy = classical_policy("classical:delta_obs=2.5")
+    link = make_link("local", ChannelModel(range_m=policy.delta_obs))
+    cfg = AgentConfig(dt=dt, accel_limit=2.0, destination=(0.0, 4.0))
+    rng = np.random.default_rng(1)
+    starts = [(0.0, 0.0)]
+    while len(starts) < n:
+        p = rng.uniform(-2, 2, 2)
+        if all(np.hypot(*(p - np.array(q))) > 0.6 for q in starts):
+            starts.append(tuple(p))
+    vehicles = [_FakeVehicle(xy) for xy in starts]
+    agents = [Agent(i, v, link.endpoint(i), classical_policy("classical:delta_obs=2.5"), cfg)
+              for i, v in enumerate(vehicles)]
+    for a in agents:
+        a.streaming = True
+        a.engage()
+    for _ in range(250):
+        for v in vehicles:
+            v.advance(dt)
+    final = torch.tensor(np.array([v.telemetry.position[:2] for v in vehicles]), dtype=torch.float32)
+    shape = formation(n) + torch.tensor(cfg.destination)
+    assert sum(a.decisions for a in agents) >= n * 240 and all(a.errors == 0 for a in agents)
+    assert float(hausdorff(final, shape)) < 0.15
+
+
+@pytest.mark.parametrize("spec, words", [("classical:foo=1", "bad classical option"),
+                                          ("classical:kp=fast", "needs a float"),
+                                          ("classical:kd=-1", "positive gain"),
+                                          ("classical:env=/nonexistent.pt", "no such policy file")])
+def test_bad_classical_options_are_one_clear_line(spec, words, capsys):
+    from consdecaf.cli import main
+
+    with pytest.raises(PolicyError, match=words):
+        load_policy(spec)
+    assert main(["eval", spec, "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err
+
+
+def test_options_and_the_scenario_of_another_policy():
+    policy = load_policy("classical:kp=2,kd=2.5,delta_obs=2,n_max=8")
+    assert (policy.model.kp, policy.model.kd, policy.delta_obs, policy.n_max) == (2.0, 2.5, 2.0, 8)
+    ce1 = load_policy("consdecaf/policies/consmac_n7_ce1.pt")
+    same = load_policy("classical:env=consdecaf/policies/consmac_n7_ce1.pt")
+    assert same.env_config == ce1.env_config and same.n_max == ce1.n_max
