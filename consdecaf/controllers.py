@@ -99,12 +99,13 @@ def parse_options(spec: str) -> dict:
     return out
 
 
-def classical_policy(spec: str = NAME):
-    """The classical controller behind the ``consdecaf.policy.Policy`` interface (``load_policy``)."""
+def classical_policy(spec: str = NAME, env_config: dict | None = None):
+    """The classical controller behind the ``consdecaf.policy.Policy`` interface (``load_policy``),
+    in the scenario ``env_config`` when given (an experiment's), else ``DEFAULT_ENV`` or ``env=``'s."""
     from consdecaf.policy import Policy, PolicyError, read_policy_file
 
     options = parse_options(spec)
-    env = dict(DEFAULT_ENV)
+    env = dict(DEFAULT_ENV if env_config is None else env_config)
     if "env" in options:
         env = dict(read_policy_file(options.pop("env"))["env_config"])
     for key in ("delta_obs", "n_max"):

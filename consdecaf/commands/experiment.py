@@ -12,7 +12,7 @@ def register(sub) -> None:
     t2.add_argument("--sizes", default="5,6,7,8", help="swarm sizes (default 5,6,7,8)")
     t2.add_argument("--runs-dir", default="runs/table2", help="where training runs live (reused if present)")
     t2.add_argument("--out", default="docs/results", help="where table2.csv and table2.md go")
-    t2.add_argument("--metrics", default="hd,ptp", help="formation metrics (default hd,ptp; one at a time lets two "
+    t2.add_argument("--metrics", default="hd,ptp", help="formation metrics (default hd,ptp; none with --policy; one at a time lets two "
                     "processes train side by side into the same --runs-dir)")
     t2.add_argument("--updates", type=int, default=None,
                     help="PPO updates per training run (default: the recipe's, training/experiments/presets/table2.toml)")
@@ -26,6 +26,9 @@ def register(sub) -> None:
                          "--guard M` flies (default 0: off)")
     t2.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a training setting, e.g. env.accel_limit=2.0 or num_envs=128 (repeatable)")
+    t2.add_argument("--policy", action="append", default=[], metavar="[LABEL=]POLICY",
+                    help="also fly this policy, untrained, in Table II's scenario on the same episodes, as one "
+                         "more row (e.g. --policy classical; repeatable). With --metrics none only these rows")
     t2.set_defaults(func=_table2)
 
     ad = exp.add_parser("adaptive", help="Fig. 5: drop-outs 8 -> 5, Cons-DecAF vs MAPPO-AF")
@@ -74,6 +77,8 @@ def _parse_set(items):
 
 
 def _table2(args) -> int:
+    from pathlib import Path
+
     from consdecaf.cli import CliError
     from consdecaf.policy import PolicyError
     from training.config import ConfigError
@@ -83,16 +88,26 @@ def _table2(args) -> int:
         sizes = tuple(int(s) for s in args.sizes.split(","))
     except ValueError:
         raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
-    metrics = tuple(m.strip() for m in args.metrics.split(","))
+    metrics = () if args.metrics == "none" else tuple(m.strip() for m in args.metrics.split(","))
     if any(m not in ("hd", "ptp") for m in metrics):
-        raise CliError(f"--metrics must be hd, ptp or hd,ptp, got {args.metrics!r}")
+        raise CliError(f"--metrics must be hd, ptp, hd,ptp or none, got {args.metrics!r}")
+    policies = {}
+    for item in args.policy:
+        label, sep, spec = item.partition("=")
+        if not sep or label.startswith("classical:"):  # no label (a classical spec's options hold '=')
+            label, spec = ("classical" if item.startswith("classical") else Path(item).stem), item
+        if label in ("hd", "ptp", "oracle") or label in policies:
+            raise CliError(f"--policy label {label!r} is taken; name it LABEL=POLICY")
+        policies[label] = spec
+    if not metrics and not policies:
+        raise CliError("--metrics none leaves nothing to evaluate; add --policy POLICY")
     from consdecaf.safety import guard_option
 
     guard = guard_option(args.guard)
     try:
         run_table2(args.runs_dir, args.out, sizes, metrics, updates=args.updates, time_budget_s=args.time_budget,
                    episodes=args.episodes, seed=args.seed, train=not args.no_train, overrides=_parse_set(args.set),
-                   guard=guard)
+                   guard=guard, policies=policies)
     except (ConfigError, PolicyError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     print(f"wrote {args.out}/table2.csv and {args.out}/table2.md")

@@ -31,6 +31,7 @@ Scenario choices (ours; how they came about: docs/results/table2*.md and table2*
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -101,16 +102,36 @@ def formation_cost(policy, env_config: EnvConfig, n: int, episodes: int, seed: i
             "oracle_largest_move": float(oracle["distance"].mean())}
 
 
+def scenario(n: int, overrides: dict | None = None) -> EnvConfig:
+    """Table II's environment for ``n`` drones: the ``env`` section of ``presets/table2.toml``."""
+    from training.config import load_toml
+
+    env = dict(load_toml(PRESET)["env"])
+    env.update({k.partition(".")[2]: v for k, v in (overrides or {}).items() if k.startswith("env.")})
+    return EnvConfig(**{**env, "agents": (n, n)})
+
+
 def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "ptp"), updates: int | None = None,
                time_budget_s: float | None = None, episodes: int = 50, seed: int = 0, train: bool = True,
-               overrides: dict | None = None, progress_bar: bool = True, log=print, guard=None) -> list[dict]:
+               overrides: dict | None = None, progress_bar: bool = True, log=print, guard=None,
+               policies: dict[str, str] | None = None) -> list[dict]:
     """Train (or reuse) one policy per (n, metric) (``train_config``), evaluate (behind ``guard``, a
-    ``consdecaf.safety.SeparationGuard``, when given), write CSV + Markdown."""
+    ``consdecaf.safety.SeparationGuard``, when given), write CSV + Markdown. ``policies`` (label →
+    policy file or ``"classical[:OPTIONS]"``) are flown too, untrained, in Table II's scenario
+    (``scenario``) on the same episodes, each as one more row under its label."""
+    from consdecaf.controllers import classical_policy, is_classical
     from training.train import train as train_run
 
     rows = []
     for n in sizes:
         row = {"n": n}
+        for label, spec in (policies or {}).items():
+            env_cfg = scenario(n, overrides)
+            policy = classical_policy(spec, asdict(env_cfg)) if is_classical(spec) else load_policy(spec)
+            policy.guard = guard
+            cost = formation_cost(policy, env_cfg, n, episodes, seed=seed + 777)
+            row.update(_cost_row(label, cost, math.nan))
+            row["oracle_distance"], row["oracle_time"] = cost["oracle_distance"], cost["oracle_time_steps"]
         for metric in metrics:
             run_dir = Path(runs_dir) / f"{metric}_n{n}"
             policy_path = run_dir / "policy.pt"
@@ -124,20 +145,29 @@ def run_table2(runs_dir: str, out_dir: str, sizes=(5, 6, 7, 8), metrics=("hd", "
             policy.guard = guard
             env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n)})
             cost = formation_cost(policy, env_cfg, n, episodes, seed=seed + 777)
-            row.update({f"{metric}_distance": cost["distance"], f"{metric}_time": cost["time_steps"],
-                        f"{metric}_formed_rate": cost["formed_rate"], f"{metric}_contacts": cost["contacts"],
-                        f"{metric}_distance_vs_oracle": cost["distance_vs_oracle"],
-                        f"{metric}_time_vs_oracle": cost["time_vs_oracle"],
-                        f"{metric}_train_wall_s": policy.provenance.get("wall_s", math.nan)})
+            row.update(_cost_row(metric, cost, policy.provenance.get("wall_s", math.nan)))
             row["oracle_distance"], row["oracle_time"] = cost["oracle_distance"], cost["oracle_time_steps"]
         rows.append(row)
         log(f"n={n}: " + ", ".join(f"{k}={v:.3g}" for k, v in row.items() if k != "n"))
     out = Path(out_dir)
+    metrics = (*(policies or {}), *metrics)
     write_csv(out / "table2.csv", rows)
     note = (f"Every policy flown behind the separation guard keeping {guard.min_separation:g} m "
             f"(`consdecaf.safety`).\n\n" if guard is not None else "")
     write_text(out / "table2.md", note + markdown(rows, metrics))
     return rows
+
+
+def _label(metric: str) -> str:
+    """``hd`` → ``HD``; a policy's label (``--policy LABEL=...``) as it is."""
+    return metric.upper() if metric in ("hd", "ptp") else metric
+
+
+def _cost_row(label: str, cost: dict, train_wall_s: float) -> dict:
+    return {f"{label}_distance": cost["distance"], f"{label}_time": cost["time_steps"],
+            f"{label}_formed_rate": cost["formed_rate"], f"{label}_contacts": cost["contacts"],
+            f"{label}_distance_vs_oracle": cost["distance_vs_oracle"], f"{label}_time_vs_oracle": cost["time_vs_oracle"],
+            f"{label}_train_wall_s": train_wall_s}
 
 
 def markdown(rows: list[dict], metrics=("hd", "ptp")) -> str:
@@ -152,9 +182,9 @@ def markdown(rows: list[dict], metrics=("hd", "ptp")) -> str:
         for metric in metrics:
             cells = [num(r[f"{metric}_{what}"], fmt) if math.isnan(r[f"{metric}_{what}"]) else
                      f"{r[f'{metric}_{what}']:{fmt}} ({r[f'{metric}_{what}_vs_oracle']:.2f}×)" for r in rows]
-            lines.append(f"| {metric.upper()} | " + " | ".join(cells) + " |\n")
+            lines.append(f"| {_label(metric)} | " + " | ".join(cells) + " |\n")
         lines.append("| oracle | " + " | ".join(f"{r[f'oracle_{what}']:{fmt}}" for r in rows) + " |\n")
-        for metric in metrics:
+        for metric in [m for m in metrics if m in ("hd", "ptp")] or ["hd", "ptp"]:  # the paper's, for reference
             paper = PAPER[f"{metric}_{what}"]
             lines.append(f"| paper {metric.upper()} | " + " | ".join(f"{paper.get(n, math.nan):.2f}" for n in sizes) + " |\n")
         return lines
@@ -163,8 +193,8 @@ def markdown(rows: list[dict], metrics=("hd", "ptp")) -> str:
     lines += block("Time steps until formed (dt = 0.1 s)", "time", ".1f")
     lines += ["\n**Episodes that formed at all**\n\n", head]
     for metric in metrics:
-        lines.append(f"| {metric.upper()} | " + " | ".join(f"{r[f'{metric}_formed_rate']:.0%}" for r in rows) + " |\n")
+        lines.append(f"| {_label(metric)} | " + " | ".join(f"{r[f'{metric}_formed_rate']:.0%}" for r in rows) + " |\n")
     lines += ["\n**New contacts per episode** (closer than delta_safe, whole episode)\n\n", head]
     for metric in metrics:
-        lines.append(f"| {metric.upper()} | " + " | ".join(f"{r[f'{metric}_contacts']:.2f}" for r in rows) + " |\n")
+        lines.append(f"| {_label(metric)} | " + " | ".join(f"{r[f'{metric}_contacts']:.2f}" for r in rows) + " |\n")
     return "".join(lines).lstrip("\n")
