@@ -147,3 +147,23 @@ def test_options_and_the_scenario_of_another_policy():
     ce1 = load_policy("consdecaf/policies/consmac_n7_ce1.pt")
     same = load_policy("classical:env=consdecaf/policies/consmac_n7_ce1.pt")
     assert same.env_config == ce1.env_config and same.n_max == ce1.n_max
+
+
+@pytest.mark.slow
+def test_fly_classical_over_mavlink_forms_and_runs_the_mission(tmp_path):
+    """``consdecaf fly --policy classical``: the real simulator and bridge, 5 drones, one drop-out.
+    Formation quality in flight depends on the machine keeping up (docs/results/classical/), so
+    this checks that it formed at all and that the mission ran through."""
+    import json
+
+    from bridge_helpers import consdecaf, free_udp_block
+
+    base, client = free_udp_block(5), free_udp_block(5)
+    out = tmp_path / "run"
+    r = consdecaf("fly", "--policy", "classical", "--drones", 5, "--speedup", 2, "--out", out, "--base-port", base,
+                  "--client-port", client, "--quiet", "--no-plot", "--drop-every", 150, "--drop-floor", 4,
+                  "--max-time", 20, timeout=300)
+    assert r.returncode == 0, r.stderr + r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["policy"] == "classical" and summary["drones_end"] == 4
+    assert summary["formed"] and summary["decisions"] > 5 * 100
