@@ -167,3 +167,20 @@ def test_fly_classical_over_mavlink_forms_and_runs_the_mission(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["policy"] == "classical" and summary["drones_end"] == 4
     assert summary["formed"] and summary["decisions"] > 5 * 100
+
+
+def test_experiments_take_the_classical_controller(tmp_path, capsys):
+    """Table II's scenario (``table2 --policy classical``, no training) and the drop-out experiment."""
+    from consdecaf.cli import main
+
+    assert main(["experiment", "table2", "--metrics", "none", "--policy", "classical", "--sizes", "5",
+                 "--episodes", "3", "--out", str(tmp_path / "t2")]) == 0
+    row = (tmp_path / "t2" / "table2.csv").read_text().splitlines()
+    values = dict(zip(row[0].split(","), row[1].split(",")))
+    assert float(values["classical_formed_rate"]) == 1.0 and float(values["classical_distance"]) > 0
+    assert "| classical |" in (tmp_path / "t2" / "table2.md").read_text()
+    assert main(["experiment", "adaptive", "--policy", "classical=classical", "--episodes", "3",
+                 "--out", str(tmp_path / "ad")]) == 0
+    assert "classical" in (tmp_path / "ad" / "adaptive_summary.md").read_text()
+    assert main(["experiment", "table2", "--metrics", "none", "--policy", "hd=classical", "--out", str(tmp_path)]) == 2
+    assert "label 'hd' is taken" in capsys.readouterr().err
