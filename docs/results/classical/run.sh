@@ -19,3 +19,6 @@ for n in 10 12 14 16; do  # beyond 8 (rings), the default scenario with 16 slots
 done
 consdecaf experiment table2 --metrics none --policy classical --episodes 50 --out $out/table2
 consdecaf experiment table2 --metrics none --policy classical --episodes 50 --guard 0.4 --out $out/table2_guard
+# drop-outs 8 -> 5 (Fig. 5's experiment), beside the bundled student on the same episodes, guarded
+consdecaf experiment adaptive --policy classical=classical:env=$bundled --policy bundled=bundled --episodes 200 \
+  --guard 0.4 --out $out/adaptive
