@@ -1,7 +1,7 @@
 """One vehicle over pymavlink, on asyncio: a non-blocking UDP socket, pymavlink's parser/encoder.
 
-Nothing here blocks the event loop: datagrams arrive through an ``asyncio.DatagramProtocol``, are
-decoded with ``MAVLink.parse_buffer`` and update the latest telemetry; commands wait for their
+Nothing here blocks the event loop: datagrams arrive on a non-blocking socket, all that are waiting
+at once (a controller that fell behind skips to the newest state), are decoded with ``MAVLink.parse_buffer`` and update the latest telemetry; commands wait for their
 COMMAND_ACK on a future. Connection URLs (as MAVSDK / pymavlink spell them)::
 
     udpin:0.0.0.0:14540   udpin://0.0.0.0:14540   udp://:14540    listen; reply to the sender
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 import struct
 import time
 from dataclasses import dataclass, field
@@ -33,6 +34,13 @@ ACCELERATION_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITIO
 # x/y acceleration with z position (altitude held by the autopilot's own loop) = 3387.
 ACCELERATION_XY_POSITION_Z = (ACCELERATION_ONLY & ~mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
                               | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+# Brake: x/y velocity zero with the altitude as a z position (PX4) = 3555, or velocity only = 3527.
+VELOCITY_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                 | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                 | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                 | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+VELOCITY_XY_POSITION_Z = (VELOCITY_ONLY & ~mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+                          | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
 GCS_SYSTEM, GCS_COMPONENT = 255, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
 
@@ -78,15 +86,39 @@ class _Sink:
         self.vehicle._send_raw(bytes(buf))
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, vehicle: "MavlinkVehicle"):
-        self.vehicle = vehicle
+class _Datagrams:
+    """A non-blocking UDP socket on the event loop that hands over *every* datagram waiting
+    in the kernel at once (``receive(batch)``): a controller that fell behind then decides on
+    the newest telemetry and skips the backlog, instead of working through old states."""
 
-    def datagram_received(self, data, addr):
-        self.vehicle._on_datagram(data, addr)
+    def __init__(self, sock, receive):
+        self.sock, self.receive = sock, receive
+        self.loop = asyncio.get_running_loop()
+        self.loop.add_reader(sock.fileno(), self._readable)
 
-    def error_received(self, exc):  # ICMP port unreachable: the vehicle is not there (yet)
-        pass
+    def _readable(self) -> None:
+        batch = []
+        while len(batch) < 4096:
+            try:
+                batch.append(self.sock.recvfrom(65535))
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:   # ICMP port unreachable: the vehicle is not there (yet)
+                break
+        if batch:
+            self.receive(batch)
+
+    def sendto(self, data: bytes, addr) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError, OSError):
+            pass   # a full buffer or an unreachable vehicle: MAVLink is lossy, the next one follows
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.loop.remove_reader(self.sock.fileno())
+            self.sock.close()
+            self.sock = None
 
 
 class MavlinkVehicle:
@@ -116,7 +148,8 @@ class MavlinkVehicle:
             sig.timestamp = int((time.time() - 1420070400) * 1e5)
         self.transport = None
         self.bad_frames = 0
-        self.position_listeners: list = []   # f(telemetry) on every GLOBAL_POSITION_INT
+        self.position_listeners: list = []   # f(telemetry) on the newest GLOBAL_POSITION_INT
+        self._fresh_position = False
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat = asyncio.Event()
         self._position = asyncio.Event()
@@ -126,10 +159,16 @@ class MavlinkVehicle:
 
     # -- lifecycle ----------------------------------------------------------------------------------
     async def open(self) -> None:
-        loop = asyncio.get_running_loop()
         local = (self.host, self.port) if self.kind == "in" else ("0.0.0.0", 0)
         try:
-            self.transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), local_addr=local)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.setblocking(False)
+                sock.bind(local)
+            except OSError:
+                sock.close()
+                raise
+            self.transport = _Datagrams(sock, self._on_datagrams)
         except OSError as exc:
             raise VehicleError(f"{self.url}: cannot listen on UDP {local[0]}:{local[1]} ({exc.strerror}); "
                                "is another client using that port?") from None
@@ -164,6 +203,15 @@ class MavlinkVehicle:
                                "(no GPS fix?)") from None
 
     # -- receive ------------------------------------------------------------------------------------
+    def _on_datagrams(self, batch) -> None:
+        """Everything that was waiting; the position listeners run once, on the newest position."""
+        self._fresh_position = False
+        for data, addr in batch:
+            self._on_datagram(data, addr)
+        if self._fresh_position:
+            for f in self.position_listeners:
+                f(self.telemetry)
+
     def _on_datagram(self, data: bytes, addr) -> None:
         rx = time.perf_counter()
         mav = self.mav
@@ -215,8 +263,7 @@ class MavlinkVehicle:
             tel.time_s, tel.position, tel.velocity, tel.rel_alt = m.time_boot_ms * 1e-3, pos, vel, rel_alt
             tel.rx_wall = tel.last_wall = rx
             self._position.set()
-            for f in self.position_listeners:
-                f(tel)
+            self._fresh_position = True
         elif kind == "EXTENDED_SYS_STATE":
             tel.landed_state = int(m.landed_state)
             tel.last_wall = rx
@@ -244,13 +291,29 @@ class MavlinkVehicle:
         autopilot's own loop holds the altitude however late the next decision comes (PX4 takes
         per-axis position/acceleration setpoints; ArduCopter GUIDED does not, so it gets 3135)."""
         a = enu_to_ned(accel_enu)
-        t_ms = int(self.telemetry.time_s * 1000) if math.isfinite(self.telemetry.time_s) else 0
         mask, z = ACCELERATION_ONLY, 0.0
-        if altitude is not None and self.flavour is not None and self.flavour.name == "px4":
+        if altitude is not None and self._px4():
             mask, z = ACCELERATION_XY_POSITION_Z, -float(altitude)  # local NED: origin at home
+        self._setpoint(mask, z=z, acc=a)
+
+    def send_brake(self, altitude: float | None = None) -> None:
+        """Stop: x/y velocity zero (the autopilot's own velocity loop brakes), with the altitude as
+        a z position on PX4 (3555), or a zero z velocity elsewhere (3527)."""
+        if altitude is not None and self._px4():
+            self._setpoint(VELOCITY_XY_POSITION_Z, z=-float(altitude))
+        else:
+            self._setpoint(VELOCITY_ONLY)
+
+    def _px4(self) -> bool:
+        return self.flavour is not None and self.flavour.name == "px4"
+
+    def _setpoint(self, mask: int, z: float = 0.0, vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0)) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED stamped with the time_boot_ms of the telemetry it answers
+        (what a lockstep simulator waits for, ``sitl_sim.lockstep``)."""
+        t_ms = round(self.telemetry.time_s * 1000) if math.isfinite(self.telemetry.time_s) else 0
         self.mav.send(mavlink.MAVLink_set_position_target_local_ned_message(
             t_ms & 0xFFFFFFFF, self.sysid or 0, self.compid, mavlink.MAV_FRAME_LOCAL_NED, mask,
-            0.0, 0.0, z, 0.0, 0.0, 0.0, float(a[0]), float(a[1]), float(a[2]), 0.0, 0.0))
+            0.0, 0.0, z, *map(float, vel), *map(float, acc), 0.0, 0.0))
 
     async def command(self, command: int, params=(0, 0, 0, 0, 0, 0, 0), retries: int = 4,
                       timeout: float = 0.5) -> int:
