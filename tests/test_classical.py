@@ -76,15 +76,21 @@ class _FakeVehicle:
     """Just what ``bridge.agent.Agent`` touches in formation flight, as a double integrator."""
 
     def __init__(self, xy):
+        from bridge.flavours import PX4
         from bridge.vehicle import Telemetry
 
+        self.flavour = PX4
         self.telemetry = Telemetry(time_s=0.0, position=np.array([*xy, 2.0]), velocity=np.zeros(3),
-                                   rel_alt=2.0, last_wall=time.perf_counter())
+                                   rel_alt=2.0, last_wall=time.perf_counter(),
+                                   custom_mode=PX4.custom_mode(PX4.offboard))
         self.position_listeners = []
         self.command = np.zeros(3)
 
     def send_acceleration(self, accel, altitude=None):
         self.command = np.asarray(accel, float)
+
+    def send_brake(self, altitude=None):  # a failsafe or a late decision: the test fails on it
+        raise AssertionError("the controller braked")
 
     def advance(self, dt):
         tel = self.telemetry
