@@ -18,7 +18,8 @@ ROWS = (("return", "mean return", "{:.1f}"), ("success_rate", "success rate", "{
 
 def register(sub) -> None:
     parser = sub.add_parser("eval", help="evaluate a policy file (mean return, success, time to form, ...)")
-    parser.add_argument("checkpoint", metavar="CKPT", help="policy file (policy.pt, best.pt) or a run directory")
+    parser.add_argument("checkpoint", metavar="CKPT", help="policy file (policy.pt, best.pt), a run directory, or 'classical[:OPTIONS]' "
+                        "(the classical controller, consdecaf.controllers)")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default 50, paper protocol)")
     parser.add_argument("--agents", type=int, default=None, help="active agents (default: the training range)")
     parser.add_argument("--delta-obs", type=float, default=None, help="override the observation range (m)")

@@ -36,7 +36,8 @@ def register(sub) -> None:
     ad.add_argument("--mappo-af", default=None,
                     help="MAPPO-AF student policy (default: the one shipped, mappo_af_5to8.pt; 'none' to leave it out)")
     ad.add_argument("--policy", action="append", default=[], metavar="NAME=PATH",
-                    help="fly this policy too, under this name (repeatable; instead of or beside the two above)")
+                    help="fly this policy too, under this name (PATH: a policy file or classical[:OPTIONS]; "
+                         "repeatable; instead of or beside the two above)")
     ad.add_argument("--episodes", type=int, default=100)
     ad.add_argument("--interval", type=int, default=100, help="steps between drop-outs (paper: 100)")
     ad.add_argument("--seed", type=int, default=2024)

@@ -39,7 +39,8 @@ def add_link_key_arguments(g) -> None:
 
 
 def add_vehicle_arguments(p) -> None:
-    p.add_argument("--policy", default=None, metavar="PATH", help="policy file (default: the bundled one)")
+    p.add_argument("--policy", default=None, metavar="PATH",
+                   help="policy file, or 'classical[:OPTIONS]' for the classical controller (default: the bundled one)")
     p.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink",
                    help="MAVLink client library (default pymavlink)")
     p.add_argument("--speedup", type=float, default=1.0,
