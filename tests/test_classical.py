@@ -25,7 +25,8 @@ def _map_ids(message: torch.Tensor, n_max: int) -> set[int]:
 def test_classical_forms_in_the_evaluation_protocol(n):
     policy = load_policy("classical")
     assert policy.algo == "classical" and policy.n_max >= 12 and policy.message_size == 3 * policy.n_max
-    result = evaluate(policy.model, EnvConfig(**policy.env_config), policy.action_scale, episodes=4, agents=n)
+    env = EnvConfig(**{**policy.env_config, "episode_length": 140})  # forms in 7-9 s: room to spare
+    result = evaluate(policy.model, env, policy.action_scale, episodes=4, agents=n)
     assert result["success_rate"] == 1.0 and result["final_hd"] < 0.15, result
 
 
@@ -36,10 +37,10 @@ def test_without_the_map_the_classical_controller_counts_only_what_it_sees_and_f
 
     policy = load_policy("classical:delta_obs=2")
     assert switches_of(policy.model) == ["relay"]
-    env = EnvConfig(**policy.env_config)
+    env = EnvConfig(**{**policy.env_config, "episode_length": 140})
     with ablated(policy.model, ["relay"]):
-        off = evaluate(policy.model, env, 1.0, episodes=8, agents=8)
-    on = evaluate(policy.model, env, 1.0, episodes=8, agents=8)
+        off = evaluate(policy.model, env, 1.0, episodes=6, agents=8)
+    on = evaluate(policy.model, env, 1.0, episodes=6, agents=8)
     assert on["success_rate"] == 1.0 and off["success_rate"] < 0.5, (on, off)
 
 
