@@ -14,7 +14,7 @@ for n in 5 6 7 8; do      # the bundled student's scenario (lag 0.15 s, delta_ob
   done
   consdecaf eval $bundled --agents $n --episodes 200 --json > $out/student_n${n}.json
 done
-for n in 10 12 14 16; do  # beyond 8 (rings), the default scenario with 16 slots, behind the guard
+for n in 2 3 4 10 12 14 16; do  # other sizes (rings), the default scenario with 16 slots, behind the guard
   consdecaf eval classical --agents $n --episodes 50 --guard 0.4 --json > $out/default_n${n}_guard0.4.json
 done
 consdecaf experiment table2 --metrics none --policy classical --episodes 50 --out $out/table2
