@@ -4,8 +4,8 @@
 
 Per flight, from its ``summary.json`` and HD trace (``trajectory.npz``): time to form; after each
 drop-out, the time until the HD to the new shape is under the formed tolerance again (read from
-the trace: the summary's ``recovery_s`` reads the sample taken at the drop-out itself, before the
-shape changed, and so often says 0); the largest HD once formed, i.e. between each (re-)forming and
+the trace, from 0.3 s after the drop-out: before main's fix of ``recovery_s`` the summary read the
+sample taken at the drop-out itself and often said 0); the largest HD once formed, i.e. between each (re-)forming and
 the next drop-out (how well the shape is held); collisions, closest approach, final HD.
 """
 
