@@ -210,6 +210,8 @@ class Fleet:
         status.update(step=step, t_rel=t - self.t0)
         if self.progress is not None:
             self.progress(status)
+        if self._next_drop is not None and len(swarm) <= m.drop_floor:
+            self._next_drop = None   # failsafes or losses took the swarm to the floor already
         if self._next_drop is not None and step + 1 >= self._next_drop and self._pending_drop is None:
             # chosen one period ahead, so the victim stops at the drop-out instant itself
             victim = self.rng.choice([int(k) for k in swarm])

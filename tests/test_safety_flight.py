@@ -99,6 +99,7 @@ def test_free_running_on_an_overloaded_machine_holds_late_drones_inside_the_fenc
     assert "failsafe (deadline)" in r.stdout, r.stdout + r.stderr
     assert s is not None and not s["lockstep"] and s["failsafes"]
     assert all(f["reason"] == "deadline" for f in s["failsafes"])
+    assert all(d["alive_after"] >= 5 for d in s["dropouts"] if d["reason"] == "dropped")   # the floor holds
     assert s["collisions"] == 0
     assert _outside(out, s["fence"]) < 0.0
 
