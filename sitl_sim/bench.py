@@ -16,7 +16,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pybullet as p
 
 from .testing import free_port_bases, ports_free

@@ -15,7 +15,7 @@ CF2X (Bitcraze Crazyflie 2.x in X configuration). Sources:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 GRAVITY = 9.8  # m/s², as in [GPD]
 

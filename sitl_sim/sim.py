@@ -18,7 +18,7 @@ import math
 import select
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -261,7 +261,6 @@ class Simulator:
         """Run paced until :meth:`stop` (or Ctrl-C in the caller). ``on_status(sim)`` is called
         every ``status_period`` wall seconds."""
         self._stop.clear()
-        tick_dt = self.physics.dt * self.substeps
         wall0, sim0 = time.monotonic(), self.time
         self.wall_start = wall0
         next_status = wall0 + status_period

@@ -110,7 +110,6 @@ def test_recorded_flight_recoveries_start_after_each_drop_out():
     assert [d["recovery_s"] for d in got] == [d["recovery_s"] for d in summary["dropouts"]]
     t, hd = np.array(rec.t), np.array(rec.hd)
     for k, (d, (td, _)) in enumerate(zip(got, drops)):
-        end = drops[k + 1][0] if k + 1 < len(drops) else math.inf
         if d["recovery_s"] is None:
             continue
         assert d["recovery_s"] > 0

@@ -1,7 +1,6 @@
 """Controllers alone, without MAVLink: hover holds, steps settle, the autopilot's rules."""
 
 import numpy as np
-import pytest
 
 from sitl_sim.autopilot import Autopilot
 from sitl_sim.control import Cascade

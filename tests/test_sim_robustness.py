@@ -1,13 +1,11 @@
 """Fuzzing, MAVLink 2 signing and the ArduPilot flavour."""
 
-import math
 import os
 import random
 import socket
 import time
 
 import numpy as np
-import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -163,7 +161,7 @@ def test_ardupilot_flavour_guided_takeoff_velocity_timeout():
 def test_kill_fault_stops_motors_and_silences_link():
     sim = start(2, kills=[(1, 0.5)])
     try:
-        m0, m1 = client(sim, 0), None
+        m0 = client(sim, 0)
         time.sleep(0.3)
         assert sim.state()["dead"][1] and not sim.state()["dead"][0]
         s1 = mavutil.mavlink_connection(f"udpin:127.0.0.1:{sim.client_base + 1}", source_system=255)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from consdecaf.observation import NEIGHBOUR_FEATURES, OWN_FEATURES, Observation, observation_size
+from consdecaf.observation import Observation, observation_size
 
 HIDDEN_GAIN = math.sqrt(2.0)
 POLICY_GAIN = 0.01

@@ -11,7 +11,6 @@ trains a decoder to rebuild the joint observation (here the global observation `
 from __future__ import annotations
 
 import torch
-from torch import nn
 
 from consdecaf.observation import Observation
 
