@@ -11,3 +11,4 @@ trap 'kill $h1 $h2 2>/dev/null || true' EXIT
 fly --out $out/lockstep_hog > $out/lockstep_hog.txt
 fly --realtime --force --out $out/realtime_hog > $out/realtime_hog.txt || true   # exits 1: every drone held
 kill $h1 $h2
+rm -f $out/*/drone*.jsonl $out/*/drone*.tlog   # per-drone logs stay out of the repository
