@@ -60,6 +60,8 @@ class Fleet:
         self.airborne: set[int] = set()
         self.outcome = "not started"
         self._landing: dict[int, asyncio.Task] = {}
+        #: ``fn(fleet, status)`` after every recorded sample (the live view); must return quickly
+        self.observers: list = []
 
     async def run(self) -> dict:
         try:
@@ -212,6 +214,8 @@ class Fleet:
             self.progress(status)
         if self._next_drop is not None and len(swarm) <= m.drop_floor:
             self._next_drop = None   # failsafes or losses took the swarm to the floor already
+        for observe in self.observers:
+            observe(self, status)
         if self._next_drop is not None and step + 1 >= self._next_drop and self._pending_drop is None:
             # chosen one period ahead, so the victim stops at the drop-out instant itself
             victim = self.rng.choice([int(k) for k in swarm])

@@ -46,7 +46,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               mission: MissionConfig | None = None, backend: str = "pymavlink", origin=None,
               signing_key: bytes | None = None, altitude: float = 2.0, progress=None,
               ids: list[int] | None = None, lockstep: bool = False, fence=None,
-              notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None) -> tuple[dict, "Fleet"]:
+              notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
+              observers=()) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
@@ -55,7 +56,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     ``lockstep``: the vehicles wait for the controllers (``consdecaf sim --lockstep``);
     ``fence``: see :class:`bridge.fleet.Fleet`; ``notice(text)``: failsafe lines.
     ``link_key``: the swarm's link key (every packet signed and checked), None for an
-    unauthenticated link. The summary counts the packets the relay (or local hub) and the drones
+    unauthenticated link. ``observers``: ``fn(fleet, status)`` after every recorded sample
+    (:attr:`bridge.fleet.Fleet.observers`; the live view). The summary counts the packets the relay (or local hub) and the drones
     rejected, per reason (``link_rejected``; the relay's lines also go to ``relay.log``)."""
     out = Path(out) if out is not None else None
     policies = [policy_factory() for _ in urls]
@@ -86,6 +88,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
         if origin is None:
             origin = await first_home(agents, mission.connect_timeout)
         fleet = Fleet(agents, mission, progress, notice=notice, fence=fence)
+        fleet.observers.extend(observers)
         summary = await fleet.run()
     finally:
         for ep in endpoints:
@@ -108,6 +111,9 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["origin"] = [origin.lat, origin.lon, origin.alt]
     summary["link_auth"] = link_key is not None
     hub = range_relay.gate if range_relay is not None else getattr(link, "gate", None)
+    summary["mission"] = {"destination": [float(x) for x in cfg.destination], "spacing_m": mission.spacing,
+                          "formed_tol_m": mission.formed_tol, "arrive_tol_m": mission.arrive_tol,
+                          "link_range_m": channel.range_m, "dt": cfg.dt}   # what a replay draws with
     summary["link_rejected"] = {"relay": None if hub is None else dict(hub.rejected),
                                 "drones": merge_counts(ep.gate for ep in endpoints)}
     if out:

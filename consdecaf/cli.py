@@ -17,6 +17,7 @@ import sys
 # import torch); the others appear in --help by this line alone.
 COMMANDS = {
     "fly": ("fly", "fly the learned formation with simulated (or real) MAVLink drones"),
+    "view": ("view", "replay a recorded flight (runs/fly-<stamp>/) in the browser"),
     "agent": ("agent", "run one drone's controller as its own process"),
     "link-relay": ("link_relay", "forward MQTT link packets only to drones within range"),
     "sim": ("sim", "PyBullet quadcopters that speak MAVLink like PX4 SITL"),
