@@ -112,7 +112,7 @@ def test_live_snapshot_from_the_fleet_state():
     assert snap["links"] == [[0, 1]]   # what the endpoints heard, among drones still in the swarm
     assert [d["latency_ms"] for d in snap["drones"]] == [1.0, 2.0, None]
     assert snap["drops"] == [{"t": 0.05, "drone": 2, "reason": "dropped"}] and snap["since_drop_s"] == 0.05
-    history = record_history(fleet)
+    history = list(record_history(fleet))
     assert [f["alive"] for f in history] == [3, 2] and all(set(f) == SNAPSHOT_KEYS for f in history)
 
 
@@ -133,6 +133,40 @@ def test_a_slow_page_loses_frames_and_never_blocks():
 
     page = asyncio.run(main())
     assert page.queue.qsize() <= 3 and page.dropped >= 6
+
+
+def test_live_server_builds_nothing_without_a_page_and_streams_to_one():
+    import aiohttp
+
+    from bridge.view.server import ViewServer
+
+    fleet, status = _fake_fleet()
+
+    async def main():
+        server = ViewServer("127.0.0.1", free_port(), max_hz=1e6)
+        await server.start()
+        try:
+            server.observe(fleet, status)   # no page: nothing built
+            await asyncio.sleep(0.01)
+            assert server.frames_sent == 0
+            async with aiohttp.ClientSession() as s, s.ws_connect(server.url + "ws") as ws:
+                meta = json.loads((await ws.receive()).data)
+                history = json.loads((await ws.receive()).data)
+                while not server.pages:   # registered after the history
+                    await asyncio.sleep(0.01)
+                server.observe(fleet, status)
+                frame = json.loads((await ws.receive(timeout=10)).data)
+                await server.stop({"formed": False})
+                end = json.loads((await ws.receive(timeout=10)).data)
+        finally:
+            await server.stop()
+        return meta, history, frame, end, server
+
+    meta, history, frame, end, server = asyncio.run(main())
+    assert meta["type"] == "meta" and meta["meta"]["source"] == "live" and meta["meta"]["formed_tol_m"] == 0.15
+    assert history["type"] == "history" and [f["alive"] for f in history["frames"]] == [3, 2]
+    assert frame["type"] == "frame" and set(frame["frame"]) == SNAPSHOT_KEYS and server.frames_sent == 1
+    assert end == {"type": "end", "summary": {"formed": False}}
 
 
 def test_replay_server_serves_the_page_and_the_flight(tmp_path):

@@ -5,8 +5,9 @@ period, NaN for drones out of the swarm); ``summary.json`` the drop-outs and the
 (destination, spacing, tolerances, link range); ``drone<i>.jsonl`` every decision's velocity,
 state, latency and neighbour count, and the events that name the autopilot's mode.
 
-The logs record how many neighbours each drone heard, not which: replay draws a link between two
-drones in the swarm within the link's range when both heard someone at that instant.
+The logs record how many neighbours each drone heard, not which: replay links each drone to that
+many of its nearest drones in the swarm within the link's range (live, the page draws what the
+endpoints really heard).
 """
 
 from __future__ import annotations
@@ -58,6 +59,19 @@ class _DroneLog:
                 "neighbours": self.neighbours[k], "mode": self.mode[m] if m >= 0 else None}
 
 
+def _links(positions: np.ndarray, alive: np.ndarray, counts: list, range_m: float) -> list[tuple[int, int]]:
+    """Who heard whom, guessed from how many each heard: drone i heard its ``counts[i]`` nearest
+    drones in the swarm within ``range_m`` (the channel's range); a pair is linked when either
+    heard the other."""
+    d = np.linalg.norm(positions[:, None, :2] - positions[None, :, :2], axis=-1)
+    pairs = set()
+    for i in np.nonzero(alive)[0]:
+        others = [j for j in np.argsort(d[i]) if j != i and alive[j] and d[i, j] < range_m]
+        for j in others[:counts[i] or 0]:
+            pairs.add((int(min(i, j)), int(max(i, j))))
+    return sorted(pairs)
+
+
 def load_flight(folder) -> dict:
     """``{"meta": {...}, "frames": [snapshot, ...]}`` for a folder ``consdecaf fly`` wrote;
     :class:`NotAFlightLog` (one line, for people) when it is not one."""
@@ -89,10 +103,7 @@ def load_flight(folder) -> dict:
         last[alive] = pos[k, alive]
         tr = float(t[k] - t0)
         per = [log.at(float(t[k])) for log in logs]
-        heard_any = [bool(alive[i] and per[i]["neighbours"]) for i in range(n)]
-        d = np.linalg.norm(last[:, None, :2] - last[None, :, :2], axis=-1)
-        links = [(i, j) for i in range(n) for j in range(i + 1, n)
-                 if heard_any[i] and heard_any[j] and d[i, j] <= rng]
+        links = _links(last, alive, [p["neighbours"] for p in per], rng)
         frames.append(snapshot(
             tr, last, alive, destination=mission["destination"], spacing=mission["spacing_m"],
             formed_tol=mission["formed_tol_m"], hd=float(hd[k]), distance=float(dist[k]),

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import errno
 import json
+import sys
 import time
 from importlib import resources
 
@@ -28,6 +29,7 @@ from aiohttp import WSMsgType, web
 from .snapshot import live_snapshot, record_history
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+HISTORY_BATCH = 5   #: snapshots built between yields to the loop (each well under 1 ms for 8 drones)
 
 
 class ViewError(Exception):
@@ -109,6 +111,7 @@ class ViewServer:
         self.frames_dropped = 0
         self._last = -float("inf")
         self._pending = False
+        self.failed: str | None = None
         self._runner: web.AppRunner | None = None
 
     @property
@@ -167,9 +170,16 @@ class ViewServer:
 
     def _publish(self, fleet, status: dict) -> None:
         self._pending = False
-        if not self.pages:
+        if not self.pages or self.failed:
             return
-        self._broadcast(json.dumps({"type": "frame", "frame": live_snapshot(fleet, status)}))
+        try:
+            text = json.dumps({"type": "frame", "frame": live_snapshot(fleet, status)})
+        except Exception as exc:   # the view must never take the flight down
+            self.failed = f"{type(exc).__name__}: {exc}"
+            print(f"view: cannot build a snapshot ({self.failed}); the page stops updating, the flight goes on",
+                  file=sys.stderr, flush=True)
+            return
+        self._broadcast(text)
         self.frames_sent += 1
 
     def _broadcast(self, text: str) -> None:
@@ -191,7 +201,15 @@ class ViewServer:
         await ws.prepare(request)
         await ws.send_str(json.dumps({"type": "meta", "meta": self.meta}))
         if self.fleet is not None:   # set by observe, so the formation flight has begun
-            await ws.send_str(json.dumps({"type": "history", "frames": record_history(self.fleet)}))
+            batch = []
+            for frame in record_history(self.fleet):
+                batch.append(frame)
+                if len(batch) == HISTORY_BATCH:
+                    await ws.send_str(json.dumps({"type": "history", "frames": batch}))
+                    batch = []
+                    await asyncio.sleep(0)   # the telemetry callbacks waiting go first
+            if batch:
+                await ws.send_str(json.dumps({"type": "history", "frames": batch}))
         page = _Page(ws, self.queue_size)
         self.pages.add(page)
         try:

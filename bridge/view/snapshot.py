@@ -115,23 +115,23 @@ def live_snapshot(fleet, status: dict) -> dict:
                     links=_pairs(heard))
 
 
-def record_history(fleet, max_frames: int = 600) -> list[dict]:
+def record_history(fleet, max_frames: int = 600):
     """Snapshots of the samples recorded so far (positions, HD, distance, swarm size; no links or
-    modes), at most ``max_frames`` of them: what a page that connects mid-flight draws first."""
+    modes), at most ``max_frames`` of them, one at a time (a generator: the server yields to the
+    control loop between a few): what a page that connects mid-flight draws first."""
     rec, t0 = fleet.record, fleet.t0
-    if not rec.t:
-        return []
-    pos = np.array(rec.positions, float)
-    step = max(1, math.ceil(len(rec.t) / max_frames))
+    count = len(rec.t)
+    if not count:
+        return
+    pos = np.array(rec.positions[:count], float)
+    step = max(1, math.ceil(count / max_frames))
     last = pos[0].copy()
-    frames = []
-    for k in range(len(rec.t)):
+    for k in range(count):
         alive = np.isfinite(pos[k, :, 0])
         last[alive] = pos[k, alive]
-        if k % step and k != len(rec.t) - 1:
+        if k % step and k != count - 1:
             continue
         drops = [{"t": round(d["t"] - t0, 2), "drone": d["drone"], "reason": d["reason"]}
                  for d in rec.drops if d["t"] <= rec.t[k]]
-        frames.append(snapshot(rec.t[k] - t0, last, alive, destination=rec.destination, spacing=rec.spacing,
-                               formed_tol=rec.formed_tol, hd=rec.hd[k], distance=rec.dist[k], drops=drops))
-    return frames
+        yield snapshot(rec.t[k] - t0, last, alive, destination=rec.destination, spacing=rec.spacing,
+                       formed_tol=rec.formed_tol, hd=rec.hd[k], distance=rec.dist[k], drops=drops)
