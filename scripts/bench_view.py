@@ -66,13 +66,14 @@ def main() -> int:
     args = p.parse_args()
     from playwright.sync_api import sync_playwright
 
-    results = {c: {"latencies": [], "frames": []} for c in CASES}
+    results = {c: {"latencies": [], "frames": [], "run_p50": []} for c in CASES}
     with sync_playwright() as pw, tempfile.TemporaryDirectory() as tmp:
         browser = pw.chromium.launch(executable_path=shutil.which("chromium"), args=["--no-sandbox"])
         for r in range(args.runs):
             for case in CASES:
                 got = fly(Path(tmp) / f"{r}-{CASES.index(case)}", case, args, browser)
                 results[case]["latencies"] += got["latencies"]
+                results[case]["run_p50"].append(round(float(np.median(got["latencies"])), 3))
                 if got["frames"] is not None:
                     results[case]["frames"].append(got["frames"])
         browser.close()
@@ -83,6 +84,7 @@ def main() -> int:
         out["cases"][case] = {"decisions": int(lat.size), "p50_ms": round(float(np.median(lat)), 3),
                               "p90_ms": round(float(np.percentile(lat, 90)), 3),
                               "p99_ms": round(float(np.percentile(lat, 99)), 3),
+                              "p50_ms_per_run": r["run_p50"],
                               "page_frames_per_run": r["frames"] or None}
     print(json.dumps(out, indent=2))
     return 0

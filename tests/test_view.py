@@ -327,3 +327,11 @@ def test_replay_of_the_flight_scrubs(live_flight, playwright, tmp_path):
         browser.close()
         proc.terminate()
         proc.wait(10)
+
+
+def test_a_view_beyond_this_machine_is_warned_about():
+    from bridge.view.server import exposed_warning
+
+    assert exposed_warning("127.0.0.1", 8765) is None and exposed_warning("localhost", 8765) is None
+    line = exposed_warning("0.0.0.0", 8765)
+    assert "0.0.0.0:8765" in line and "without authentication" in line

@@ -12,6 +12,8 @@ import re
 import time
 from pathlib import Path
 
+from .view import add_view_arguments, fly_with_view, view_server
+
 
 def add_link_arguments(p) -> None:
     g = p.add_argument_group("link")
@@ -100,52 +102,8 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, help="output folder (default runs/fly-<timestamp>/)")
     p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
     p.add_argument("--quiet", action="store_true", help="no live progress line")
-    g = p.add_argument_group("live view (docs/view.md)")
-    g.add_argument("--view", action="store_true", help="serve a live page of the flight (URL printed at start)")
-    g.add_argument("--view-port", type=int, default=8765, help="port of the live page (default 8765)")
-    g.add_argument("--view-host", default="127.0.0.1",
-                   help="address the page listens on (default 127.0.0.1, this machine only)")
+    add_view_arguments(p)
     p.set_defaults(func=run)
-
-
-def view_server(args):
-    """A not yet started ViewServer for ``--view`` (None without it); CliError for a port in use."""
-    from consdecaf.cli import CliError
-
-    if not args.view:
-        return None
-    from bridge.view.server import ViewError, ViewServer, check_port, exposed_warning
-
-    try:
-        check_port(args.view_host, args.view_port)   # before the simulator starts
-    except ViewError as exc:
-        raise CliError(f"--view-port: {exc}") from None
-    warning = exposed_warning(args.view_host, args.view_port)
-    if warning:
-        print(f"fly: {warning}", flush=True)
-    return ViewServer(args.view_host, args.view_port)
-
-
-async def fly_with_view(view, fly_coro):
-    """Run ``fly_coro`` with the view's server in the same loop (serving never blocks the fleet)."""
-    from consdecaf.cli import CliError
-    from bridge.view.server import ViewError
-
-    if view is None:
-        return await fly_coro
-    try:
-        await view.start()
-    except ViewError as exc:
-        fly_coro.close()
-        raise CliError(f"--view-port: {exc}") from None
-    print(f"fly: live view at {view.url}", flush=True)
-    try:
-        summary, fleet = await fly_coro
-    except BaseException:
-        await view.stop()
-        raise
-    await view.stop(summary)
-    return summary, fleet
 
 
 def channel_from_args(args, policy, speedup):
