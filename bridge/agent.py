@@ -76,7 +76,7 @@ class AgentConfig:
     failsafe_misses: int = 5            #: ... or late decisions within ...
     failsafe_window: int = 10           #: ... this many decisions
     fence: object = None                #: bridge.fence.Fence, or None (off)
-    decision_delay_s: float = 0.0       #: test hook: block this long (wall) in every decision
+    decision_delay_s: float = 0.0       #: test hook: block this long (wall) in every policy decision
 
 
 class Agent:
@@ -216,7 +216,7 @@ class Agent:
 
     def _decide(self, tel) -> None:
         cfg = self.config
-        if cfg.decision_delay_s > 0:   # a slow machine, as the stress tests make one
+        if cfg.decision_delay_s > 0 and self.state == POLICY:   # a slow machine, as the stress tests make one
             time.sleep(cfg.decision_delay_s)
         p, v = tel.position, tel.velocity
         az = float(np.clip(cfg.alt_kp * (cfg.altitude - tel.rel_alt) - cfg.alt_kd * v[2],

@@ -159,11 +159,12 @@ def test_fly_connect_tcp_ardupilot_sitl_ports(tmp_path):
     homes = start_positions(drones, 0)
     out = tmp_path / "run"
     with SimProcess(drones, 8, "ardupilot", free_udp_block(drones), free_udp_block(drones), homes=homes,
-                    extra=("--tcp", str(base))) as sim:
+                    extra=("--tcp", str(base), "--lockstep")) as sim:   # lockstep over TCP too
         urls = [e["connect"] for e in sim.ready["endpoints"]]
         assert urls == [f"tcp:127.0.0.1:{base + 10 * i}" for i in range(drones)]
         r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "tiny.pt"), "--connect", ",".join(urls),
-                      "--speedup", 8, "--drop-every", 0, "--max-time", 4, "--out", out, "--quiet", "--no-plot")
+                      "--lockstep", "--speedup", 8, "--drop-every", 0, "--max-time", 4, "--out", out, "--quiet",
+                      "--no-plot")
         sim_origin = GeodeticOrigin(*sim.ready["origin"])
     assert r.returncode == 0, r.stderr + r.stdout
     summary = json.loads((out / "summary.json").read_text())
