@@ -98,7 +98,9 @@ def test_free_running_on_an_overloaded_machine_holds_late_drones_inside_the_fenc
         r, s, out = _fly(tmp_path, "overload", "--realtime", "--force", "--inject-decision-delay", 0.03)
     assert "failsafe (deadline)" in r.stdout, r.stdout + r.stderr
     assert s is not None and not s["lockstep"] and s["failsafes"]
-    assert all(f["reason"] == "deadline" for f in s["failsafes"])
+    # the controller's deadline failsafe, or the autopilot's own offboard-loss hold (a controller so
+    # late that PX4's COM_OF_LOSS_T ran out first): either way the drone is held, then landed
+    assert {f["reason"] for f in s["failsafes"]} <= {"deadline", "mode"}
     assert all(d["alive_after"] >= 5 for d in s["dropouts"] if d["reason"] == "dropped")   # the floor holds
     assert s["collisions"] == 0
     assert _outside(out, s["fence"]) < 0.0
