@@ -161,3 +161,28 @@ def test_message_term_teaches_the_student_its_teachers_code(tmp_path):
     assert runs[1.0]["final"]["message_mse"] < 0.5 * runs[1.0]["initial"]["message_mse"]
     assert runs[1.0]["final"]["message_mse"] < 0.5 * runs[0.0]["final"]["message_mse"]   # eq. 17 alone does not
     assert load_policy(tmp_path / "s1.0.pt").provenance["m_coef"] == 1.0
+
+
+def test_replays_hold_whole_episodes_every_size_and_the_late_steps(tmp_path):
+    """Issue #22.5: collection stopped once enough tuples were stored across synchronised episodes,
+    so a replay kept only the first steps of each: no late steps, no small swarm after drop-outs."""
+    from training.distill import collect_dropout_replay
+
+    teachers = {n: load_policy(_teacher(tmp_path, n, "mappo")) for n in (5, 6, 7, 8)}
+    # drop-out schedule 8 -> 5, 10 steps per size: 40-step episodes holding 260 tuples each. Enough
+    # for 2 whole episodes, asked of 8 parallel ones (the old rule stopped after ~8 steps, all at 8)
+    replay = collect_dropout_replay(teachers, tuples=2 * 260, num_envs=8, seed=0, interval=10)
+    sizes = replay["active"].sum(-1)
+    assert set(sizes.tolist()) == {5, 6, 7, 8}
+    assert replay["step"].max() == 39 and sizes[replay["step"] >= 30].eq(5).all()
+    # every step of the episode equally often, so every size holds a quarter of the swarm steps
+    assert torch.bincount(replay["step"]).unique().tolist() == [2]
+    assert replay["active"].sum() >= 2 * 260
+    # fixed size, 20-step episodes: 3 episodes' worth, asked of 16 parallel ones
+    fixed = collect_replay(teachers[8], 8, tuples=3 * 8 * 20, num_envs=16, seed=0)
+    assert fixed["active"].sum() >= 3 * 8 * 20
+    late = fixed["step"] >= 10                     # the second half of the episode
+    assert late.float().mean() == 0.5 and fixed["step"].max() == 19
+    # more tuples than num_envs episodes: several rounds of episodes, still every step alike
+    many = collect_replay(teachers[5], 5, tuples=5 * 20 * 5, num_envs=2, seed=0)
+    assert torch.bincount(many["step"]).unique().tolist() == [6]   # 3 rounds of 2 episodes

@@ -37,8 +37,9 @@ class DistillConfig:
 
     teachers: dict[int, str] = field(default_factory=dict)  #: swarm size n -> teacher policy file
     sizes: tuple[int, ...] = (5, 6, 7, 8)  #: sizes the student must cover (a teacher for each)
-    steps_per_teacher: int = 60_000  #: <z, u, h> tuples stored per teacher (paper: 60,000)
-    num_envs: int = 64  #: parallel episodes while collecting
+    #: <z, u, h> tuples stored per teacher (paper: 60,000); at least this many, in whole episodes
+    steps_per_teacher: int = 60_000
+    num_envs: int = 64  #: most parallel episodes while collecting (fewer when fewer episodes are needed)
     lr: float = 2e-4  #: Adam learning rate (paper: 2e-4)
     batch: int = 500  #: tuples per batch (paper: 500), split evenly between teachers
     iterations: int = 3000  #: optimisation steps
@@ -130,16 +131,38 @@ class TeachersBySize(torch.nn.Module):
         return mean, message, h, None
 
 
+def _schedule_sizes(env_cfg: EnvConfig, start: int) -> list[int]:
+    """Active agents at each step ``0..episode_length-1`` of an episode that starts with ``start``:
+    one fewer every ``dropout_interval`` steps (the drop at step ``t`` is seen from step ``t`` on),
+    never below ``dropout_floor``."""
+    c = env_cfg
+    if not c.dropout_interval:
+        return [start] * c.episode_length
+    return [max(min(start, c.dropout_floor), start - t // c.dropout_interval) for t in range(c.episode_length)]
+
+
 @torch.no_grad()
-def _fly_and_store(model, env: FormationEnv, obs: Observation, tuples: int, action_scale: float,
-                   accel_limit: float, flyer=None) -> dict[str, torch.Tensor]:
-    """Fly ``model`` in ``env`` until ``tuples`` active agent-steps are stored (whole swarm steps),
-    each labelled with ``model``'s action and ``h``. With ``flyer`` (DAgger) the flyer's actions
-    and messages steer the swarm and ``model`` only labels the states it reaches."""
-    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h", "m")}
+def _fly_and_store(model, env_cfg: EnvConfig, start: int, tuples: int, num_envs: int, seed: int,
+                   action_scale: float, accel_limit: float, flyer=None) -> dict[str, torch.Tensor]:
+    """Fly ``model`` over whole episodes of ``env_cfg`` (each starting with ``start`` agents) until
+    at least ``tuples`` active agent-steps are stored, each labelled with ``model``'s action and
+    ``h``; with ``flyer`` (DAgger) the flyer's actions and messages steer the swarm and ``model``
+    only labels the states it reaches. Rows are whole swarm steps; ``step`` is each row's step of
+    its episode.
+
+    Whole episodes, not "stop when enough is stored": synchronised episodes stopped early keep only
+    their first steps (a 60k replay of 64 eight-drone swarms ends at step 117 of 200, a drop-out
+    replay never reaches 5 drones). The episodes needed are spread over at most ``num_envs``
+    parallel ones, so every step of an episode is stored equally often, as it is flown."""
+    per_episode = sum(_schedule_sizes(env_cfg, start))
+    episodes = math.ceil(tuples / per_episode)
+    rounds = math.ceil(episodes / num_envs)            # sequential batches of parallel episodes
+    parallel = math.ceil(episodes / rounds)            # <= num_envs; overshoot < rounds episodes
+    env = FormationEnv(env_cfg, num_envs=parallel, seed=seed)
+    obs = env.reset(n_agents=start)
+    store: dict[str, list] = {k: [] for k in (*OBS_FIELDS, "u", "h", "m", "step")}
     learned = model.learned_size  # the part of a message the student imitates (0: none)
-    stored = 0
-    while stored < tuples:
+    for _ in range(rounds * env_cfg.episode_length):   # finished episodes reset in step(), in sync
         label, said, h, _ = model(obs)
         mean, message = flyer(obs)[:2] if flyer is not None else (label, said)
         for k in OBS_FIELDS:
@@ -148,37 +171,35 @@ def _fly_and_store(model, env: FormationEnv, obs: Observation, tuples: int, acti
         store["u"].append(label)
         store["h"].append(h if h is not None else label.new_zeros(*label.shape[:2], 0))
         store["m"].append(said[..., :learned] if said is not None else label.new_zeros(*label.shape[:2], 0))
-        stored += int(obs.active.sum())
+        store["step"].append(env.state.t.clone())
         obs, _, _, _ = env.step((mean * action_scale).clamp(-accel_limit, accel_limit), message)
     return {k: torch.cat(v) for k, v in store.items()}
 
 
 def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int, flyer=None) -> dict[str, torch.Tensor]:
-    """Fly ``policy`` with ``n`` agents until ``tuples`` agent-steps are stored; whole swarm steps.
-    With ``flyer`` (a model), the flyer flies and ``policy`` labels (DAgger)."""
+    """Fly ``policy`` with ``n`` agents over whole episodes until at least ``tuples`` agent-steps
+    are stored (:func:`_fly_and_store`). With ``flyer`` (a model), the flyer flies and ``policy``
+    labels (DAgger)."""
     if tuples < 1:
         raise DistillError(f"steps_per_teacher must be >= 1 (an empty replay teaches nothing), got {tuples}")
     env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n), "dropout_interval": 0})
-    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
-    replay = _fly_and_store(policy.model, env, env.reset(n_agents=n), tuples, policy.action_scale,
-                            policy.accel_limit, flyer)
-    keep = math.ceil(tuples / n)  # whole swarm steps holding at least `tuples` agent-steps
-    return {k: v[:keep] for k, v in replay.items()}
+    return _fly_and_store(policy.model, env_cfg, n, tuples, num_envs, seed, policy.action_scale,
+                          policy.accel_limit, flyer)
 
 
 def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: int, seed: int,
                            interval: int, flyer=None) -> dict[str, torch.Tensor]:
     """Fly the drop-out schedule ``max(teachers)`` → ``min(teachers)`` drones, each swarm steered
     (and its tuples labelled) by the teacher of its current size (:class:`TeachersBySize`); whole
-    swarm steps, as :func:`collect_replay`. With ``flyer`` the flyer steers and the teachers label."""
+    episodes of ``interval`` steps per size, as :func:`collect_replay`. With ``flyer`` the flyer
+    steers and the teachers label."""
     if interval < 1:
         raise DistillError(f"dropout_interval must be >= 1 step, got {interval}")
     lo, hi = min(teachers), max(teachers)
     ref = teachers[hi]
     env_cfg = EnvConfig(**{**ref.env_config, "agents": (hi, hi), "dropout_interval": interval,
                            "dropout_floor": lo, "episode_length": interval * (hi - lo + 1)})
-    env = FormationEnv(env_cfg, num_envs=num_envs, seed=seed)
-    return _fly_and_store(TeachersBySize(teachers), env, env.reset(n_agents=hi), tuples, ref.action_scale,
+    return _fly_and_store(TeachersBySize(teachers), env_cfg, hi, tuples, num_envs, seed, ref.action_scale,
                           ref.accel_limit, flyer)
 
 
