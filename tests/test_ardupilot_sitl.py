@@ -3,8 +3,8 @@ instances with default parameters (ARMING_CHECK 0 aside) over TCP 5760 + 10·I, 
 
 ArduCopter streams nothing until asked (the bridge sends SET_MESSAGE_INTERVAL), reports lat/lon 0
 before its EKF has a position, and every instance is system id 1 on its own link. This checks the
-machinery — connect, GUIDED, arm, take off, the policy's acceleration setpoints, land — not the
-formation: ArduCopter shapes acceleration targets much more slowly than the training model."""
+machinery — connect, GUIDED, arm, take off, the policy's acceleration setpoints, the fence, land —
+not the formation: ArduCopter shapes acceleration targets much more slowly than the training model."""
 
 from __future__ import annotations
 
@@ -31,7 +31,12 @@ def test_fly_real_arducopter_sitl_over_tcp(tmp_path):
     print(json.dumps({k: summary.get(k) for k in ("formed", "final_hd_m", "min_separation_m", "collisions",
                                                    "distance_to_destination_m", "decisions", "latency_p50_ms",
                                                    "missed_deadlines")}))
-    assert summary["flavour"] == "ardupilot" and summary["drones_end"] == 5
+    assert summary["flavour"] == "ardupilot"
+    # ArduCopter follows the policy's accelerations late and overshoots the destination: a drone whose
+    # stopping point would leave the mission fence is held there (docs/safety.md); nothing else
+    # may take a drone out of the swarm
+    assert all(d["reason"] == "failsafe:fence" for d in summary["dropouts"])
+    assert summary["drones_end"] + len(summary["dropouts"]) == 5
     # instance 0's home (its altitude as the EKF reports it, within a few centimetres of the site's)
     assert summary["origin"][:2] == pytest.approx(ARDUPILOT_HOME[:2], abs=2e-6)
     assert summary["origin"][2] == pytest.approx(ARDUPILOT_HOME[2], abs=0.5)
