@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import shutil
 import socket
 import subprocess
@@ -269,10 +270,17 @@ def live_flight(playwright, tmp_path_factory):
         url = _url(fly.lines, "live view at", fly.proc)
         page.goto(url)
         page.wait_for_function("window.viewStats.maxAlive >= 5", timeout=120_000)
+        before = page.evaluate("window.viewStats.last.drones.map(d => d.p)")
+        second = browser.new_page()                       # a second tab, opened and closed mid-flight
+        second.goto(url)
+        second.wait_for_function("window.viewStats.frames > 3", timeout=60_000)
+        second.close()
         page.wait_for_function("Number(document.body.dataset.alive) === 4 && Number(document.body.dataset.greyed) >= 1",
                                timeout=120_000)
+        after = page.evaluate("window.viewStats.last.drones.map(d => d.p)")
         observed = {"swarm_size": page.inner_text("#swarm-size"), "status": page.inner_text("#status"),
-                    "stats": page.evaluate("window.viewStats")}
+                    "stats": page.evaluate("({frames: viewStats.frames, maxAlive: viewStats.maxAlive})"),
+                    "moved": max(math.dist(a[:2], b[:2]) for a, b in zip(before, after))}
         shot = tmp / "live.png"
         page.screenshot(path=str(shot))
         rc, stdout, stderr = fly.finish(180)
@@ -287,6 +295,9 @@ def live_flight(playwright, tmp_path_factory):
 def test_live_page_shows_the_swarm_and_a_drop_out(live_flight):
     obs = live_flight["observed"]
     assert obs["swarm_size"] == "4" and obs["stats"]["maxAlive"] == 5 and obs["stats"]["frames"] > 5
+    assert obs["moved"] > 0.1                              # the drones move between two snapshots
+    summary = json.loads((live_flight["out"] / "summary.json").read_text())
+    assert summary["missed_deadlines"] == 0                # two tabs, one closed: the flight went on
     assert obs["status"] in ("re-forming", "formed", "flight over")
     assert live_flight["shot"].stat().st_size > 10_000
     assert not live_flight["errors"]
@@ -320,6 +331,11 @@ def test_replay_of_the_flight_scrubs(live_flight, playwright, tmp_path):
         page.wait_for_function(f"Number(document.body.dataset.frame) > 0 && Number(document.body.dataset.frame) < {frames - 1}",
                                timeout=30_000)
         page.click("#play")   # pause
+        last = page.evaluate("fetch('frames.json').then(r => r.json()).then(d => d.frames[d.frames.length - 1])")
+        recorded = np.load(live_flight["out"] / "trajectory.npz")["positions"][-1]
+        for d in last["drones"]:                           # the replay ends where the flight ended
+            if d["alive"]:
+                assert math.dist(d["p"][:2], recorded[d["id"]][:2]) < 0.01
         shot = tmp_path / "replay.png"
         page.screenshot(path=str(shot))
         assert shot.stat().st_size > 10_000
