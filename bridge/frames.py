@@ -2,12 +2,8 @@
 
 Every drone's LOCAL_POSITION_NED is relative to its *own* home, so drones cannot compare them.
 The bridge therefore places every drone in one shared ENU frame (x east, y north, z up, metres)
-from GLOBAL_POSITION_INT against one common geodetic origin, with the flat-earth
-(equirectangular) approximation, exact to millimetres over a few km::
-
-    east  = (lon - lon0) · R · cos(lat0) · π/180
-    north = (lat - lat0) · R · π/180
-    up    = alt - alt0                      (AMSL, metres)      R = 6378137 m (WGS-84 a)
+from GLOBAL_POSITION_INT: the local tangent plane of one common geodetic origin on the WGS-84
+ellipsoid, computed by ``pymap3d`` (``geodetic2enu`` and its inverse), as ``sitl_sim`` does.
 
 The default origin is PX4 SITL's default home (Zürich), which is also where ``sitl_sim`` puts
 ENU (0, 0, 0); pass another one (``--origin lat,lon,alt``) for other vehicles.
@@ -19,8 +15,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import pymap3d
 
-EARTH_RADIUS = 6378137.0
 PX4_DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)  # PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT
 
 
@@ -35,7 +31,8 @@ ned_to_enu = enu_to_ned  # the swap is its own inverse
 
 @dataclass(frozen=True)
 class GeodeticOrigin:
-    """The common origin ``(lat°, lon°, alt m AMSL)`` of the shared ENU frame."""
+    """The common origin ``(lat°, lon°, alt m AMSL)`` of the shared ENU frame. Only heights
+    relative to the origin matter, so altitude AMSL serves as pymap3d's ellipsoidal height."""
 
     lat: float
     lon: float
@@ -48,22 +45,14 @@ class GeodeticOrigin:
             raise ValueError(f"origin must be 'lat,lon,alt' (degrees, degrees, metres AMSL), got {text!r}")
         return cls(*parts)
 
-    @property
-    def _m_per_deg(self) -> tuple[float, float]:
-        lat = math.radians(1.0) * EARTH_RADIUS
-        return lat, lat * math.cos(math.radians(self.lat))
-
     def to_enu(self, lat, lon, alt) -> np.ndarray:
         """Geodetic (degrees, degrees, metres AMSL) → ENU metres ``(..., 3)``."""
-        m_lat, m_lon = self._m_per_deg
-        return np.stack([(np.asarray(lon, float) - self.lon) * m_lon,
-                         (np.asarray(lat, float) - self.lat) * m_lat,
-                         np.asarray(alt, float) - self.alt], axis=-1)
+        return np.stack(pymap3d.geodetic2enu(lat, lon, alt, self.lat, self.lon, self.alt), axis=-1)
 
     def to_geodetic(self, enu) -> tuple:
-        enu = np.asarray(enu, float)
-        m_lat, m_lon = self._m_per_deg
-        return self.lat + enu[..., 1] / m_lat, self.lon + enu[..., 0] / m_lon, self.alt + enu[..., 2]
+        """ENU metres ``(..., 3)`` → (lat°, lon°, alt m AMSL), each ``(...)``."""
+        e, n, u = np.moveaxis(np.asarray(enu, float), -1, 0)
+        return pymap3d.enu2geodetic(e, n, u, self.lat, self.lon, self.alt)
 
 
 def global_position_int_to_enu(msg, origin: GeodeticOrigin) -> tuple[np.ndarray, np.ndarray, float]:

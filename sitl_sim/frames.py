@@ -1,23 +1,16 @@
 """ENU ↔ NED and ENU ↔ geodetic: the only place the simulator converts frames.
 
-World ENU (x east, y north, z up, metres) maps to geodetic coordinates around one shared origin
-with the flat-earth (equirectangular) approximation, exact to millimetres over a few km::
-
-    lat = lat0 + degrees(north / R)
-    lon = lon0 + degrees(east / (R · cos(radians(lat0))))
-    alt = alt0 + up                      (AMSL, metres)      with R = 6378137 m (WGS-84 a)
-
-A client recovers ENU world positions with the inverse; every drone's LOCAL_POSITION_NED is
-instead relative to its own home.
+World ENU (x east, y north, z up, metres) is the local tangent plane of one shared geodetic
+origin on the WGS-84 ellipsoid; ``pymap3d`` does the geodesy (``enu2geodetic`` and its inverse),
+so a client that uses the same library recovers ENU world positions exactly. Every drone's
+LOCAL_POSITION_NED is instead relative to its own home.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+import pymap3d
 
-EARTH_RADIUS = 6378137.0
 # PX4 SITL's default home (Zürich): PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT.
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 
@@ -53,21 +46,17 @@ def rates_flu_to_frd(omega: np.ndarray) -> np.ndarray:
 
 
 class GeodeticOrigin:
-    """The shared origin that maps ENU world metres to latitude, longitude and altitude."""
+    """The shared origin (lat°, lon°, alt m AMSL) that maps ENU world metres to geodetic
+    coordinates. The simulated world has no geoid: altitude AMSL is pymap3d's ellipsoidal height."""
 
     def __init__(self, lat: float, lon: float, alt: float):
         self.lat, self.lon, self.alt = float(lat), float(lon), float(alt)
-        self._m_per_deg_lat = math.radians(1.0) * EARTH_RADIUS
-        self._m_per_deg_lon = self._m_per_deg_lat * math.cos(math.radians(self.lat))
 
     def to_geodetic(self, enu: np.ndarray):
         """ENU (N, 3) → (lat deg, lon deg, alt m AMSL), each (N,)."""
-        enu = np.asarray(enu, float)
-        return (self.lat + enu[..., 1] / self._m_per_deg_lat,
-                self.lon + enu[..., 0] / self._m_per_deg_lon,
-                self.alt + enu[..., 2])
+        e, n, u = np.moveaxis(np.asarray(enu, float), -1, 0)
+        return pymap3d.enu2geodetic(e, n, u, self.lat, self.lon, self.alt)
 
     def to_enu(self, lat, lon, alt) -> np.ndarray:
-        return np.stack([(np.asarray(lon) - self.lon) * self._m_per_deg_lon,
-                         (np.asarray(lat) - self.lat) * self._m_per_deg_lat,
-                         np.asarray(alt) - self.alt], axis=-1)
+        """Geodetic (deg, deg, m AMSL) → ENU metres (…, 3)."""
+        return np.stack(pymap3d.geodetic2enu(lat, lon, alt, self.lat, self.lon, self.alt), axis=-1)
