@@ -6,6 +6,8 @@ and leaves for Hold after ``COM_OF_LOSS_T`` (1 s) without one. Takeoff param7 is
 ArduPilot (``MAV_AUTOPILOT_ARDUPILOTMEGA``): plain mode numbers; setpoints need GUIDED (4), which
 is entered *before* arming and takeoff; takeoff param7 is relative; ``GUID_TIMEOUT`` (3 s)
 without a velocity/acceleration target stops the vehicle but keeps GUIDED.
+
+Mode names and numbers are pymavlink's (``mavutil.px4_map``, ``mavutil.mode_mapping_acm``).
 """
 
 from __future__ import annotations
@@ -15,6 +17,18 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 
 mav = mavutil.mavlink
+_PX4_NAME = {(main, sub): name for name, (_, main, sub) in mavutil.px4_map.items()}
+_ACM_NUMBER = {name: number for number, name in mavutil.mode_mapping_acm.items()}
+
+
+def _px4(name: str) -> tuple:
+    """DO_SET_MODE (main, sub) of a PX4 mode by pymavlink's name."""
+    return mavutil.px4_map[name][1:]
+
+
+def _acm(name: str) -> tuple:
+    """DO_SET_MODE (mode number, 0) of an ArduCopter mode by pymavlink's name."""
+    return _ACM_NUMBER[name], 0
 
 
 def px4_mode(main: int, sub: int = 0) -> int:
@@ -46,18 +60,17 @@ class Flavour:
     def mode_name(self, custom_mode: int) -> str:
         if self.name == "px4":
             main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-            names = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 6: "OFFBOARD"}
-            auto = {2: "AUTO.TAKEOFF", 3: "AUTO.LOITER", 4: "AUTO.MISSION", 5: "AUTO.RTL", 6: "AUTO.LAND"}
-            return auto.get(sub, "AUTO") if main == 4 else names.get(main, f"MODE{main}")
-        names = {0: "STABILIZE", 2: "ALT_HOLD", 4: "GUIDED", 5: "LOITER", 6: "RTL", 9: "LAND",
-                 16: "POSHOLD", 17: "BRAKE"}
-        return names.get(custom_mode, f"MODE{custom_mode}")
+            if main == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO:    # PX4's labels: AUTO.LOITER, AUTO.LAND, …
+                return "AUTO." + _PX4_NAME[main, sub] if (main, sub) in _PX4_NAME else "AUTO"
+            return _PX4_NAME.get((main, 0), f"MODE{main}")   # only AUTO has sub-modes
+        return mavutil.mode_mapping_acm.get(custom_mode, f"MODE{custom_mode}")
 
 
-PX4 = Flavour("px4", mav.MAV_AUTOPILOT_PX4, "OFFBOARD", offboard=(6, 0), hold=(4, 3), land_mode=(4, 6),
-              guided_before_arm=False, takeoff_amsl=True, setpoint_timeout_s=1.0)
-ARDUPILOT = Flavour("ardupilot", mav.MAV_AUTOPILOT_ARDUPILOTMEGA, "GUIDED", offboard=(4, 0), hold=(5, 0),
-                    land_mode=(9, 0), guided_before_arm=True, takeoff_amsl=False, setpoint_timeout_s=3.0)
+PX4 = Flavour("px4", mav.MAV_AUTOPILOT_PX4, "OFFBOARD", offboard=_px4("OFFBOARD"), hold=_px4("LOITER"),
+              land_mode=_px4("LAND"), guided_before_arm=False, takeoff_amsl=True, setpoint_timeout_s=1.0)
+ARDUPILOT = Flavour("ardupilot", mav.MAV_AUTOPILOT_ARDUPILOTMEGA, "GUIDED", offboard=_acm("GUIDED"),
+                    hold=_acm("LOITER"), land_mode=_acm("LAND"), guided_before_arm=True, takeoff_amsl=False,
+                    setpoint_timeout_s=3.0)
 FLAVOURS = {f.autopilot: f for f in (PX4, ARDUPILOT)}
 
 

@@ -1,8 +1,9 @@
 """Flight modes: the autopilot's internal modes and how each flavour encodes them on MAVLink.
 
-PX4: ``custom_mode = (main_mode << 16) | (sub_mode << 24)`` (MANUAL 1, ALTCTL 2, POSCTL 3,
-AUTO 4, OFFBOARD 6; AUTO sub-modes TAKEOFF 2, LOITER 3, LAND 6). ArduCopter: plain mode numbers
-(STABILIZE 0, ALT_HOLD 2, GUIDED 4, LOITER 5, LAND 9, POSHOLD 16, BRAKE 17).
+The MAVLink names and numbers come from pymavlink: PX4's ``(main, sub)`` pairs from
+``mavutil.px4_map`` (``custom_mode = (main << 16) | (sub << 24)``), ArduCopter's mode numbers from
+``mavutil.mode_mapping_acm``. What stays here is only the simulator's choice of which of those
+modes each internal mode flies as, and what it makes of the ones it has no RC or mission for.
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ POSCTL, HOLD, TAKEOFF, LAND, OFFBOARD = 1, 2, 3, 4, 5
 NAMES = {POSCTL: "POSCTL", HOLD: "HOLD", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD"}
 
 
+_ACM_NUMBER = {name: number for number, name in mavutil.mode_mapping_acm.items()}
+
+
 def px4_mode(main: int, sub: int = 0) -> int:
     return (main << 16) | (sub << 24)
 
@@ -23,15 +27,14 @@ def px4_mode(main: int, sub: int = 0) -> int:
 class PX4Modes:
     autopilot = mav.MAV_AUTOPILOT_PX4
     name = "px4"
-    _encode = {
-        POSCTL: px4_mode(3),
-        HOLD: px4_mode(4, 3),
-        TAKEOFF: px4_mode(4, 2),
-        LAND: px4_mode(4, 6),
-        OFFBOARD: px4_mode(6),
-    }
-    labels = {POSCTL: "POSCTL", HOLD: "AUTO.LOITER", TAKEOFF: "AUTO.TAKEOFF", LAND: "AUTO.LAND",
-              OFFBOARD: "OFFBOARD"}
+    # pymavlink's PX4 name for each internal mode; ALTCTL and POSCTL have no RC here, so they hold.
+    _flies_as = {POSCTL: "POSCTL", HOLD: "LOITER", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD"}
+    _decode = {name: mode for mode, name in _flies_as.items()} | {"ALTCTL": POSCTL}
+    _by_main_sub = {(main, sub): name for name, (_, main, sub) in mavutil.px4_map.items()}
+    _encode = {mode: px4_mode(*mavutil.px4_map[name][1:]) for mode, name in _flies_as.items()}
+    # PX4's own labels: AUTO sub-modes as AUTO.<sub> (AUTO.LOITER is what QGC calls Hold).
+    labels = {mode: ("AUTO." if mavutil.px4_map[name][1] == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO else "") + name
+              for mode, name in _flies_as.items()}
 
     def encode(self, mode: int, custom: int | None = None) -> int:
         return self._encode[mode]
@@ -39,13 +42,11 @@ class PX4Modes:
     def decode(self, custom_mode: int):
         """Internal mode for a PX4 custom_mode, or None if this simulator does not fly it."""
         main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        if main in (2, 3):                 # ALTCTL, POSCTL: no RC here, so they hold position
-            return POSCTL
-        if main == 6:
-            return OFFBOARD
-        if main == 4:
-            return {2: TAKEOFF, 3: HOLD, 6: LAND, 0: HOLD}.get(sub)
-        return None
+        if main != mavutil.PX4_CUSTOM_MAIN_MODE_AUTO:
+            sub = 0                        # only AUTO has sub-modes
+        elif sub == 0:
+            return HOLD                    # bare AUTO (DO_SET_MODE main 4, no sub), which pymavlink does not name
+        return self._decode.get(self._by_main_sub.get((main, sub)))
 
     def from_command(self, base: float, main: float, sub: float):
         """DO_SET_MODE (param1 base_mode, param2 main, param3 sub) → custom_mode."""
@@ -55,10 +56,12 @@ class PX4Modes:
 class ArduCopterModes:
     autopilot = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
     name = "ardupilot"
-    STABILIZE, ALT_HOLD, GUIDED, LOITER, LAND_MODE, POSHOLD, BRAKE = 0, 2, 4, 5, 9, 16, 17
-    _decode = {0: POSCTL, 2: POSCTL, 4: OFFBOARD, 5: HOLD, 9: LAND, 16: HOLD, 17: HOLD}
-    _encode = {POSCTL: 0, HOLD: 5, TAKEOFF: 4, LAND: 9, OFFBOARD: 4}
+    # ArduCopter's name for each internal mode (also its label), and the other modes it accepts.
     labels = {POSCTL: "STABILIZE", HOLD: "LOITER", TAKEOFF: "GUIDED", LAND: "LAND", OFFBOARD: "GUIDED"}
+    _encode = {mode: _ACM_NUMBER[name] for mode, name in labels.items()}
+    _decode = {_ACM_NUMBER[name]: mode for name, mode in {
+        "STABILIZE": POSCTL, "ALT_HOLD": POSCTL, "GUIDED": OFFBOARD, "LOITER": HOLD, "LAND": LAND,
+        "POSHOLD": HOLD, "BRAKE": HOLD}.items()}
 
     def encode(self, mode: int, custom: int | None = None) -> int:
         # Keep the number the client asked for (BRAKE, POSHOLD) while it means the same mode.
