@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 # Subcommand -> (module under consdecaf.commands, one-line help), in --help order. Only the module
@@ -57,6 +58,23 @@ def _command_of(argv: list[str]) -> str | None:
     return first if first in COMMANDS else None
 
 
+# A list of numbers that starts with a minus ("--origin -35.36,149.16,584", "--fence -3,4,10"):
+# argparse takes only a lone negative number for an option's value, and reads this as an option.
+_NEGATIVE_LIST = re.compile(r"^-\.?\d[\d.eE+-]*(,[-+]?\.?\d[\d.eE+-]*)+$")
+
+
+def _glue_negative_lists(argv: list[str]) -> list[str]:
+    """``--option -35.36,149.16,584`` → ``--option=-35.36,149.16,584``, which argparse reads as
+    the option's value; no option name has a comma in it, so nothing else changes."""
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1].startswith("--") and "=" not in out[-1] and _NEGATIVE_LIST.match(arg):
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def _listen_for_sigint() -> None:
     """A shell starts background children with SIGINT ignored, and the child inherits that: then
     ``kill -INT`` (or Ctrl-C reaching a script's process group) would not land a flight or stop a
@@ -69,7 +87,7 @@ def _listen_for_sigint() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    argv = _glue_negative_lists(sys.argv[1:] if argv is None else list(argv))
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

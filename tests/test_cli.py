@@ -2,7 +2,7 @@ import json
 import subprocess
 import sys
 
-from consdecaf.cli import main
+from consdecaf.cli import _glue_negative_lists, build_parser, main
 
 
 def test_help_is_instant_and_lists_commands():
@@ -27,6 +27,14 @@ def test_command_table_matches_modules():
         importlib.import_module(f"consdecaf.commands.{module}").register(sub)
         assert list(sub.choices) == [name]
         assert sub._choices_actions[0].help == help_text, name
+
+
+def test_a_value_list_that_starts_with_a_minus_is_the_options_value():
+    argv = ["fly", "--origin", "-35.36,149.16,584", "--fence", "-3,-4,10", "--guard", "-1", "--altitude", "2"]
+    assert _glue_negative_lists(argv) == ["fly", "--origin=-35.36,149.16,584", "--fence=-3,-4,10",
+                                          "--guard", "-1", "--altitude", "2"]
+    args = build_parser("fly").parse_args(_glue_negative_lists(argv))
+    assert (args.origin, args.fence, args.guard) == ("-35.36,149.16,584", "-3,-4,10", -1.0)
 
 
 def test_formations_plot(tmp_path, capsys):

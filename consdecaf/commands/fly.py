@@ -8,7 +8,6 @@ progress line and a summary, and write logs to ``runs/fly-<timestamp>/``.
 from __future__ import annotations
 
 import argparse
-import re
 import time
 from pathlib import Path
 
@@ -52,8 +51,7 @@ def add_vehicle_arguments(p) -> None:
     p.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
                    help="geodetic origin of the shared ENU frame, e.g. -35.363262,149.165237,584 (default: "
                         "the simulator's origin; with --connect the first vehicle's home)")
-    # "-35.36,149.16,584" is a value, not an option: argparse's own pattern knows only "-35.36".
-    p._negative_number_matcher = re.compile(r"^-\d+$|^-\d*\.\d+$|^-\.?\d[\d.,-]*$")
+    # "--origin -35.36,149.16,584" reaches argparse as "--origin=-35.36,..." (consdecaf.cli).
     p.add_argument("--signing-key", default=None, metavar="HEX", help="MAVLink 2 signing secret, 64 hex digits")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="wall s to wait for each vehicle")
     p.add_argument("--lockstep", action="store_true",
