@@ -110,6 +110,7 @@ class Agent:
         self.was_offboard = False
         self.engaged_t = math.nan
         self._repeat = None                   # the last setpoint, to answer samples in between
+        self.last_message = None              # the last message sent (repeated while braking)
         endpoint.clock = lambda: self.vehicle.telemetry.time_s
         vehicle.position_listeners.append(self._on_position)
 
@@ -192,6 +193,11 @@ class Agent:
         send()
         self._repeat = send
         self.last_accel = np.zeros(2)
+        # keep telling the neighbours where it is (with its last message), so their policies and
+        # guards keep seeing a braking drone instead of losing it
+        self.link.publish(Packet(self.id, self.seq, tel.time_s, tel.position.copy(), tel.velocity.copy(),
+                                 self.last_message))
+        self.seq += 1
         if self.log is not None:
             self.log.event(tel.time_s, "brake", **{k: round(v, 4) if isinstance(v, float) else v
                                                   for k, v in fields.items()})
@@ -264,6 +270,7 @@ class Agent:
             if latency > cfg.dt / cfg.speedup and not cfg.lockstep:   # in lockstep the vehicle waited
                 self.missed += 1
         msg_np = None if message is None else message.detach().numpy().astype(np.float32)
+        self.last_message = msg_np
         self.link.publish(Packet(self.id, self.seq, tel.time_s, p.copy(), v.copy(), msg_np))
         self.seq += 1
         if self.log is not None:
