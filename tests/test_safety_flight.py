@@ -96,7 +96,7 @@ def test_lockstep_flight_is_the_same_on_a_loaded_machine(tmp_path):
 def test_free_running_on_an_overloaded_machine_holds_late_drones_inside_the_fence(tmp_path):
     with cpu_hog():
         r, s, out = _fly(tmp_path, "overload", "--realtime", "--force", "--inject-decision-delay", 0.03)
-    assert "failsafe (deadline)" in r.stdout, r.stdout + r.stderr
+    assert "failsafe (" in r.stdout, r.stdout + r.stderr
     assert s is not None and not s["lockstep"] and s["failsafes"]
     # the controller's deadline failsafe, or the autopilot's own offboard-loss hold (a controller so
     # late that PX4's COM_OF_LOSS_T ran out first): either way the drone is held, then landed
