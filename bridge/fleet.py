@@ -105,8 +105,15 @@ class Fleet:
         if errors:
             raise errors[0]
 
-    def _positions(self) -> np.ndarray:
-        return np.array([a.vehicle.telemetry.position for a in self.agents])
+    def _positions(self, t: float | None = None) -> np.ndarray:
+        """Every drone's latest position; with ``t``, carried to that vehicle time along its
+        velocity (free-running, the drones' latest samples are of different instants)."""
+        tels = [a.vehicle.telemetry for a in self.agents]
+        pos = np.array([tel.position for tel in tels])
+        if t is not None:
+            lag = np.array([t - tel.time_s if np.isfinite(tel.time_s) else 0.0 for tel in tels])
+            pos = pos + np.array([tel.velocity for tel in tels]) * lag[:, None]
+        return pos
 
     def _now(self) -> float:
         times = [a.vehicle.telemetry.time_s for a, up in zip(self.agents, self.in_swarm) if up]
@@ -207,7 +214,7 @@ class Fleet:
         if t < self._next_sample - 0.25 * dt:
             return
         self._next_sample = max(self._next_sample + dt, t + 0.75 * dt)
-        status = self.record.sample(t, self._positions(), self.in_swarm)
+        status = self.record.sample(t, self._positions(t), self.in_swarm)
         step = int(round((t - self.t0) / dt))
         status.update(step=step, t_rel=t - self.t0)
         if self.progress is not None:
