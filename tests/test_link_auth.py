@@ -591,6 +591,10 @@ def test_link_relay_process_logs_what_it_rejects(tmp_path):
             if select.select([proc.stdout], [], [], 0.1)[0]:
                 line = proc.stdout.readline()
                 break
+        for _ in range(5):   # it hears us now: both kinds again, so both are counted before Ctrl-C
+            rogue.publish("test/tx/7", packet(7, **BESIDE).encode()).wait_for_publish(5)
+            rogue.publish("test/tx/3", Sealer(KEY).seal(packet(7))).wait_for_publish(5)
+        __import__("time").sleep(0.5)
         rogue.loop_stop()
         rogue.disconnect()
         assert "rejected a packet on test/tx/7: no signature" in line or "test/tx/3 claiming sender 7" in line, line
