@@ -28,8 +28,7 @@ Failsafes (docs/safety.md), checked on every sample:
   old states) is replaced by a brake (x/y velocity zero: a stale velocity setpoint stays safe,
   a stale acceleration keeps adding speed); ``failsafe_run`` of those in a row, or
   ``failsafe_misses`` within the last ``failsafe_window`` decisions, switch the vehicle to its
-  hold mode and stop the controller, and
-  the swarm, hearing nothing more from it, re-forms without it;
+  hold mode and stop the controller, and the swarm re-forms without it;
 * geofence (``bridge.fence``): a stopping point outside the fence brakes, holds and stops;
 * the autopilot left OFFBOARD/GUIDED by itself (its own failsafe, a pilot): the controller stops.
 """
@@ -195,9 +194,7 @@ class Agent:
         self.last_accel = np.zeros(2)
         # keep telling the neighbours where it is (with its last message), so their policies and
         # guards keep seeing a braking drone instead of losing it
-        self.link.publish(Packet(self.id, self.seq, tel.time_s, tel.position.copy(), tel.velocity.copy(),
-                                 self.last_message))
-        self.seq += 1
+        self._publish(tel, self.last_message)
         if self.log is not None:
             self.log.event(tel.time_s, "brake", **{k: round(v, 4) if isinstance(v, float) else v
                                                   for k, v in fields.items()})
@@ -269,13 +266,15 @@ class Agent:
             self.latencies.append(latency)
             if latency > cfg.dt / cfg.speedup and not cfg.lockstep:   # in lockstep the vehicle waited
                 self.missed += 1
-        msg_np = None if message is None else message.detach().numpy().astype(np.float32)
-        self.last_message = msg_np
-        self.link.publish(Packet(self.id, self.seq, tel.time_s, p.copy(), v.copy(), msg_np))
-        self.seq += 1
+        self.last_message = None if message is None else message.detach().numpy().astype(np.float32)
+        self._publish(tel, self.last_message)
         if self.log is not None:
             self.log.decision(tel.time_s, self.state if flying or self.state != POLICY else HOLD,
                               p, v, axy, az, len(heard), latency, max(ages, default=None))
+
+    def _publish(self, tel, message) -> None:
+        self.link.publish(Packet(self.id, self.seq, tel.time_s, tel.position.copy(), tel.velocity.copy(), message))
+        self.seq += 1
 
     # -- phases ---------------------------------------------------------------------------------------
     def lost(self) -> bool:
