@@ -6,8 +6,8 @@ import pytest
 import torch
 from scipy.spatial.distance import directed_hausdorff as scipy_directed
 
-from consdecaf.formations import formation, formation_table, shape_name
-from consdecaf.metrics import directed_hausdorff, hausdorff, oracle_bound, ptp_distance
+from consdecaf.formations import SHAPES, formation, formation_radius, formation_table, shape_name
+from consdecaf.metrics import ORACLE_TOL, directed_hausdorff, enclosing_circle, hausdorff, oracle_bound, ptp_distance
 
 
 @pytest.mark.parametrize("n", range(2, 13))
@@ -26,6 +26,48 @@ def test_named_shapes_and_table():
         assert valid[n].sum() == n
         assert torch.equal(targets[n, :n], formation(n))
         assert torch.all(targets[n, n:] == 0)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_every_shape_for_every_n_up_to_64(shape):
+    """n points, centroid at the origin, no two closer than the spacing (and some pair exactly at
+    it: cut from the lattice, not spread out), the same points on every call."""
+    for n in range(2, 65):
+        pts = formation(n, spacing=1.5, dtype=torch.float64, shape=shape)
+        assert pts.shape == (n, 2)
+        assert torch.allclose(pts.mean(0), torch.zeros(2, dtype=torch.float64), atol=1e-12)
+        d = torch.cdist(pts, pts) + torch.eye(n, dtype=torch.float64) * 1e9
+        assert d.min().item() == pytest.approx(1.5, rel=1e-9), (shape, n)
+        assert torch.equal(pts, formation(n, spacing=1.5, dtype=torch.float64, shape=shape))
+
+
+def test_the_default_table_is_unchanged_and_the_shapes_look_like_their_names():
+    # default: the named shapes at 5..8 (the 5-wedge is the general wedge's), rings elsewhere
+    assert torch.equal(formation(5), formation(5, shape="wedge"))
+    for n in (2, 3, 4, 9, 16, 64):
+        assert torch.equal(formation(n), formation(n, shape="ring"))
+        assert torch.equal(formation(n, shape="circle"), formation(n, shape="ring"))
+    assert formation(7)[:, 1].max() == pytest.approx(math.sqrt(3) / 2, abs=1e-6)  # hexagon, flat top
+    line = formation(6, shape="line")
+    assert torch.all(line[:, 1] == 0) and line[:, 0].max() - line[:, 0].min() == pytest.approx(5.0)
+    grid = formation(16, shape="grid")  # a 4 x 4 block
+    assert len(torch.unique(grid[:, 0])) == 4 and len(torch.unique(grid[:, 1])) == 4
+    wedge = formation(9, shape="wedge")  # apex in front, then pairs symmetric about x = 0
+    assert wedge[0, 1] == wedge[:, 1].max() and wedge[0, 0].abs() < 1e-6
+    assert torch.allclose(wedge[1::2, 0], -wedge[2::2, 0]) and torch.allclose(wedge[1::2, 1], wedge[2::2, 1])
+    assert formation_radius(16, shape="ring") == pytest.approx(1 / (2 * math.sin(math.pi / 16)), rel=1e-6)
+    assert [shape_name(16, s) for s in ("default", "circle", "grid")] == ["16-ring", "16-ring", "16-grid"]
+    targets, valid = formation_table(12, shape="grid")
+    assert torch.equal(targets[10, :10], formation(10, shape="grid")) and valid[10].sum() == 10
+
+
+def test_unknown_shape_is_one_clear_error():
+    with pytest.raises(ValueError, match="unknown formation shape 'star'; use one of default"):
+        formation(5, shape="star")
+    from training.env import EnvConfig
+
+    with pytest.raises(ValueError, match="unknown formation shape"):
+        EnvConfig(shape="star")
 
 
 @pytest.mark.parametrize("bad", [1, 0, -3, 2.5, True, "5"])
@@ -99,7 +141,41 @@ def test_oracle_bound_equals_brute_force(n):
     q = formation(n, dtype=torch.float64).numpy()
     for k in range(3):
         expected = _brute_force_bound(positions[k].numpy(), q)
-        assert bound["distance"][k].item() == pytest.approx(expected, abs=1e-6)
+        # attained by an assignment and a translation, so never below the optimum; certified
+        # within ORACLE_TOL above it
+        assert expected - 1e-7 <= bound["distance"][k].item() <= expected + ORACLE_TOL + 1e-7
+        assert bound["lower"][k].item() <= expected + 1e-7 and bool(bound["exact"][k])
+
+
+def test_oracle_large_swarms_are_exact_and_attained():
+    """At n = 32 (ring and grid, the spawn grown as EnvConfig.for_swarm grows it) the bound is
+    certified exact, and the returned assignment and translation move no drone farther."""
+    gen = torch.Generator().manual_seed(11)
+    positions = (torch.rand(2, 32, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 4.0
+    for shape in ("default", "grid"):
+        bound = oracle_bound(positions, shape=shape)
+        assert bool(bound["exact"].all()) and torch.all(bound["distance"] - bound["lower"] <= ORACLE_TOL * 1.01)
+        q = formation(32, dtype=torch.float64, shape=shape)
+        for k in range(2):
+            assignment = bound["assignment"][k]
+            assert sorted(assignment.tolist()) == list(range(32))
+            # the best translation for this assignment moves no drone farther than the bound
+            _, radius = enclosing_circle((positions[k] - q[assignment]).numpy())
+            assert bound["distance"][k].item() - ORACLE_TOL <= radius <= bound["distance"][k].item() + 1e-12
+
+
+def test_oracle_out_of_budget_is_a_certified_interval():
+    """With too few cells the branch and bound stops: the reported move is still attained (above
+    the optimum), ``lower`` is still below it, and ``exact`` says it is not exact."""
+    gen = torch.Generator().manual_seed(5)
+    positions = torch.rand(2, 5, 2, generator=gen, dtype=torch.float64) * 4 - 2
+    full, cut = oracle_bound(positions), oracle_bound(positions, budget=1)
+    q = formation(5, dtype=torch.float64).numpy()
+    for k in range(2):
+        expected = _brute_force_bound(positions[k].numpy(), q)
+        assert cut["lower"][k].item() <= expected + 1e-7 <= cut["distance"][k].item() + 2e-7
+        assert not bool(cut["exact"][k]) or cut["distance"][k] - cut["lower"][k] <= ORACLE_TOL * 1.01
+    assert not bool(cut["exact"].all()) and bool(full["exact"].all())
 
 
 def test_oracle_bound_never_above_any_assignment():

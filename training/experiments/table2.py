@@ -88,7 +88,7 @@ def formation_cost(policy, env_config: EnvConfig, n: int, episodes: int, seed: i
     formed = formed_at > 0
     steps = formed_at.clamp(min=1)
     travelled = trace["travelled"][steps - 1, torch.arange(len(steps))]  # mean per agent until formed
-    oracle = oracle_bound(init_pos.double(), mask=init_active, spacing=env_config.spacing,
+    oracle = oracle_bound(init_pos.double(), mask=init_active, spacing=env_config.spacing, shape=env_config.shape,
                           accel_limit=env_config.accel_limit, speed_limit=env_config.speed_limit)
     o_dist, o_time = oracle["mean_distance"].float(), (oracle["time"] / env_config.dt).float()
     nan = torch.tensor(math.nan)
