@@ -30,11 +30,13 @@ class MissionConfig:
     drop_every: int = 100          #: control periods between drop-outs (0 = none)
     drop_floor: int = 5            #: never drop below this many drones
     hold_s: float = 2.0            #: formed at the destination this long (vehicle s) → done
-    max_time_s: float = 0.0        #: formation flight limit (vehicle s); 0 = drops + 30 s
+    max_time_s: float = 0.0        #: formation flight limit (vehicle s); 0 = drops + form_time_s
+    form_time_s: float = 30.0      #: with max_time_s 0: vehicle s allowed beyond the drop-outs to form and hold
     formed_tol: float = 0.15       #: HD under this (m) counts as formed (training formed_tol)
     arrive_tol: float = 0.5        #: centroid this close to the destination counts as arrived
     delta_safe: float = 0.3        #: closer than this counts as a collision (m)
     spacing: float = 1.0           #: formation slot spacing (m)
+    shape: str = "default"         #: formation shape (consdecaf.formations.SHAPES)
     recovery_hold_s: float = 1.0   #: re-formed after a drop-out = HD under formed_tol this long (vehicle s)
     connect_timeout: float = 10.0  #: wall s to wait for each vehicle's heartbeat and position
     takeoff_timeout: float = 30.0  #: wall s to reach the formation altitude
@@ -54,7 +56,7 @@ class Fleet:
         cfg = agents[0].config
         self.dt, self.speedup = cfg.dt, cfg.speedup
         self.record = FlightRecord(len(agents), cfg.destination, mission.formed_tol, mission.arrive_tol,
-                                   mission.delta_safe, mission.spacing, mission.recovery_hold_s)
+                                   mission.delta_safe, mission.spacing, mission.recovery_hold_s, mission.shape)
         self.rng = random.Random(mission.seed)
         self.in_swarm = np.zeros(len(agents), bool)
         self.airborne: set[int] = set()
@@ -148,7 +150,7 @@ class Fleet:
             a.config.fence = self.fence
             a.engage(self.t0)
         drops_possible = max(0, len(self.agents) - m.drop_floor) if m.drop_every else 0
-        self._max_time = m.max_time_s or (drops_possible * m.drop_every * self.dt + 30.0)
+        self._max_time = m.max_time_s or (drops_possible * m.drop_every * self.dt + m.form_time_s)
         self._next_drop = m.drop_every if drops_possible else None
         self._next_sample = self.t0
         self._held_since = None

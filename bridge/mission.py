@@ -70,6 +70,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
     mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
     mission.spacing = float(env.get("spacing", mission.spacing))
+    mission.shape = str(env.get("shape", mission.shape))
     link = make_link(link_url, channel, key=link_key, **(mqtt_options or {}))
     ids = ids or list(range(len(urls)))
     range_relay = None
@@ -112,6 +113,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["link_auth"] = link_key is not None
     hub = range_relay.gate if range_relay is not None else getattr(link, "gate", None)
     summary["mission"] = {"destination": [float(x) for x in cfg.destination], "spacing_m": mission.spacing,
+                          "shape": mission.shape,
                           "formed_tol_m": mission.formed_tol, "arrive_tol_m": mission.arrive_tol,
                           "link_range_m": channel.range_m, "dt": cfg.dt}   # what a replay draws with
     summary["link_rejected"] = {"relay": None if hub is None else dict(hub.rejected),

@@ -22,22 +22,23 @@ from consdecaf.formations import formation
 from consdecaf.metrics import hausdorff
 
 
-def formation_error(xy: np.ndarray, spacing: float = 1.0) -> float:
+def formation_error(xy: np.ndarray, spacing: float = 1.0, shape: str = "default") -> float:
     """Hausdorff distance (m) between centroid-relative positions ``(n, 2)`` and ``formation(n)``."""
     n = len(xy)
     if n < 2:
         return math.nan
     rel = torch.as_tensor(xy - xy.mean(axis=0), dtype=torch.float32)
-    return float(hausdorff(rel, formation(n, spacing)))
+    return float(hausdorff(rel, formation(n, spacing, shape=shape)))
 
 
 class FlightRecord:
     def __init__(self, n: int, destination, formed_tol: float, arrive_tol: float, delta_safe: float,
-                 spacing: float = 1.0, recovery_hold_s: float = 1.0):
+                 spacing: float = 1.0, recovery_hold_s: float = 1.0, shape: str = "default"):
         self.n = n
         self.recovery_hold_s = recovery_hold_s   #: vehicle s the HD must stay under formed_tol to count
         self.destination = np.asarray(destination, float)
         self.formed_tol, self.arrive_tol, self.delta_safe, self.spacing = formed_tol, arrive_tol, delta_safe, spacing
+        self.shape = shape   #: formation shape (consdecaf.formations.SHAPES)
         self.t: list[float] = []
         self.positions: list[np.ndarray] = []   # (n, 3), NaN where not in the swarm
         self.hd: list[float] = []
@@ -54,7 +55,7 @@ class FlightRecord:
         live = positions[in_swarm]
         if self.start_positions is None:
             self.start_positions = live[:, :2].copy()
-        hd = formation_error(live[:, :2], self.spacing)
+        hd = formation_error(live[:, :2], self.spacing, self.shape)
         dist = float(np.linalg.norm(live[:, :2].mean(axis=0) - self.destination)) if len(live) else math.nan
         idx = np.nonzero(in_swarm)[0]
         close = set()

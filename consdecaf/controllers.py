@@ -6,9 +6,15 @@ sees within ``delta_obs`` and their messages):
 1. **map flooding** — its message is the swarm map of ``relay_map`` (every drone's last known
    position by id, flooded hop by hop), exactly what a ``relay_map`` policy sends; the swarm size
    ``n`` is the number of ids on its map;
-2. **matching** — its own point is its partner in the min-sum matching of itself and its visible
-   neighbours to the points of ``formation(n)`` placed at the destination (``matched_point``, the
-   ``match_hint`` of the learned policies), solved by every drone for itself;
+2. **matching** — its own point is its partner in the min-sum matching of every drone on its map
+   (at the positions the map holds; its own row is its own position now) to the points of
+   ``formation(n)`` placed at the destination (``map_point``), solved by every drone for itself.
+   Drones whose maps agree solve the same problem and pick distinct points without a word, also
+   when the formation is wider than ``delta_obs``. (Until 2026-12 the matching took only the drone
+   itself and its visible neighbours — ``matched_point``, the ``match_hint`` of the learned
+   policies. Drones that see different subsets then solve different problems: at n = 16, whose
+   ring is 5.2 m across against delta_obs 3 m, two drones could settle on one point, the guard
+   holding them 0.4 m apart and a slot empty, in 4 of 50 episodes; docs/classical.md.)
 3. **PD** — ``a = -kp (p - point) - kd v`` (m/s², ENU), clipped per axis to the scenario's limit
    by the ``Policy`` wrapper; the separation guard (``consdecaf.safety``) goes after it when the
    caller sets one (``--guard``), as for any policy.
@@ -36,7 +42,7 @@ from consdecaf.observation import Observation
 
 NAME = "classical"
 KP, KD = 1.5, 2.0  #: PD gains, (m/s²)/m and (m/s²)/(m/s); see the module docstring
-N_MAX = 16  #: agent slots by default: swarms of 2..16 drones (the map sends 3 numbers per slot)
+N_MAX = 16  #: agent slots by default: swarms of 2..16 drones (the map sends 3 numbers per slot); ``fleet`` raises it
 
 #: the scenario ``consdecaf eval classical`` flies by default: the bundled student's (accelerations
 #: to 2 m/s² through the simulator's 0.15 s lag, 200-step episodes, delta_obs 3 m), 5..8 drones;
@@ -59,18 +65,51 @@ class ClassicalController(FormationModel):
     #: there is no hint input to zero; the map can be replaced by the local count
     ablation_inputs = ("relay",)
 
-    def __init__(self, n_max: int = N_MAX, kp: float = KP, kd: float = KD, spacing: float = 1.0):
-        super().__init__(n_max, ModelConfig(relay_map=True, match_hint=True, slot_spacing=spacing))
+    def __init__(self, n_max: int = N_MAX, kp: float = KP, kd: float = KD, spacing: float = 1.0,
+                 shape: str = "default"):
+        super().__init__(n_max, ModelConfig(relay_map=True, match_hint=True, slot_spacing=spacing, slot_shape=shape))
         for name, value in (("kp", kp), ("kd", kd)):
             if not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"{name} must be a positive gain, got {value!r}")
         self.kp, self.kd = float(kp), float(kd)
+
+    def own_point(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
+        """Each drone's point ``(B, A, 2)`` relative to the destination: ``map_point``, or without
+        the relay (ablation ``relay``) the matching of what it sees, for the size it counts."""
+        if "relay" in self.ablations:
+            return super().own_point(obs, agent_index)
+        if agent_index is None:
+            B, A = obs.active.shape
+            agent_index = torch.arange(A, device=obs.own.device).expand(B, A)
+        _, size, channels = self._relayed(obs, agent_index)
+        table = channels.view(*channels.shape[:2], self.n_max, 3)
+        return map_point(table, agent_index, self.match_targets[size], self.match_valid[size])
 
     def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
         point = self.own_point(obs, agent_index)          # relative to the destination, as obs.own
         accel = -self.kp * (obs.own[..., :2] - point) - self.kd * obs.own[..., 2:4]
         message = accel.new_zeros(*accel.shape[:2], 0)    # ``finish`` appends the map
         return self.finish(obs, accel, message, None, None)
+
+
+def map_point(table: torch.Tensor, agent_index: torch.Tensor, points: torch.Tensor, valid: torch.Tensor
+              ) -> torch.Tensor:
+    """``(B, A, 2)``: each drone's partner in the min-sum matching of every drone on its map
+    ``table (B, A, n_max, 3)`` (rows ``(x, y, freshness)`` by id, relative to the destination;
+    ``relay_map``) to ``points (B, A, P, 2)`` (the formation at the destination, ``valid (B, A, P)``
+    marking its points); its own row is ``agent_index (B, A)``. Solved by every drone for itself
+    (``consdecaf.metrics.min_sum_assignment``); a drone left without a point (more drones on its
+    map than the formation has points) takes its nearest."""
+    from consdecaf.metrics import _pairwise, min_sum_assignment
+
+    known = table[..., 2] > 0
+    cost = _pairwise(table[..., :2], points)  # (B, A, n_max, P)
+    own = agent_index.long().unsqueeze(-1)
+    mine = torch.gather(min_sum_assignment(cost, known, valid), -1, own).squeeze(-1)
+    own_cost = torch.gather(cost, -2, own.unsqueeze(-1).expand(*own.shape, cost.shape[-1])).squeeze(-2)
+    nearest = own_cost.masked_fill(~valid, float("inf")).argmin(-1)
+    pick = torch.where(mine >= 0, mine, nearest)
+    return torch.gather(points, -2, pick[..., None, None].expand(*pick.shape, 1, 2)).squeeze(-2)
 
 
 def is_classical(spec) -> bool:
@@ -99,18 +138,25 @@ def parse_options(spec: str) -> dict:
     return out
 
 
-def classical_policy(spec: str = NAME, env_config: dict | None = None):
+def classical_policy(spec: str = NAME, env_config: dict | None = None, shape: str | None = None,
+                     fleet: int | None = None):
     """The classical controller behind the ``consdecaf.policy.Policy`` interface (``load_policy``),
-    in the scenario ``env_config`` when given (an experiment's), else ``DEFAULT_ENV`` or ``env=``'s."""
+    in the scenario ``env_config`` when given (an experiment's), else ``DEFAULT_ENV`` or ``env=``'s;
+    ``shape`` replaces the scenario's formation shape; ``fleet`` (a swarm size) raises its agent
+    slots to at least that many unless ``n_max=`` is given. It flies any swarm of 2 to ``n_max``."""
     from consdecaf.policy import Policy, PolicyError, read_policy_file
 
     options = parse_options(spec)
     env = dict(DEFAULT_ENV if env_config is None else env_config)
     if "env" in options:
         env = dict(read_policy_file(options.pop("env"))["env_config"])
+    if fleet is not None and "n_max" not in options:
+        env["n_max"] = max(int(env["n_max"]), int(fleet))
     for key in ("delta_obs", "n_max"):
         if key in options:
             env[key] = options.pop(key)
+    if shape is not None:
+        env["shape"] = shape
     if env["n_max"] < 2:
         raise PolicyError(f"{spec}: n_max must be >= 2, got {env['n_max']}")
     if not env["delta_obs"] > 0:
@@ -118,8 +164,9 @@ def classical_policy(spec: str = NAME, env_config: dict | None = None):
     lo, hi = env.get("agents", (2, env["n_max"]))
     env["agents"] = [min(lo, env["n_max"]), min(hi, env["n_max"])]
     try:
-        model = ClassicalController(int(env["n_max"]), spacing=float(env.get("spacing", 1.0)), **options)
+        model = ClassicalController(int(env["n_max"]), spacing=float(env.get("spacing", 1.0)),
+                                    shape=env.get("shape", "default"), **options)
     except ValueError as exc:
         raise PolicyError(f"{spec}: {exc}") from None
-    return Policy(model.eval(), NAME, env, action_scale=1.0,
+    return Policy(model.eval(), NAME, env, action_scale=1.0, fleet_range=(2, model.n_max),
                   provenance={"controller": "classical", "spec": str(spec), "kp": model.kp, "kd": model.kd})

@@ -108,8 +108,10 @@ def model_from_dict(data: dict, path="policy"):
 class Policy:
     """A trained formation policy for inference: deterministic (Gaussian mean) actions."""
 
-    def __init__(self, model, algo: str, env_config: dict, action_scale: float, metrics=None, provenance=None):
+    def __init__(self, model, algo: str, env_config: dict, action_scale: float, metrics=None, provenance=None,
+                 fleet_range: tuple[int, int] | None = None):
         self.model, self.algo = model, algo
+        self._fleet_range = fleet_range
         self.env_config, self.metrics, self.provenance = env_config, metrics or {}, provenance or {}
         self.n_max = model.n_max
         self.delta_obs = float(env_config.get("delta_obs", 3.0))
@@ -123,7 +125,10 @@ class Policy:
     @property
     def fleet_range(self) -> tuple[int, int]:
         """``(fewest, most)`` drones the policy was trained for: its env config's ``agents`` (n, or
-        [lo, hi] for a distilled student), else 1 to ``n_max``."""
+        [lo, hi] for a distilled student), else 1 to ``n_max``; a controller that was not trained
+        (the classical one) says its own."""
+        if self._fleet_range is not None:
+            return self._fleet_range
         agents = self.env_config.get("agents")
         if isinstance(agents, (list, tuple)) and len(agents) == 2:
             return int(agents[0]), int(agents[1])
@@ -191,18 +196,33 @@ def bundled_policy_path(name: str = "bundled") -> Path:
     return path
 
 
-def load_policy(path) -> Policy:
+def load_policy(path, shape: str | None = None, fleet: int | None = None) -> Policy:
     """Load a policy (or the policy inside a training checkpoint); ``PolicyError`` if it is not one.
     ``"bundled"`` loads the policy shipped with the package (``bundled_policy_path``);
     ``"classical"`` (with options, ``"classical:kp=2"``) builds the classical controller
-    (``consdecaf.controllers``), which has no file."""
-    from consdecaf.controllers import classical_policy, is_classical
+    (``consdecaf.controllers``), which has no file.
 
+    ``shape`` (``consdecaf.formations.SHAPES``) flies another formation than the file's: the
+    scenario's ``shape`` and the shape the model's slot or match hint points at. A learned policy
+    keeps its weights, trained on its own shape (``"default"`` for every shipped file), so only a
+    hint tells it about the new one. ``fleet``: the swarm size it will fly; the classical
+    controller gets at least that many agent slots (its map holds one row per drone)."""
+    from consdecaf.controllers import classical_policy, is_classical
+    from consdecaf.formations import check_shape
+
+    if shape is not None:
+        try:
+            check_shape(shape)
+        except ValueError as exc:
+            raise PolicyError(str(exc)) from None
     if is_classical(path):
-        return classical_policy(str(path))
+        return classical_policy(str(path), shape=shape, fleet=fleet)
     if str(path) == "bundled":
         path = bundled_policy_path()
     data = read_policy_file(path)
+    if shape is not None:
+        data = {**data, "env_config": {**data["env_config"], "shape": shape},
+                "model_config": {**data["model_config"], "slot_shape": shape}}
     try:
         model = model_from_dict(data, path)
     except (KeyError, TypeError, ValueError) as exc:

@@ -73,6 +73,14 @@ def test_fleet_size_outside_the_trained_range(tmp_path):
     _one_line_error(r, "--connect names 9 drones", "trained for 5 to 8")
 
 
+def test_fly_overlapping_port_ranges_and_an_unknown_shape(tmp_path):
+    """64 drones from PX4's default ports would bind 14580.. and talk to 14540..14603: refused."""
+    r = consdecaf("fly", "--policy", "classical", "--drones", 64, "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "these ranges overlap", "--base-port")
+    r = consdecaf("fly", "--policy", "classical", "--shape", "star", "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "unknown formation shape 'star'")
+
+
 def test_fly_negative_guard(tmp_path):
     r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--guard", "-1", "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "--guard must be a distance >= 0")

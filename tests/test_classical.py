@@ -44,6 +44,51 @@ def test_without_the_map_the_classical_controller_counts_only_what_it_sees_and_f
     assert on["success_rate"] == 1.0 and off["success_rate"] < 0.5, (on, off)
 
 
+def test_drones_that_see_different_parts_of_the_swarm_still_pick_distinct_points():
+    """16 drones at rest scattered over 5 m around the destination, delta_obs 3 m: each sees only
+    part of the swarm. Once the maps have flooded, every drone matches the whole map, so the 16
+    points are distinct; matching only what each one sees (the match hint of the learned
+    policies, the classical controller before) gives two drones one point (the cause of 4 of 50
+    episodes at n = 16 ending unformed, docs/classical.md)."""
+    from consdecaf.controllers import ClassicalController
+    from consdecaf.models.base import FormationModel
+    from consdecaf.observation import build_observation
+
+    model = ClassicalController(16)
+    dest = torch.tensor([0.0, 10.0])
+    pos = dest + (torch.rand(1, 16, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1) * 2.5
+    vel, active = torch.zeros_like(pos), torch.ones(1, 16, dtype=torch.bool)
+    message = None
+    for _ in range(16):  # the map floods one hop per step
+        obs = build_observation(pos, vel, active, dest, 3.0, 16, messages=message)
+        _, message, _, _ = model(obs)
+    obs = build_observation(pos, vel, active, dest, 3.0, 16, messages=message)
+    assert obs.visible.sum(-1).max() < 15  # nobody sees everyone, every map counts 16
+    assert torch.all(model._relayed(obs)[1] == 16)
+    model._relay_cache = None
+    on_map = model.own_point(obs)
+    model._relay_cache = None
+    seen_only = FormationModel.own_point(model, obs)
+    model._relay_cache = None
+    assert len(torch.unique(on_map[0], dim=0)) == 16
+    assert len(torch.unique(seen_only[0], dim=0)) < 16
+    ring = formation(16)  # and the points are the formation's (relative to the destination)
+    assert torch.cdist(on_map[0], ring).min(-1).values.max() < 1e-5
+
+
+def test_classical_flies_any_swarm_size_and_shape():
+    policy = load_policy("classical", shape="grid", fleet=24)
+    assert policy.n_max == 24 and policy.fleet_range == (2, 24) and policy.env_config["shape"] == "grid"
+    assert load_policy("classical:n_max=12", fleet=24).n_max == 12  # an explicit n_max wins
+    assert load_policy("classical").fleet_range == (2, 16)
+    policy = load_policy("classical", shape="grid")
+    env = EnvConfig(**{**policy.env_config, "episode_length": 110}).for_swarm(10)
+    result = evaluate(policy.model, env, policy.action_scale, episodes=1, agents=10)
+    assert result["success_rate"] == 1.0 and result["final_hd"] < 0.15, result  # the 10-grid, by the env's metric
+    with pytest.raises(PolicyError, match="unknown formation shape"):
+        load_policy("classical", shape="star")
+
+
 def test_a_drone_beyond_delta_obs_is_counted_through_the_relay():
     """Three drones in a line 1.5 m apart, delta_obs 2 m: drone 0 never sees drone 2, yet after two
     hops of messages (what the bridge's link carries) drone 2 is on its map and it steers to

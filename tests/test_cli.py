@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from consdecaf.cli import _glue_negative_lists, build_parser, main
 
 
@@ -42,6 +44,27 @@ def test_formations_plot(tmp_path, capsys):
     assert main(["formations", "--plot", str(path)]) == 0
     assert path.stat().st_size > 1000
     assert "wedge" in capsys.readouterr().out
+
+
+def test_formations_shapes_and_sizes_up_to_64(tmp_path, capsys):
+    path = tmp_path / "grid.png"
+    assert main(["formations", "--shape", "grid,wedge", "--sizes", "9,64", "--plot", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "n=64 64-grid" in out and "n=9 9-wedge" in out and path.stat().st_size > 1000
+    assert main(["formations", "--shape", "star"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown formation shape 'star'" in err[0]
+
+
+def test_eval_classical_beyond_eight_drones_scales_the_scenario_and_takes_a_shape(capsys):
+    assert main(["eval", "classical", "--agents", "9", "--shape", "wedge", "--episodes", "1",
+                 "--episode-length", "5", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["shape"] == "wedge" and result["agents"] == 9
+    assert result["spawn_half_width_m"] == pytest.approx(2.0 * (9 / 8) ** 0.5) and result["episode_length"] == 5
+    assert main(["eval", "classical", "--agents", "9", "--episodes", "1", "--episode-length", "3",
+                 "--spawn-half-width", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["spawn_half_width_m"] == 2.0
 
 
 def test_formations_bad_size_is_one_line(capsys):

@@ -390,3 +390,32 @@ def test_evaluation_ignores_spawn_dropout():
     a = evaluate(model, EnvConfig(agents=5, episode_length=5), 1.0, episodes=4, seed=1)
     b = evaluate(model, EnvConfig(agents=5, episode_length=5, spawn_dropout=1.0), 1.0, episodes=4, seed=1)
     assert a == b
+
+
+def test_for_swarm_keeps_small_swarms_and_grows_room_and_time_beyond_eight():
+    from training.env import SCALE_FROM, swarm_scale
+    from consdecaf.formations import formation_radius
+
+    base = EnvConfig(n_max=64, agents=(5, 8), spawn_half_width=2.0, episode_length=200, speed_limit=2.0)
+    for n in (2, 5, SCALE_FROM):  # unchanged up to 8 drones, but for the agent count
+        small = base.for_swarm(n)
+        assert small.agents == (n, n) and (small.spawn_half_width, small.episode_length) == (2.0, 200)
+    big = base.for_swarm(32)
+    assert big.spawn_half_width == pytest.approx(4.0)  # 32 drones in 64 m^2: 8 drones' density in 16 m^2
+    farther = 2.0 * math.sqrt(2.0) + formation_radius(32) - formation_radius(8)
+    assert big.episode_length == 200 + math.ceil(2 * farther / 2.0 / 0.1 - 1e-9)
+    assert swarm_scale(base, 32) == (pytest.approx(4.0), pytest.approx(2 * farther / 2.0))
+    # a shape that grows faster needs more time; n_max grows to hold the swarm
+    assert EnvConfig(shape="line", n_max=8).for_swarm(32).episode_length > EnvConfig(shape="grid", n_max=8).for_swarm(32).episode_length
+    assert EnvConfig(n_max=8).for_swarm(20).n_max == 20
+
+
+@pytest.mark.parametrize("shape", ["grid", "wedge"])
+def test_env_scores_the_configured_shape(shape):
+    env = FormationEnv(EnvConfig(n_max=20, agents=(20, 20), shape=shape), num_envs=2, seed=0)
+    target = formation(20, shape=shape)
+    env.reset(positions=(target + torch.tensor([3.0, 4.0])).expand(2, 20, 2))
+    metric, hd, _, _ = env.formation_metrics()
+    assert torch.all(hd < 1e-5)
+    env.reset(positions=(formation(20) + torch.tensor([3.0, 4.0])).expand(2, 20, 2))  # the ring is not it
+    assert torch.all(env.formation_metrics()[1] > 0.5)

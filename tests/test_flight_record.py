@@ -121,3 +121,12 @@ def test_recorded_flight_recoveries_start_after_each_drop_out():
             for k, (td, _) in enumerate(drops)]
     jumped = [k for k, (td, _) in enumerate(drops) if hd[t > td][0] >= TOL]
     assert any(olds[k] == 0.0 and got[k]["recovery_s"] != 0.0 for k in jumped), (olds, got)
+
+
+def test_the_flight_record_scores_the_mission_shape():
+    grid = formation(12, shape="grid").numpy() + np.array([0.0, 10.0])
+    xyz = np.c_[grid, np.full(12, 2.0)]
+    on = FlightRecord(12, (0.0, 10.0), formed_tol=TOL, arrive_tol=0.5, delta_safe=0.3, shape="grid")
+    off = FlightRecord(12, (0.0, 10.0), formed_tol=TOL, arrive_tol=0.5, delta_safe=0.3)  # the 12-ring
+    assert on.sample(0.0, xyz, np.ones(12, bool))["hd"] < 1e-5
+    assert off.sample(0.0, xyz, np.ones(12, bool))["hd"] > 0.5

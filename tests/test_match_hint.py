@@ -138,3 +138,19 @@ def test_in_the_centroid_frame_a_formed_swarm_anywhere_needs_no_correction():
     assert torch.allclose(_points(at_destination, obs) + torch.tensor([1.5, -0.7]), pos - DEST, atol=1e-5)
     with pytest.raises(ValueError, match="match_frame"):
         build_model("mappo", 8, ModelConfig(match_hint=True, match_frame="world"))
+
+
+def test_a_shipped_policy_loads_unchanged_and_takes_another_shape_through_its_hint():
+    """No shape given: the file's own (every shipped file predates shapes and reads as "default");
+    a shape given: the scenario and the hint's points change, the weights do not."""
+    from consdecaf.formations import formation_table
+    from consdecaf.policy import bundled_policy_path, load_policy
+
+    path = bundled_policy_path("consmac_n7_ce1.pt")
+    plain, same, grid = load_policy(path), load_policy(path, shape="default"), load_policy(path, shape="grid")
+    assert plain.model.config.match_hint and plain.model.config.slot_shape == "default"
+    assert plain.env_config.get("shape", "default") == "default" and grid.env_config["shape"] == "grid"
+    assert torch.equal(plain.model.match_targets, same.model.match_targets)
+    assert torch.equal(grid.model.match_targets, formation_table(plain.n_max, shape="grid")[0])
+    for a, b in zip(plain.model.state_dict().values(), grid.model.state_dict().values()):
+        assert torch.equal(a, b)

@@ -80,6 +80,9 @@ class TrainConfig:
         if (self.model.slot_hint or self.model.match_hint) and self.model.slot_spacing != self.env.spacing:
             raise ConfigError(f"model.slot_spacing ({self.model.slot_spacing}) must equal env.spacing "
                               f"({self.env.spacing}): the hint would point at the wrong formation")
+        if (self.model.slot_hint or self.model.match_hint) and self.model.slot_shape != self.env.shape:
+            raise ConfigError(f"model.slot_shape ({self.model.slot_shape!r}) must equal env.shape "
+                              f"({self.env.shape!r}): the hint would point at the wrong formation")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
             raise ConfigError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
 

@@ -45,6 +45,7 @@ class EnvConfig:
     spawn_half_width: float = 2.0  #: initial positions uniform in [-w, w]² (m), Table I
     destination: tuple[float, float] = (0.0, 10.0)  #: Δ_p (m), Table I
     spacing: float = 1.0  #: formation slot spacing (m)
+    shape: str = "default"  #: formation shape (``consdecaf.formations.SHAPES``): "default" (5-8 named, a ring otherwise), "ring"/"circle", "grid", "wedge", "line"
     delta_obs: float = 3.0  #: observation and communication range (m)
     delta_safe: float = 0.3  #: collision distance (m), eq. (3)
     omega_1: float = 0.9  #: formation lag ω1, eq. (1)
@@ -83,6 +84,9 @@ class EnvConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
+        from consdecaf.formations import check_shape
+
+        check_shape(self.shape)
         if self.hd_reduce not in ("max", "mean"):
             raise ValueError(f"hd_reduce must be 'max' or 'mean', got {self.hd_reduce!r}")
         if self.metric not in ("hd", "ptp"):
@@ -110,6 +114,38 @@ class EnvConfig:
             raise ValueError(f"spawn_dropout must be a fraction in [0, 1], got {self.spawn_dropout!r}")
         if not 2 <= self.dropout_floor:
             raise ValueError(f"dropout_floor must be >= 2, got {self.dropout_floor}")
+
+    def for_swarm(self, n: int) -> "EnvConfig":
+        """This scenario for swarms of exactly ``n`` drones (``n_max`` raised to ``n`` if needed).
+
+        Up to ``SCALE_FROM`` (8) drones nothing else changes. A larger swarm needs more room and
+        more time, by one rule (docs/formations.md): the spawn square grows so that it holds as many
+        drones per square metre as 8 in the Table I square, ``spawn_half_width x sqrt(n / 8)``, and
+        the episode grows by twice the time to fly, at ``speed_limit``, the extra distance from the
+        farthest spawn corner to the farthest slot: the growth of the spawn's half-diagonal plus
+        the growth of the formation's radius over the same shape's at 8 drones (twice: to
+        accelerate, brake and go round one another)."""
+        half, extra_s = swarm_scale(self, n)
+        return EnvConfig(**{**asdict(self), "agents": (n, n), "n_max": max(self.n_max, n),
+                            "spawn_half_width": half,
+                            "episode_length": self.episode_length + math.ceil(extra_s / self.dt - 1e-9)})
+
+
+SCALE_FROM = 8  #: the largest swarm of the Table I scenario; ``EnvConfig.for_swarm`` scales beyond it
+
+
+def swarm_scale(config: EnvConfig, n: int) -> tuple[float, float]:
+    """``(spawn_half_width (m), extra seconds)`` for ``n`` drones in the scenario ``config``: the
+    rule of ``EnvConfig.for_swarm``, for callers that place their own drones (``consdecaf fly``)."""
+    from consdecaf.formations import formation_radius
+
+    if n <= SCALE_FROM:
+        return float(config.spawn_half_width), 0.0
+    half = config.spawn_half_width * math.sqrt(n / SCALE_FROM)
+    farther = (half - config.spawn_half_width) * math.sqrt(2.0) + max(
+        0.0, formation_radius(n, config.spacing, config.shape)
+        - formation_radius(SCALE_FROM, config.spacing, config.shape))
+    return half, 2.0 * farther / config.speed_limit
 
 
 @dataclass
@@ -147,7 +183,8 @@ class FormationEnv:
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed if seed is not None else torch.seed())
         self.destination = torch.tensor(config.destination, device=self.device)
-        self.targets, self.target_valid = formation_table(config.n_max, config.spacing, device=self.device)
+        self.targets, self.target_valid = formation_table(config.n_max, config.spacing, device=self.device,
+                                                              shape=config.shape)
         self._arange = torch.arange(config.n_max, device=self.device)
         # torch.compile fuses the step into a few C++ kernels (needs a C++ compiler; the first
         # step of each batch size compiles for ~20 s). Off by default; the benchmark measures both.

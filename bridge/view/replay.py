@@ -21,7 +21,8 @@ from ..flightlog import read_log
 from .snapshot import snapshot
 
 # mission values of flights logged before summary.json carried them (the training defaults)
-DEFAULTS = {"destination": [0.0, 10.0], "spacing_m": 1.0, "formed_tol_m": 0.15, "link_range_m": 3.0}
+DEFAULTS = {"destination": [0.0, 10.0], "spacing_m": 1.0, "shape": "default", "formed_tol_m": 0.15,
+            "link_range_m": 3.0}
 
 
 class NotAFlightLog(ValueError):
@@ -105,7 +106,7 @@ def load_flight(folder) -> dict:
         per = [log.at(float(t[k])) for log in logs]
         links = _links(last, alive, [p["neighbours"] for p in per], rng)
         frames.append(snapshot(
-            tr, last, alive, destination=mission["destination"], spacing=mission["spacing_m"],
+            tr, last, alive, destination=mission["destination"], spacing=mission["spacing_m"], shape=mission["shape"],
             formed_tol=mission["formed_tol_m"], hd=float(hd[k]), distance=float(dist[k]),
             drops=[x for x in drops if x["t"] <= tr + 1e-6],
             velocities=np.array([p["v"] for p in per], float),

@@ -27,10 +27,10 @@ import numpy as np
 
 
 @lru_cache(maxsize=None)
-def _shape(n: int, spacing: float) -> np.ndarray:
+def _shape(n: int, spacing: float, shape: str = "default") -> np.ndarray:
     from consdecaf.formations import formation
 
-    return formation(n, spacing).double().numpy()
+    return formation(n, spacing, shape=shape).double().numpy()
 
 
 def _num(x, digits: int = 3):
@@ -49,7 +49,7 @@ def status_words(hd: float, formed_tol: float, drops: list, t: float) -> tuple[s
 
 def snapshot(t: float, positions: np.ndarray, alive: np.ndarray, *, destination, spacing: float,
              formed_tol: float, hd: float, distance: float, drops: list, velocities=None,
-             states=None, modes=None, latency_ms=None, neighbours=None, links=()) -> dict:
+             states=None, modes=None, latency_ms=None, neighbours=None, links=(), shape: str = "default") -> dict:
     """One snapshot (see the module docstring).
 
     ``positions``: ``(n, 3)``, the last known position of every drone; ``alive``: ``(n,)`` bool,
@@ -62,7 +62,7 @@ def snapshot(t: float, positions: np.ndarray, alive: np.ndarray, *, destination,
     vel = np.zeros((n, 2)) if velocities is None else np.asarray(velocities, float)[:, :2]
     live = positions[alive & np.isfinite(positions[:, 0])]
     centroid = live[:, :2].mean(axis=0) if len(live) else np.full(2, np.nan)
-    targets = (_shape(len(live), float(spacing)) + centroid).round(3).tolist() if len(live) >= 2 else []
+    targets = (_shape(len(live), float(spacing), shape) + centroid).round(3).tolist() if len(live) >= 2 else []
     drones = []
     for i in range(n):
         drones.append({"id": i, "p": [_num(x, 3) for x in positions[i]], "v": [_num(x, 3) for x in vel[i]],
@@ -107,7 +107,7 @@ def live_snapshot(fleet, status: dict) -> dict:
         modes.append(fl.mode_name(a.vehicle.telemetry.custom_mode) if fl is not None else None)
     drops = [{"t": round(d["t"] - t0, 2), "drone": d["drone"], "reason": d["reason"]} for d in rec.drops]
     return snapshot(status["t_rel"], positions, alive, destination=rec.destination, spacing=rec.spacing,
-                    formed_tol=rec.formed_tol, hd=status["hd"], distance=status["distance"], drops=drops,
+                    shape=rec.shape, formed_tol=rec.formed_tol, hd=status["hd"], distance=status["distance"], drops=drops,
                     velocities=velocities, states=[a.state for a in agents], modes=modes,
                     latency_ms=[1e3 * a.latencies[-1] if a.latencies and alive[k] else None
                                 for k, a in enumerate(agents)],
@@ -134,4 +134,4 @@ def record_history(fleet, max_frames: int = 600):
         drops = [{"t": round(d["t"] - t0, 2), "drone": d["drone"], "reason": d["reason"]}
                  for d in rec.drops if d["t"] <= rec.t[k]]
         yield snapshot(rec.t[k] - t0, last, alive, destination=rec.destination, spacing=rec.spacing,
-                       formed_tol=rec.formed_tol, hd=rec.hd[k], distance=rec.dist[k], drops=drops)
+                       shape=rec.shape, formed_tol=rec.formed_tol, hd=rec.hd[k], distance=rec.dist[k], drops=drops)

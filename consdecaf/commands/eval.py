@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 from consdecaf.cli import CliError
+from consdecaf.formations import SHAPES
 
 ROWS = (("return", "mean return", "{:.1f}"), ("success_rate", "success rate", "{:.0%}"),
         ("formed_rate", "formed at some step", "{:.0%}"), ("time_to_form_s", "time to form (s)", "{:.1f}"),
@@ -21,13 +23,21 @@ def register(sub) -> None:
     parser.add_argument("checkpoint", metavar="CKPT", help="policy file (policy.pt, best.pt), a run directory, or 'classical[:OPTIONS]' "
                         "(the classical controller, consdecaf.controllers)")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default 50, paper protocol)")
-    parser.add_argument("--agents", type=int, default=None, help="active agents (default: the training range)")
+    parser.add_argument("--agents", type=int, default=None,
+                        help="active agents (default: the training range); beyond 8 the spawn square and the episode "
+                             "grow with the swarm (EnvConfig.for_swarm, docs/formations.md)")
+    parser.add_argument("--shape", default=None, choices=SHAPES,
+                        help="formation shape (default: the policy's, 'default' for every shipped one: 5-8 named, "
+                             "a ring otherwise; docs/formations.md)")
     parser.add_argument("--delta-obs", type=float, default=None, help="override the observation range (m)")
     parser.add_argument("--episode-length", type=int, default=None, metavar="STEPS",
                         help="override the episode length (steps of dt), e.g. to see whether the swarm holds "
                              "at the destination after it arrives")
     parser.add_argument("--accel-lag", type=float, default=None, metavar="S",
                         help="override the acceleration lag time constant (s), e.g. 0.15 as the simulator's cascade")
+    parser.add_argument("--spawn-half-width", type=float, default=None, metavar="M",
+                        help="override the spawn square's half width (m); with --episode-length, what the "
+                             "command line says wins over --agents' scaling")
     parser.add_argument("--seed", type=int, default=12345, help="evaluation seed (default 12345)")
     parser.add_argument("--guard", type=float, default=0.0, metavar="R",
                         help="apply the separation guard (consdecaf.safety) keeping R metres to every "
@@ -50,22 +60,22 @@ def _run(args) -> int:
     if args.episodes < 1:
         raise CliError(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        policy = load_policy(path)
+        policy = load_policy(path, shape=args.shape, fleet=args.agents)
     except PolicyError as exc:
         raise CliError(str(exc)) from None
     env = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.env_config.items()}
-    if args.delta_obs is not None:
-        env["delta_obs"] = args.delta_obs
-    if args.episode_length is not None:
-        if args.episode_length < 1:
-            raise CliError(f"--episode-length must be >= 1, got {args.episode_length}")
-        env["episode_length"] = args.episode_length
-    if args.accel_lag is not None:
-        env["accel_lag"] = args.accel_lag
+    if args.episode_length is not None and args.episode_length < 1:
+        raise CliError(f"--episode-length must be >= 1, got {args.episode_length}")
     if args.agents is not None and not 2 <= args.agents <= env["n_max"]:
         raise CliError(f"--agents must be between 2 and the policy's n_max={env['n_max']}, got {args.agents}")
+    overrides = {k: v for k, v in (("delta_obs", args.delta_obs), ("episode_length", args.episode_length),
+                                   ("accel_lag", args.accel_lag), ("spawn_half_width", args.spawn_half_width))
+                 if v is not None}
     try:
         env_config = EnvConfig(**env)
+        if args.agents is not None:
+            env_config = env_config.for_swarm(args.agents)
+        env_config = replace(env_config, **overrides)  # what the command line says wins over the rule
     except (TypeError, ValueError) as exc:
         raise CliError(f"{path}: unusable environment config in the policy ({exc})") from None
     from consdecaf.safety import guard_option
@@ -76,11 +86,14 @@ def _run(args) -> int:
     result["policy"] = str(path)
     result["guard_m"] = args.guard
     result["algo"] = policy.algo
+    result.update(shape=env_config.shape, spawn_half_width_m=env_config.spawn_half_width,
+                  episode_length=env_config.episode_length)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(f"{path}  ({policy.algo}, agents {result['agents']}, delta_obs {env_config.delta_obs:g} m, "
-          f"{args.episodes} episodes of {env_config.episode_length} steps{f', guard {args.guard:g} m' if guard else ''})")
+    print(f"{path}  ({policy.algo}, agents {result['agents']}, shape {env_config.shape}, delta_obs "
+          f"{env_config.delta_obs:g} m, spawn ±{env_config.spawn_half_width:.2f} m, {args.episodes} episodes of "
+          f"{env_config.episode_length} steps{f', guard {args.guard:g} m' if guard else ''})")
     for key, label, fmt in ROWS:
         value = result[key]
         print(f"  {label:<32} {'-' if isinstance(value, float) and math.isnan(value) else fmt.format(value)}")

@@ -43,6 +43,10 @@ def add_link_key_arguments(g) -> None:
 def add_vehicle_arguments(p) -> None:
     p.add_argument("--policy", default=None, metavar="PATH",
                    help="policy file, or 'classical[:OPTIONS]' for the classical controller (default: the bundled one)")
+    p.add_argument("--shape", default=None, metavar="SHAPE",
+                   help="formation shape: default (5-8 named, a ring otherwise), ring/circle, grid, wedge, line "
+                        "(default: the policy's; docs/formations.md). A learned policy flies what it was trained on; "
+                        "only its match or slot hint, and the classical controller, follow the shape")
     p.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink",
                    help="MAVLink client library (default pymavlink)")
     p.add_argument("--speedup", type=float, default=1.0,
@@ -95,7 +99,9 @@ def register(sub) -> None:
     p.add_argument("--inject-decision-delay", type=float, default=0.0, help=argparse.SUPPRESS)  # stress tests
     p.add_argument("--kill", action="append", default=[], metavar="DRONE@SECONDS",
                    help="simulator fault: kill a drone at a simulated time (repeatable)")
-    p.add_argument("--max-time", type=float, default=0.0, help="formation flight limit, vehicle s (default: drops + 30 s)")
+    p.add_argument("--max-time", type=float, default=0.0,
+                   help="formation flight limit, vehicle s (default: drops + 30 s, and beyond 8 drones "
+                        "EnvConfig.for_swarm's extra time)")
     p.add_argument("--seed", type=int, default=0, help="start positions and drop order (default 0)")
     p.add_argument("--out", default=None, help="output folder (default runs/fly-<timestamp>/)")
     p.add_argument("--no-plot", action="store_true", help="skip trajectories.png")
@@ -189,14 +195,18 @@ def check_fleet_size(n: int, policy, what: str) -> None:
 
 
 def load(args):
-    """``(policy_factory, path)``; CliError for a missing or bad file."""
+    """``(policy_factory, path)``; CliError for a missing or bad file. The classical controller
+    gets an agent slot for every drone of ``--drones`` (``load_policy``'s ``fleet``)."""
     from consdecaf.cli import CliError
     from consdecaf.policy import PolicyError, bundled_policy_path, load_policy
     from consdecaf.safety import guard_option
 
+    fleet = None
+    if hasattr(args, "drones"):   # consdecaf fly (consdecaf agent flies one drone of a swarm it cannot count)
+        fleet = len(connect_urls(args.connect)) if args.connect else args.drones
     try:
         path = Path(args.policy) if args.policy and args.policy != "bundled" else bundled_policy_path()
-        load_policy(path)
+        load_policy(path, shape=args.shape, fleet=fleet)
     except PolicyError as exc:
         raise CliError(str(exc)) from None
     if args.guard < 0:
@@ -204,15 +214,17 @@ def load(args):
     guard = guard_option(args.guard)  # stateless: every drone's policy may share it
 
     def factory():
-        policy = load_policy(path)
+        policy = load_policy(path, shape=args.shape, fleet=fleet)
         policy.guard = guard
         return policy
 
     return factory, path
 
 
-def fence_from_args(args):
-    """None (off), a Fence, or a function of (start positions, destination) for 'auto' / 'R'."""
+def fence_from_args(args, reach=None):
+    """None (off), a Fence, or a function of (start positions, destination) for 'auto' / 'R'.
+    ``reach(n)``: how far (m) the formation of n drones reaches from its centre; 'auto' adds it to
+    the margin, so that every slot at the destination lies inside the fence."""
     from consdecaf.cli import CliError
     from bridge.fence import Fence
 
@@ -227,7 +239,11 @@ def fence_from_args(args):
             raise ValueError(f"--fence-margin must be >= 0, got {args.fence_margin:g}")
         if text == "auto":
             Fence((0.0, 0.0), 1.0, ceiling)   # validate the ceiling now
-            return lambda starts, dest: Fence.around([*starts, dest], args.fence_margin, ceiling)
+            def auto(starts, dest):
+                slots = reach(len(starts)) if reach is not None and len(starts) >= 2 else 0.0
+                return Fence.around([*starts, dest], args.fence_margin + slots, ceiling)
+
+            return auto
         values = [float(v) for v in text.split(",")]
         if len(values) == 1:
             Fence((0.0, 0.0), values[0], ceiling)
@@ -265,8 +281,18 @@ def sustainable_speedup(cost_s: float, n: int, dt: float, share: float = 0.5) ->
     return share * dt / max(n * cost_s, 1e-9)
 
 
+def scenario_of(policy):
+    """The policy's scenario as a ``training.env.EnvConfig``."""
+    from training.env import EnvConfig
+
+    env = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.env_config.items()}
+    known = set(EnvConfig.__dataclass_fields__)
+    return EnvConfig(**{k: v for k, v in env.items() if k in known})
+
+
 def start_positions(n: int, seed: int, half_width: float = 2.0, min_sep: float = 0.6):
-    """Homes uniform in [-w, w]² (the training spawn), at least ``min_sep`` apart."""
+    """Homes uniform in [-w, w]² (the training spawn), at least ``min_sep`` apart; ``half_width``
+    grows with the swarm beyond 8 drones as in ``EnvConfig.for_swarm`` (``swarm_scale``)."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
@@ -293,6 +319,9 @@ def run(args) -> int:
     from bridge.sim_process import SimProcess, SimProcessError
     from bridge.vehicle import VehicleError
 
+    from consdecaf.formations import formation_radius
+    from training.env import swarm_scale
+
     torch.set_num_threads(1)
     if args.speedup <= 0:
         raise CliError("--speedup must be > 0 (the bridge paces itself on vehicle time)")
@@ -307,10 +336,13 @@ def run(args) -> int:
     factory, path = load(args)
     view = view_server(args)
     policy = factory()
-    fence = fence_from_args(args)
+    scenario = scenario_of(policy)
+    fence = fence_from_args(args, reach=lambda n: formation_radius(n, scenario.spacing, scenario.shape))
     key = signing_key(args)
     lkey = link_key(args)
-    n_drones = len([u for u in args.connect.split(",") if u.strip()]) if args.connect else args.drones
+    n_drones = len(connect_urls(args.connect)) if args.connect else args.drones
+    # the fleet size first: whether this machine keeps up with it is the next question
+    check_fleet_size(n_drones, policy, "--connect names" if args.connect else "--drones asks for")
     dt = float(policy.env_config.get("dt", 0.1))
     cost = decision_cost_s(factory(), max(n_drones, 2))
     keeps = sustainable_speedup(cost, n_drones, dt)
@@ -324,9 +356,11 @@ def run(args) -> int:
     home = origin(args)
     if args.connect:
         urls = connect_urls(args.connect)
-        check_fleet_size(len(urls), policy, "--connect names")
     else:
-        check_fleet_size(args.drones, policy, "--drones asks for")
+        if abs(args.base_port - args.client_port) < args.drones:
+            raise CliError(f"{args.drones} drones need {args.drones} ports from --base-port {args.base_port} and "
+                           f"from --client-port {args.client_port}, and these ranges overlap: move one, e.g. "
+                           f"--base-port {args.client_port + args.drones + 40}")
         kills = []
         for k in args.kill:
             try:
@@ -336,7 +370,8 @@ def run(args) -> int:
                 raise CliError(f"--kill expects DRONE@SECONDS, got {k!r}") from None
         extra = ["--lockstep", "--lockstep-timeout", f"{args.lockstep_timeout:g}"] if lockstep else []
         sim = SimProcess(args.drones, args.speedup, args.autopilot, args.base_port, args.client_port,
-                         homes=start_positions(args.drones, args.seed), signing_key=args.signing_key,
+                         homes=start_positions(args.drones, args.seed, swarm_scale(scenario, args.drones)[0]),
+                         signing_key=args.signing_key,
                          kills=kills, seed=args.seed, extra=extra)
         try:
             sim.start()
@@ -347,11 +382,12 @@ def run(args) -> int:
             from bridge.frames import GeodeticOrigin
             home = GeodeticOrigin(*sim.ready["origin"])
     mission = MissionConfig(drop_every=args.drop_every, drop_floor=args.drop_floor, max_time_s=args.max_time,
+                            form_time_s=30.0 + swarm_scale(scenario, len(urls))[1],
                             seed=args.seed, connect_timeout=args.connect_timeout,
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
     pace = (f"lockstep at most {args.speedup:g}x (this machine: about {min(keeps, args.speedup):.1f}x)" if lockstep
             else f"free-running {args.speedup:g}x")
-    print(f"fly: {len(urls)} drones, policy {path}, link {args.link} ({link_words(lkey)}), backend {args.backend}, "
+    print(f"fly: {len(urls)} drones, policy {path}, shape {scenario.shape}, link {args.link} ({link_words(lkey)}), backend {args.backend}, "
           f"{pace}, guard {f'{args.guard:g} m' if args.guard else 'off'}, fence {args.fence}, logs in {out}/",
           flush=True)
     progress = None if args.quiet else progress_printer(sys.stdout)

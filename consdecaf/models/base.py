@@ -37,6 +37,7 @@ class ModelConfig:
     match_hint: bool = False  #: like ``slot_hint``, but the own point is the drone's partner in the min-sum matching of itself and its visible neighbours to the formation's points at the destination (``matched_point``), computed by each drone from its own view, for the swarm size it estimates (``_swarm_size``: with ``relay_map`` the ids on its map; ``relay_rank``'s relayed size overcounts a moving swarm); a deviation from the paper, see docs/training.md
     match_frame: str = "destination"  #: where ``match_hint`` places the formation: "destination" (at the destination) or "centroid" (at the centroid of the drones the drone knows of: itself and its visible neighbours, the frame the Hausdorff metric is measured in)
     slot_spacing: float = 1.0  #: formation spacing the slot or match hint assumes (must equal the env's spacing)
+    slot_shape: str = "default"  #: formation shape the slot or match hint assumes (``consdecaf.formations.SHAPES``; must equal the env's shape)
 
     def __post_init__(self):
         if self.match_frame not in ("destination", "centroid"):
@@ -96,11 +97,12 @@ class FormationModel(nn.Module):
                          + (n_max if self.local_rank_input else 0) + (2 * n_max if self.relay else 0)
                          + (SLOT_HINT_FEATURES if self.config.slot_hint or self.config.match_hint else 0))
         if self.config.slot_hint:
-            self.register_buffer("slot_table", slot_offsets(n_max, self.config.slot_spacing), persistent=False)
+            self.register_buffer("slot_table", slot_offsets(n_max, self.config.slot_spacing, self.config.slot_shape),
+                                 persistent=False)
         if self.config.match_hint:
             from consdecaf.formations import formation_table
 
-            targets, valid = formation_table(n_max, self.config.slot_spacing)
+            targets, valid = formation_table(n_max, self.config.slot_spacing, shape=self.config.slot_shape)
             self.register_buffer("match_targets", targets, persistent=False)
             self.register_buffer("match_valid", valid, persistent=False)
         self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
@@ -327,14 +329,14 @@ def local_rank(obs: Observation) -> torch.Tensor:
 SLOT_HINT_FEATURES = 4  # slot error scaled by 0.2 (coarse, the whole range) and clipped to 1 m (fine)
 
 
-def slot_offsets(n_max: int, spacing: float = 1.0) -> torch.Tensor:
+def slot_offsets(n_max: int, spacing: float = 1.0, shape: str = "default") -> torch.Tensor:
     """``(n_max + 1, n_max, 2)``: for a swarm of ``n`` drones, its formation's points (centroid at
     the origin) in the order x + 0.3 y of ``local_rank``, so the drone of rank ``k`` owns row
     ``[n, k]``; rows past ``n`` repeat the last point (a rank estimate can never exceed ``n - 1``,
     see ``relay_consensus``, but the local fallback of a drone that sees more than it should can)."""
     from consdecaf.formations import formation_table
 
-    targets, valid = formation_table(n_max, spacing)
+    targets, valid = formation_table(n_max, spacing, shape=shape)
     table = torch.zeros(n_max + 1, n_max, 2)  # a lone drone (n = 1) owns the origin
     for n in range(2, n_max + 1):
         points = targets[n][valid[n]]
