@@ -52,39 +52,47 @@ def _bare_step_ms(policy, repeats: int = 300) -> float:
     return 1e3 * float(np.median(times))
 
 
-def bench_fly(args) -> int:
-    import torch
-
+def measure_fly(path, n: int, speedup: float, seconds: float, base_port: int, client_port: int,
+                bare_ms: float | None = None) -> dict:
+    """Fly ``n`` simulated drones with the policy at ``path`` for ``seconds`` of formation flight
+    (free-running at ``speedup``, no drop-outs): per-decision latency and missed deadlines."""
     from consdecaf.policy import load_policy
     from .fleet import MissionConfig
     from .frames import GeodeticOrigin
     from .mission import fly
     from .sim_process import SimProcess
 
+    sim = SimProcess(n, speedup, base_port=base_port, client_port=client_port)
+    sim.start()
+    try:
+        urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
+        mission = MissionConfig(drop_every=0, max_time_s=seconds, connect_timeout=20,
+                                takeoff_timeout=60, land_timeout=60)
+        summary, fleet = asyncio.run(fly(lambda: load_policy(path, fleet=n), urls, speedup=speedup,
+                                         mission=mission, origin=GeodeticOrigin(*sim.ready["origin"])))
+    finally:
+        sim.stop()
+    lat = np.array([x for a in fleet.agents for x in a.latencies]) * 1e3
+    return {"drones": n, "speedup": speedup, "decisions": int(lat.size),
+            "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
+            "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
+            "missed_deadlines": int(sum(a.missed for a in fleet.agents)),
+            "deadline_ms": round(1e3 * fleet.dt / speedup, 1),
+            "bare_step_ms": None if bare_ms is None else round(bare_ms, 3),
+            "p50_over_bare": round(float(np.percentile(lat, 50)) / bare_ms, 2) if lat.size and bare_ms else None}
+
+
+def bench_fly(args) -> int:
+    import torch
+
+    from consdecaf.policy import load_policy
+
     torch.set_num_threads(1)
-    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         path = _policy_path(args, Path(tmp))
         bare = _bare_step_ms(load_policy(path))
-        for n in args.drones:
-            sim = SimProcess(n, args.speedup, base_port=args.base_port, client_port=args.client_port)
-            sim.start()
-            try:
-                urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
-                mission = MissionConfig(drop_every=0, max_time_s=args.seconds, connect_timeout=20,
-                                        takeoff_timeout=60, land_timeout=60)
-                summary, fleet = asyncio.run(fly(lambda: load_policy(path), urls, speedup=args.speedup,
-                                                 mission=mission, origin=GeodeticOrigin(*sim.ready["origin"])))
-            finally:
-                sim.stop()
-            lat = np.array([x for a in fleet.agents for x in a.latencies]) * 1e3
-            rows.append({"drones": n, "speedup": args.speedup, "decisions": int(lat.size),
-                         "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
-                         "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
-                         "missed_deadlines": int(sum(a.missed for a in fleet.agents)),
-                         "deadline_ms": round(1e3 * fleet.dt / args.speedup, 1),
-                         "bare_step_ms": round(bare, 3),
-                         "p50_over_bare": round(float(np.percentile(lat, 50)) / bare, 2) if lat.size else None})
+        rows = [measure_fly(path, n, args.speedup, args.seconds, args.base_port, args.client_port, bare)
+                for n in args.drones]
     if args.json:
         print(json.dumps({"policy": str(path), "results": rows}, indent=2))
         return 0

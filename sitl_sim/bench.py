@@ -108,37 +108,40 @@ def bench_mavlink(seconds: float, sim) -> float:
     return seconds / (time.perf_counter() - t0)
 
 
+def measure_sim(n: int, seconds: float, repeats: int = 3) -> dict:
+    """Real-time factors of ``n`` hovering drones, each layer ``repeats`` times (medians)."""
+    vehicle_base, client_base = _free_bases(n)
+    reader = subprocess.Popen([sys.executable, "-c", READER, str(client_base), str(n)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    reader.stdout.readline()
+    sim = _hovering(n, vehicle_base, client_base)
+    try:
+        raw = [bench_raw(n, seconds, sim) for _ in range(repeats)]
+        auto = [bench_autopilot(seconds, sim) for _ in range(repeats)]
+        sent0 = sum(e.mav.total_packets_sent for e in sim.endpoints)
+        full = [bench_mavlink(seconds, sim) for _ in range(repeats)]
+        sent = sum(e.mav.total_packets_sent for e in sim.endpoints) - sent0
+        flying = int((sim.physics.pos[:, 2] > 1.5).sum())
+    finally:
+        sim.close()
+        out, _ = reader.communicate("stop\n", timeout=10)
+    datagrams, nbytes = (int(v) for v in out.split())
+    row = {"drones": n, "physics_hz": 240, "sim_seconds": seconds, "repeats": repeats,
+           "rtf_raw_pybullet": statistics.median(raw), "rtf_autopilot": statistics.median(auto),
+           "rtf_mavlink": statistics.median(full), "rtf_mavlink_runs": full,
+           "mavlink_msgs_per_sim_s": sent / (seconds * repeats),
+           "client_datagrams": datagrams, "client_bytes": nbytes, "drones_flying": flying,
+           "ports": {"vehicle_base": vehicle_base, "client_base": client_base}}
+    row["autopilot_over_raw"] = row["rtf_autopilot"] / row["rtf_raw_pybullet"]
+    row["mavlink_over_autopilot"] = row["rtf_mavlink"] / row["rtf_autopilot"]
+    row["mavlink_over_raw"] = row["rtf_mavlink"] / row["rtf_raw_pybullet"]
+    return row
+
+
 def bench_sim(args) -> int:
     seconds = float(args.seconds)
     repeats = 3
-    rows = []
-    for n in args.drones:
-        vehicle_base, client_base = _free_bases(n)
-        reader = subprocess.Popen([sys.executable, "-c", READER, str(client_base), str(n)],
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        reader.stdout.readline()
-        sim = _hovering(n, vehicle_base, client_base)
-        try:
-            raw = [bench_raw(n, seconds, sim) for _ in range(repeats)]
-            auto = [bench_autopilot(seconds, sim) for _ in range(repeats)]
-            sent0 = sum(e.mav.total_packets_sent for e in sim.endpoints)
-            full = [bench_mavlink(seconds, sim) for _ in range(repeats)]
-            sent = sum(e.mav.total_packets_sent for e in sim.endpoints) - sent0
-            flying = int((sim.physics.pos[:, 2] > 1.5).sum())
-        finally:
-            sim.close()
-            out, _ = reader.communicate("stop\n", timeout=10)
-        datagrams, nbytes = (int(v) for v in out.split())
-        row = {"drones": n, "physics_hz": 240, "sim_seconds": seconds, "repeats": repeats,
-               "rtf_raw_pybullet": statistics.median(raw), "rtf_autopilot": statistics.median(auto),
-               "rtf_mavlink": statistics.median(full),
-               "mavlink_msgs_per_sim_s": sent / (seconds * repeats),
-               "client_datagrams": datagrams, "client_bytes": nbytes, "drones_flying": flying,
-               "ports": {"vehicle_base": vehicle_base, "client_base": client_base}}
-        row["autopilot_over_raw"] = row["rtf_autopilot"] / row["rtf_raw_pybullet"]
-        row["mavlink_over_autopilot"] = row["rtf_mavlink"] / row["rtf_autopilot"]
-        row["mavlink_over_raw"] = row["rtf_mavlink"] / row["rtf_raw_pybullet"]
-        rows.append(row)
+    rows = [measure_sim(n, seconds, repeats) for n in args.drones]
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
