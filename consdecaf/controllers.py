@@ -7,14 +7,15 @@ sees within ``delta_obs`` and their messages):
    position by id, flooded hop by hop), exactly what a ``relay_map`` policy sends; the swarm size
    ``n`` is the number of ids on its map;
 2. **matching** — its own point is its partner in the min-sum matching of every drone on its map
-   (at the positions the map holds; its own row is its own position now) to the points of
+   (at the positions the map holds, its own row as it sent it a period ago) to the points of
    ``formation(n)`` placed at the destination (``map_point``), solved by every drone for itself.
    Drones whose maps agree solve the same problem and pick distinct points without a word, also
    when the formation is wider than ``delta_obs``. (Until 2026-12 the matching took only the drone
    itself and its visible neighbours — ``matched_point``, the ``match_hint`` of the learned
    policies. Drones that see different subsets then solve different problems: at n = 16, whose
    ring is 5.2 m across against delta_obs 3 m, two drones could settle on one point, the guard
-   holding them 0.4 m apart and a slot empty, in 4 of 50 episodes; docs/classical.md.)
+   holding them 0.4 m apart and a slot empty, in 4 of 50 episodes; docs/classical.md.) A drone
+   that hears nobody keeps its map instead of ageing it (``_relayed``);
 3. **PD** — ``a = -kp (p - point) - kd v`` (m/s², ENU), clipped per axis to the scenario's limit
    by the ``Policy`` wrapper; the separation guard (``consdecaf.safety``) goes after it when the
    caller sets one (``--guard``), as for any policy.
@@ -73,6 +74,31 @@ class ClassicalController(FormationModel):
                 raise ValueError(f"{name} must be a positive gain, got {value!r}")
         self.kp, self.kd = float(kp), float(kd)
 
+    def _relayed(self, obs: Observation, agent_index: torch.Tensor | None = None):
+        """``relay_map``'s update, except that a drone which hears nobody keeps its map as it sent it
+        (its own row refreshed) instead of ageing it: alone, it can learn nothing, and a map aged to
+        its own row alone would send it to the formation of one drone, the destination, while
+        the others form the rest (at 64 drones a drone on its way out to the 10 m ring lost every
+        neighbour for 6 s and did so in 3 of 10 episodes). Ageing resumes as soon as it hears
+        someone, so every copy is again older than its source and a dropped drone still leaves
+        every map, at most ``n_max`` periods after the last isolated drone rejoins."""
+        rank, size, channels = super()._relayed(obs, agent_index)
+        if obs.own_message is None or obs.own_message.shape[-1] < channels.shape[-1] or "relay" in self.ablations:
+            return rank, size, channels
+        alone = ~obs.visible.any(-1) & obs.active
+        if not bool(alone.any()):
+            return rank, size, channels
+        B, A = alone.shape
+        if agent_index is None:
+            agent_index = torch.arange(A, device=obs.own.device).expand(B, A)
+        kept = obs.own_message[..., -channels.shape[-1]:].reshape(B, A, self.n_max, 3)
+        fresh = channels.reshape(B, A, self.n_max, 3)
+        mine = torch.nn.functional.one_hot(agent_index.long().clamp(0, self.n_max - 1), self.n_max).bool()
+        kept = torch.where(mine.unsqueeze(-1), fresh, kept)
+        table = torch.where(alone[..., None, None], kept, fresh)
+        size = torch.where(alone, (table[..., 2] > 0).sum(-1).clamp(1, self.n_max), size)
+        return rank, size, table.flatten(-2)
+
     def own_point(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
         """Each drone's point ``(B, A, 2)`` relative to the destination: ``map_point``, or without
         the relay (ablation ``relay``) the matching of what it sees, for the size it counts."""
@@ -83,6 +109,15 @@ class ClassicalController(FormationModel):
             agent_index = torch.arange(A, device=obs.own.device).expand(B, A)
         _, size, channels = self._relayed(obs, agent_index)
         table = channels.view(*channels.shape[:2], self.n_max, 3)
+        if obs.own_message is not None and obs.own_message.shape[-1] >= channels.shape[-1]:
+            # its own row as it sent it a period ago, as old as the rows its neighbours have of
+            # themselves: two drones that see each other then solve the very same problem (with
+            # its position now against theirs a period old, two drones in one spot each took the
+            # point for itself, and neither moved on)
+            sent = obs.own_message[..., -channels.shape[-1]:].view(table.shape)
+            own = agent_index.long()[..., None, None].expand(*agent_index.shape, 1, 3)
+            mine = torch.gather(sent, -2, own)
+            table = torch.where(mine[..., 2:] > 0, table.scatter(-2, own, mine), table)
         return map_point(table, agent_index, self.match_targets[size], self.match_valid[size])
 
     def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):

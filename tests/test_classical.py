@@ -76,6 +76,35 @@ def test_drones_that_see_different_parts_of_the_swarm_still_pick_distinct_points
     assert torch.cdist(on_map[0], ring).min(-1).values.max() < 1e-5
 
 
+def test_a_drone_that_hears_nobody_keeps_its_map():
+    """Four drones that have flooded their maps; then drone 3 is alone, out of range, for longer
+    than the map's memory (n_max periods). It still counts four and steers to its point of the
+    4-drone formation, not to the destination (the formation of one drone); the others, who
+    still hear each other, age drone 3's row out as before and count three."""
+    from consdecaf.controllers import ClassicalController
+    from consdecaf.observation import build_observation
+
+    model = ClassicalController(8)
+    dest = torch.tensor([0.0, 10.0])
+    pos = torch.tensor([[[0.0, 10.0], [1.0, 10.0], [0.0, 11.0], [1.0, 11.0]]])
+    vel, active = torch.zeros_like(pos), torch.ones(1, 4, dtype=torch.bool)
+    message = None
+    for _ in range(3):
+        obs = build_observation(pos, vel, active, dest, 3.0, 8, messages=message)
+        _, message, _, _ = model(obs)
+    pos[0, 3] = torch.tensor([20.0, 20.0])  # out of everyone's range
+    for _ in range(12):
+        obs = build_observation(pos, vel, active, dest, 3.0, 8, messages=message)
+        _, message, _, _ = model(obs)
+    assert not obs.visible[0, 3].any()
+    sizes = model._relayed(obs)[1][0].tolist()
+    model._relay_cache = None
+    assert sizes == [3, 3, 3, 4]
+    point = model.own_point(obs)[0, 3]
+    model._relay_cache = None
+    assert torch.cdist(point[None], formation(4)).min() < 1e-5 and point.norm() > 0.5
+
+
 def test_classical_flies_any_swarm_size_and_shape():
     policy = load_policy("classical", shape="grid", fleet=24)
     assert policy.n_max == 24 and policy.fleet_range == (2, 24) and policy.env_config["shape"] == "grid"
