@@ -325,7 +325,7 @@ def _oracle_one(p: np.ndarray, q: np.ndarray, tol: float = ORACLE_TOL, budget: i
     a certified lower bound, the least a surviving cell allows.
 
     (Up to this version the oracle tried every circle through two or three drone-to-slot moves,
-    O(n^6) candidates: 0.7 s at n = 8, about a minute at 16; the branch and bound gives the same
+    O(n^6) candidates: 0.7-2.4 s at n = 8, minutes at 16; the branch and bound gives the same
     values, tested against an exhaustive search over assignments.)"""
     n = len(p)
     diff = p[:, None, :] - q[None, :, :]  # (n, n, 2): drone i to slot j
@@ -410,10 +410,11 @@ def oracle_bound(positions: torch.Tensor, n: int | None = None, mask: torch.Tens
     certified lower bound on the optimal largest move) and ``exact`` (bool: ``distance`` is within
     ``tol`` of the optimum).
 
-    Exactness (``_oracle_one``, a branch and bound over translations): every swarm of 2..64 drones
-    we timed finished exact to ``tol`` = 1e-6 m, in well under a second up to n = 16 and seconds at
-    n = 64 (docs/formations.md). A swarm that needs more than ``budget`` cells stops early and is
-    reported as an interval: ``exact`` False, ``distance`` the best move found (attained by the
+    Exactness (``_oracle_one``, a branch and bound over translations): every swarm of 8 to 64
+    drones we timed came out exact (to ``tol`` = 1e-5 m, or exactly), at a median of 0.05-0.4 s
+    per swarm up to n = 16 and 2-2.5 s at n = 64, at most 8 s (docs/formations.md; the exhaustive
+    search it replaces took 2.4 s at n = 8 and grew as n^6). A swarm that needs more than
+    ``budget`` cells stops early and is reported as an interval: ``exact`` False, ``distance`` the best move found (attained by the
     returned assignment, so an upper bound on the oracle's) and ``lower`` the certified floor; a
     comparison against the oracle should then quote ``lower`` as the bound.
 
