@@ -81,6 +81,7 @@ def main() -> None:
     parser.add_argument("--fly-speedup", type=float, default=1.0)
     parser.add_argument("--fly-policy", default="classical", help="any n: the classical controller")
     parser.add_argument("--out", default="docs/results/scale")
+    parser.add_argument("--replot", action="store_true", help="only rewrite scale.md and scale.png from scale.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -96,7 +97,7 @@ def main() -> None:
     }
     path = out / "scale.json"
     data = json.loads(path.read_text()) if path.exists() else {}
-    for what in only:
+    for what in ([] if args.replot else only):
         data[what] = {}
         for n in sizes:
             reps = []
@@ -106,8 +107,9 @@ def main() -> None:
             key = MEASURES[what][0]
             data[what][str(n)] = {"median": statistics.median(r[key] for r in reps), "runs": reps}
         path.write_text(json.dumps(data, indent=2) + "\n")
-    data["settings"] = vars(args)
-    path.write_text(json.dumps(data, indent=2) + "\n")
+    if not args.replot:
+        data["settings"] = vars(args)
+        path.write_text(json.dumps(data, indent=2) + "\n")
     write_table(data, sizes, out / "scale.md")
     write_plot(data, sizes, out / "scale.png")
 
@@ -127,11 +129,11 @@ def write_table(data: dict, sizes: list[int], path: Path) -> None:
             v = row["median"]
             cells.append(f"{v:,.0f}" if v >= 100 else f"{v:.2f}")
             loads += [r["load"] for r in row["runs"]]
-        if what == "bridge":
-            missed = [statistics.median(r["missed_deadlines"] for r in data[what][str(n)]["runs"])
-                      for n in sizes if str(n) in data[what]]
-            label += " [missed deadlines, median]"
-            cells = [f"{c} [{m:g}]" for c, m in zip(cells, missed)]
+        if what == "bridge":  # p99 is of the decisions made: say how many, and how many periods were missed
+            runs = [data[what][str(n)]["runs"] for n in sizes if str(n) in data[what]]
+            label += " [decisions made / missed deadlines, medians]"
+            cells = [f"{c} [{statistics.median(r['decisions'] for r in rs):g} / "
+                     f"{statistics.median(r['missed_deadlines'] for r in rs):g}]" for c, rs in zip(cells, runs)]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {min(loads):.1f}-{max(loads):.1f} |")
     path.write_text("\n".join(lines) + "\n")
 
@@ -159,7 +161,11 @@ def write_plot(data: dict, sizes: list[int], path: Path) -> None:
         ax.set_xlabel("drones n")
         ax.set_title(MEASURES[what][1].replace(", ConsMAC", ""), fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
-        if what == "bridge":
+        if what == "bridge":  # the p99 is of the decisions made; how many periods were missed beside it
+            for n in [n for n in sizes if str(n) in data[what]]:
+                missed = statistics.median(r["missed_deadlines"] for r in data[what][str(n)]["runs"])
+                ax.annotate(f"{missed:g} missed", (n, data[what][str(n)]["median"]), textcoords="offset points",
+                            xytext=(0, 8), ha="center", fontsize=7)
             ax.axhline(1e3 * 0.1 / float(data.get("settings", {}).get("fly_speedup", 1.0)), color="grey",
                        ls="--", lw=1, label="one control period")
         if what in ("bridge", "train_consmac"):

@@ -45,8 +45,9 @@ print(count, nbytes, flush=True)
 
 
 def _free_bases(n: int) -> tuple[int, int]:
-    """PX4's default ports when free, else any free pair of ranges."""
-    if ports_free(14540, n) and ports_free(14580, n):
+    """PX4's default ports when free (and, beyond 40 drones, not overlapping), else any free pair
+    of ranges."""
+    if n <= 14580 - 14540 and ports_free(14540, n) and ports_free(14580, n):
         return 14580, 14540
     return free_port_bases(n)
 

@@ -80,6 +80,17 @@ def test_bench_env_json(capsys):
     assert [r["num_envs"] for r in rows] == [1, 8] and all(r["eager_env_steps_s"] > 0 for r in rows)
 
 
+def test_bench_sim_json_and_port_ranges_that_do_not_overlap(capsys):
+    from sitl_sim.bench import _free_bases
+
+    for n in (8, 64):  # 64 drones from 14540 and 14580 would overlap
+        vehicle, client = _free_bases(n)
+        assert vehicle >= client + n or client >= vehicle + n
+    assert main(["bench", "sim", "--drones", "2", "--seconds", "0.2", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert row["drones"] == 2 and row["rtf_mavlink"] > 0 and row["drones_flying"] == 2
+
+
 def test_bench_train_with_a_config_file(tmp_path, capsys):
     """The preset path: relay, per-agent critic (local reward) and the file's sizes are what is timed."""
     cfg = tmp_path / "tiny.toml"
