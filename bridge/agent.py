@@ -46,7 +46,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from .link import Endpoint
 from .link.packet import Packet
-from .vehicle import VehicleError
+from .vehicle import Refused, VehicleError
 
 HOLD, POLICY, STOPPED = "hold", "policy", "stopped"
 
@@ -298,9 +298,10 @@ class Agent:
     async def take_off(self, timeout: float) -> None:
         """Arm, climb to the formation altitude, stream hold setpoints, enter OFFBOARD/GUIDED."""
         v, fl = self.vehicle, self.vehicle.flavour
+        deadline = time.perf_counter() + timeout
         if fl.guided_before_arm:
-            await v.start_offboard()
-        await v.arm()
+            await self._until_accepted(v.start_offboard, deadline)
+        await self._until_accepted(v.arm, deadline)
         self.event("armed")
         await v.takeoff(self.config.altitude)
         self.event("takeoff")
@@ -310,6 +311,22 @@ class Agent:
         if not fl.is_offboard(v.telemetry.custom_mode):
             await v.start_offboard()
         self.event("offboard", mode=fl.offboard_label)
+
+    async def _until_accepted(self, call, deadline: float) -> None:
+        """``call()``, again every wall second while the vehicle refuses it, until ``deadline``:
+        an autopilot just booted refuses GUIDED and arming until its estimator is ready (real
+        ArduCopter SITL: about 30 s, "PreArm: Need Position Estimate"). The last refusal after."""
+        waiting = False
+        while True:
+            try:
+                return await call()
+            except Refused as exc:
+                if time.perf_counter() >= deadline:
+                    raise
+                if not waiting:
+                    self.event("waiting", reason=str(exc))
+                    waiting = True
+                await asyncio.sleep(1.0)
 
     def engage(self, at: float | None = None) -> None:
         """The policy takes over at vehicle time ``at`` (default: the next sample). One time for

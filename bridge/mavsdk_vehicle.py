@@ -18,7 +18,7 @@ import numpy as np
 
 from . import flavours
 from .frames import enu_to_ned, global_position_int_to_enu
-from .vehicle import Telemetry, VehicleError, parse_url
+from .vehicle import Refused, Telemetry, VehicleError, parse_url
 
 
 class MavsdkVehicle:
@@ -133,8 +133,8 @@ class MavsdkVehicle:
     async def _call(self, what: str, coro) -> None:
         try:
             await coro
-        except Exception as exc:
-            raise VehicleError(f"{self.url}: {what} failed ({exc})") from None
+        except Exception as exc:   # MAVSDK's ActionError/OffboardError: the vehicle's answer
+            raise Refused(f"{self.url}: {what} failed ({exc})") from None
 
     async def arm(self) -> None:
         await self._call("arming", self.action.arm())

@@ -15,6 +15,7 @@ from .agent import Agent, AgentConfig
 from .fleet import Fleet, MissionConfig
 from .flightlog import FlightLog
 from .frames import GeodeticOrigin
+from .gcs import GcsForward
 from .link import ChannelModel, LinkError, make_link
 from .link.auth import merge_counts
 from .link.relay import start_relay, stop_relay
@@ -47,7 +48,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               signing_key: bytes | None = None, altitude: float = 2.0, progress=None,
               ids: list[int] | None = None, lockstep: bool = False, fence=None,
               notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
-              observers=()) -> tuple[dict, "Fleet"]:
+              observers=(), gcs: str | None = None) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
@@ -57,7 +58,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     ``fence``: see :class:`bridge.fleet.Fleet`; ``notice(text)``: failsafe lines.
     ``link_key``: the swarm's link key (every packet signed and checked), None for an
     unauthenticated link. ``observers``: ``fn(fleet, status)`` after every recorded sample
-    (:attr:`bridge.fleet.Fleet.observers`; the live view). The summary counts the packets the relay (or local hub) and the drones
+    (:attr:`bridge.fleet.Fleet.observers`; the live view). ``gcs``: a ``udpout:HOST:PORT`` that
+    gets every vehicle's frames, read-only (:mod:`bridge.gcs`). The summary counts the packets the relay (or local hub) and the drones
     rejected, per reason (``link_rejected``; the relay's lines also go to ``relay.log``)."""
     out = Path(out) if out is not None else None
     policies = [policy_factory() for _ in urls]
@@ -73,6 +75,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     link = make_link(link_url, channel, key=link_key, **(mqtt_options or {}))
     ids = ids or list(range(len(urls)))
     range_relay = None
+    forward = await GcsForward(gcs, notice).open() if gcs else None
     if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
         range_relay = await start_relay(link.config, channel, key=link_key, log=_relay_log(out))
     agents, endpoints = [], []
@@ -84,6 +87,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
             log = FlightLog(out / f"drone{i}.jsonl") if out else None
             vehicle = make_vehicle(backend, url, origin, signing_key, out / f"drone{i}.tlog" if out else None,
                                    link_id=k, position_rate_hz=max(10.0, 3.0 / cfg.dt))
+            if forward is not None:
+                vehicle.frame_taps.append(forward.tap(k))
             agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
         if origin is None:
             origin = await first_home(agents, mission.connect_timeout)
@@ -94,6 +99,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
         for ep in endpoints:
             await ep.close()
         await stop_relay(range_relay)
+        if forward is not None:
+            forward.close()
     lat = sorted(x for a in agents for x in a.latencies)
     ages = sorted(x for a in agents for x in a.packet_ages)
     summary["decisions"] = len(lat)
@@ -110,6 +117,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["flavour"] = getattr(fleet, "flavour", None)
     summary["origin"] = [origin.lat, origin.lon, origin.alt]
     summary["link_auth"] = link_key is not None
+    summary["gcs"] = None if forward is None else forward.as_dict()
     hub = range_relay.gate if range_relay is not None else getattr(link, "gate", None)
     summary["mission"] = {"destination": [float(x) for x in cfg.destination], "spacing_m": mission.spacing,
                           "formed_tol_m": mission.formed_tol, "arrive_tol_m": mission.arrive_tol,

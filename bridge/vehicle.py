@@ -52,6 +52,10 @@ class VehicleError(Exception):
     """Something a person must fix (no heartbeat, command refused, port in use): one line."""
 
 
+class Refused(VehicleError):
+    """The vehicle answered a command with a refusal (its reason, where it gave one, in the text)."""
+
+
 def parse_url(url: str) -> Address:
     """The :class:`~bridge.transport.Address` of a connection URL; VehicleError for a bad one."""
     try:
@@ -122,6 +126,7 @@ class MavlinkVehicle:
         # f(telemetry) on every GLOBAL_POSITION_INT — on the newest only, where one read brings several
         # (a stream read after a stall): deciding on the older ones would only be overwritten
         self.position_listeners: list = []
+        self.frame_taps: list = []   #: ``fn(frame_bytes)`` for every frame of this vehicle (``bridge.gcs``)
         self._new_position = False
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat = asyncio.Event()
@@ -257,7 +262,10 @@ class MavlinkVehicle:
             if self.sysid is not None and m.get_srcSystem() != self.sysid:
                 continue
             ours = True
-            self._log_frame(m.get_msgbuf())
+            frame = m.get_msgbuf()
+            self._log_frame(frame)
+            for tap in self.frame_taps:
+                tap(frame)
             try:
                 self._handle(m, rx)
             except (AttributeError, TypeError, ValueError, OverflowError):
@@ -394,7 +402,7 @@ class MavlinkVehicle:
         if result != mavlink.MAV_RESULT_ACCEPTED:
             await asyncio.sleep(0.3)   # the reason, where the autopilot gives one, follows as STATUSTEXT
             reason = "; ".join(self.statustext[said:][-3:])
-            raise VehicleError(f"{self.url}: {what} refused by the vehicle ({result_name(result)}"
+            raise Refused(f"{self.url}: {what} refused by the vehicle ({result_name(result)}"
                                + (f": {reason!r})" if reason else ")"))
 
     # -- mission primitives (the same on every backend) ---------------------------------------------

@@ -420,28 +420,6 @@ class ArduCopterSitl:
                 cwd=d, stdout=(d / "out.log").open("w"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
         return self
 
-    def wait_armable(self, timeout: float = 180.0) -> None:
-        """Until every instance's EKF has an absolute position (ArduCopter refuses to arm in GUIDED
-        before: 'Need Position Estimate'), asked over each one's TCP port, which is then freed."""
-        from pymavlink import mavutil
-
-        m = mavutil.mavlink
-        ready = m.EKF_POS_HORIZ_ABS | m.EKF_PRED_POS_HORIZ_ABS
-        deadline = time.monotonic() + timeout
-        for url in self.urls:
-            conn = mavutil.mavlink_connection(url, source_system=254, retries=60)
-            try:
-                while True:
-                    if time.monotonic() > deadline:
-                        raise AssertionError(f"{url}: no EKF position within {timeout:g} s")
-                    conn.mav.command_long_send(1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                               m.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 200000, 0, 0, 0, 0, 0)
-                    msg = conn.recv_match(type="EKF_STATUS_REPORT", blocking=True, timeout=1)
-                    if msg is not None and msg.flags & ready == ready and not msg.flags & m.EKF_CONST_POS_MODE:
-                        break
-            finally:
-                conn.close()
-
     def stop(self) -> None:
         for p in self.procs:
             if p.poll() is None:

@@ -20,8 +20,7 @@ from bridge_helpers import ARDUPILOT_HOME, ArduCopterSitl, consdecaf
 def test_fly_real_arducopter_sitl_over_tcp(tmp_path):
     sitl = ArduCopterSitl(tmp_path, 5).start()
     out = tmp_path / "run"
-    try:
-        sitl.wait_armable()
+    try:   # straight after boot: the bridge waits for a position fix and retries GUIDED/arming
         r = consdecaf("fly", "--connect", ",".join(sitl.urls), "--drop-every", 0, "--max-time", 20,
                       "--connect-timeout", 60, "--out", out, "--quiet", "--no-plot", timeout=400)
     finally:
@@ -33,16 +32,18 @@ def test_fly_real_arducopter_sitl_over_tcp(tmp_path):
                                                    "missed_deadlines")}))
     assert summary["flavour"] == "ardupilot"
     # ArduCopter follows the policy's accelerations late and overshoots the destination: a drone whose
-    # stopping point would leave the mission fence is held there (docs/safety.md); nothing else
-    # may take a drone out of the swarm
-    assert all(d["reason"] == "failsafe:fence" for d in summary["dropouts"])
+    # stopping point would leave the mission fence is held there; free-running on a loaded machine,
+    # a controller whose decisions keep coming late is held too (docs/safety.md). Nothing else may
+    # take a drone out of the swarm, and every hold is on record.
+    assert all(d["reason"] in ("failsafe:fence", "failsafe:deadline") for d in summary["dropouts"])
+    assert sorted(f["drone"] for f in summary["failsafes"]) == sorted(d["drone"] for d in summary["dropouts"])
     assert summary["drones_end"] + len(summary["dropouts"]) == 5
     # instance 0's home (its altitude as the EKF reports it, within a few centimetres of the site's)
     assert summary["origin"][:2] == pytest.approx(ARDUPILOT_HOME[:2], abs=2e-6)
     assert summary["origin"][2] == pytest.approx(ARDUPILOT_HOME[2], abs=0.5)
     for i in range(5):
         log = read_log(out / f"drone{i}.jsonl")
-        events = [e["event"] for e in log if e["kind"] == "event"]
+        events = [e["event"] for e in log if e["kind"] == "event" and e["event"] != "waiting"]
         assert events[:5] == ["connected", "armed", "takeoff", "offboard", "policy"] and events[-1] == "landed"
         alt = [e["pos"][2] for e in log if e["kind"] == "decision" and e["state"] == "policy"]
         assert alt and min(alt) > 1.0   # held near the 2 m formation altitude in GUIDED

@@ -23,7 +23,7 @@ def test_fly_non_policy_file(tmp_path):
 
 def test_fly_unreachable_endpoint(tmp_path):
     port = free_udp_block(1)
-    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:127.0.0.1:{port}",
+    r = consdecaf("fly", "--force", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:127.0.0.1:{port}",
                   "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "no MAVLink heartbeat", str(port))
 
@@ -32,20 +32,20 @@ def test_fly_port_in_use(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("0.0.0.0", 0))
         port = s.getsockname()[1]
-        r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:0.0.0.0:{port}",
+        r = consdecaf("fly", "--force", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:0.0.0.0:{port}",
                       "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "cannot listen", str(port))
 
 
 def test_fly_bad_url(tmp_path):
-    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "tcp:nowhere",
+    r = consdecaf("fly", "--force", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "tcp:nowhere",
                   "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "bad connection URL", "udpin:HOST:PORT", "tcp:HOST:PORT", "tcpin:HOST:PORT", "DEVICE[,BAUD]")
 
 
 def test_fly_tcp_nobody_listening(tmp_path):
     port = free_port()
-    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"tcp:127.0.0.1:{port}",
+    r = consdecaf("fly", "--force", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"tcp:127.0.0.1:{port}",
                   "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "no MAVLink heartbeat", str(port), "cannot connect")
 
@@ -53,13 +53,13 @@ def test_fly_tcp_nobody_listening(tmp_path):
 def test_fly_negative_origin_parses(tmp_path):
     """``--origin -35.36,...`` (ArduPilot SITL's Canberra home) is a value, not an unknown option:
     the run gets as far as waiting for the vehicle."""
-    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:127.0.0.1:{free_udp_block(1)}",
+    r = consdecaf("fly", "--force", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", f"udpin:127.0.0.1:{free_udp_block(1)}",
                   "--origin", "-35.363262,149.165237,584", "--connect-timeout", 1, "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "no MAVLink heartbeat")
     r = consdecaf("agent", "--id", 0, "--policy", tiny_policy(tmp_path / "p.pt"), "--origin", "-35.36,-149.16,584",
                   "--connect", f"udpin:127.0.0.1:{free_udp_block(1)}", "--connect-timeout", 1)
     _one_line_error(r, "no MAVLink heartbeat")
-    r = consdecaf("fly", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "udpin:127.0.0.1:1",
+    r = consdecaf("fly", "--force", "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "udpin:127.0.0.1:1",
                   "--origin", "-95,1,2", "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "origin must be 'lat,lon,alt'")
 

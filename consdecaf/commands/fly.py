@@ -45,6 +45,9 @@ def add_vehicle_arguments(p) -> None:
                    help="policy file, or 'classical[:OPTIONS]' for the classical controller (default: the bundled one)")
     p.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink",
                    help="MAVLink client library (default pymavlink)")
+    p.add_argument("--gcs", default=None, metavar="udpout:HOST:PORT",
+                   help="also send every vehicle's telemetry, read-only, to a ground station "
+                        "(QGroundControl: udpout:127.0.0.1:14550); nothing it sends reaches a vehicle")
     p.add_argument("--speedup", type=float, default=1.0,
                    help="vehicle seconds per wall second (the simulator's speedup; default 1)")
     p.add_argument("--altitude", type=float, default=2.0, help="formation altitude above home, m (default 2)")
@@ -287,6 +290,7 @@ def run(args) -> int:
 
     from consdecaf.cli import CliError
     from bridge.fleet import MissionConfig
+    from bridge.gcs import GcsForward, GcsForwardError
     from bridge.link import LinkError
     from bridge.mission import fly
     from bridge.report import print_summary, progress_printer, write_plot
@@ -304,13 +308,26 @@ def run(args) -> int:
     if lockstep and args.backend == "mavsdk":
         raise CliError("--backend mavsdk cannot fly in lockstep (MAVSDK stamps setpoints with its own clock "
                        "and resends them itself); add --realtime")
+    if args.gcs and args.backend == "mavsdk":
+        raise CliError("--gcs needs --backend pymavlink (MAVSDK does not hand over the vehicle's frames)")
+    if args.gcs:
+        try:
+            GcsForward(args.gcs)
+        except GcsForwardError as exc:
+            raise CliError(str(exc)) from None
     factory, path = load(args)
     view = view_server(args)
     policy = factory()
     fence = fence_from_args(args)
     key = signing_key(args)
     lkey = link_key(args)
-    n_drones = len([u for u in args.connect.split(",") if u.strip()]) if args.connect else args.drones
+    home = origin(args)
+    if args.connect:
+        urls = connect_urls(args.connect)
+        check_fleet_size(len(urls), policy, "--connect names")
+    else:
+        check_fleet_size(args.drones, policy, "--drones asks for")
+    n_drones = len(urls) if args.connect else args.drones
     dt = float(policy.env_config.get("dt", 0.1))
     cost = decision_cost_s(factory(), max(n_drones, 2))
     keeps = sustainable_speedup(cost, n_drones, dt)
@@ -321,12 +338,7 @@ def run(args) -> int:
     out = Path(args.out or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     sim = None
-    home = origin(args)
-    if args.connect:
-        urls = connect_urls(args.connect)
-        check_fleet_size(len(urls), policy, "--connect names")
-    else:
-        check_fleet_size(args.drones, policy, "--drones asks for")
+    if not args.connect:
         kills = []
         for k in args.kill:
             try:
@@ -367,9 +379,9 @@ def run(args) -> int:
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             mission=mission, backend=args.backend, origin=home, signing_key=key,
             altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
-            decision_delay_s=args.inject_decision_delay, link_key=lkey,
+            decision_delay_s=args.inject_decision_delay, link_key=lkey, gcs=args.gcs,
             observers=[view.observe] if view is not None else ())))
-    except (VehicleError, LinkError) as exc:
+    except (VehicleError, LinkError, GcsForwardError) as exc:
         raise CliError(str(exc)) from None
     finally:
         if progress is not None:
