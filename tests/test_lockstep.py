@@ -45,10 +45,12 @@ def test_lockstep_owes_only_gated_vehicles_their_newest_sample():
         Lockstep(1, timeout_s=0)
 
 
-async def _fly_one(sim, client_port, hold_s, delay_s=0.0, silent_after_s=None):
+async def _fly_one(sim, client_port, hold_s, delay_s=0.0, silent_after_s=None, run_on_s=0.0):
     """Take off, stream setpoints answering every sample (sleeping ``delay_s`` in each answer),
-    enter OFFBOARD, fly ``hold_s`` wall seconds; ``silent_after_s``: then stop answering.
-    Returns [(wall, sim time)] samples taken while answering and while silent."""
+    enter OFFBOARD, fly ``hold_s`` wall seconds; ``silent_after_s``: then stop answering for that
+    long, and on until simulated time ran ``run_on_s`` past the silence (a loaded machine steps
+    the simulator slowly; at most 30 wall seconds more). Returns [(wall, sim time)] samples taken
+    while answering and while silent."""
     origin = GeodeticOrigin(sim.origin.lat, sim.origin.lon, sim.origin.alt)
     vehicle = MavlinkVehicle(f"udpin:127.0.0.1:{client_port}", origin)
     answering = {"on": False}
@@ -79,8 +81,8 @@ async def _fly_one(sim, client_port, hold_s, delay_s=0.0, silent_after_s=None):
             await asyncio.sleep(0.05)
         if silent_after_s is not None:
             answering["on"] = False
-            t_end = time.monotonic() + silent_after_s
-            while time.monotonic() < t_end:
+            t_end, t_silent = time.monotonic() + silent_after_s, sim.time
+            while time.monotonic() < t_end or (sim.time - t_silent < run_on_s and time.monotonic() < t_end + 30):
                 trace.append(("silent", time.monotonic(), sim.time))
                 await asyncio.sleep(0.02)
         return trace
@@ -114,7 +116,7 @@ def test_lockstep_waits_for_a_silent_controller_then_holds_the_vehicle():
     sim, client = _sim(lockstep_timeout=0.6)
     sim.start()
     try:
-        trace = asyncio.run(_fly_one(sim, client, hold_s=0.5, silent_after_s=1.5))
+        trace = asyncio.run(_fly_one(sim, client, hold_s=0.5, silent_after_s=1.5, run_on_s=1.5))
     finally:
         sim.stop()
     silent = [(w, t) for kind, w, t in trace if kind == "silent"]
