@@ -65,10 +65,13 @@ class PositionControl:
 
 
 class AttitudeControl:
-    """Acceleration → thrust vector (tilt-limited) → attitude setpoint → body-rate setpoint.
+    """Acceleration → thrust vector (tilt-limited) → body-rate setpoint, tilt before yaw.
 
-    The attitude error is the geometric SO(3) error e_R = ½ vee(R_dᵀR − RᵀR_d) (Lee et al. 2010),
-    equivalent to PX4's quaternion P controller for small errors.
+    As PX4's ``AttitudeControl`` the error is split: the tilt error turns the current thrust axis
+    onto the desired one by the shortest rotation, whatever the heading; the heading error,
+    wrapped to ±180°, only adds a yaw rate. So a yaw setpoint can never hold up or bend the tilt a
+    velocity or acceleration setpoint asks for (a single SO(3) error vanishes at a 180° yaw error,
+    and is weak near it).
     """
 
     def __init__(self, n: int, params: dict, quad: QuadParams):
@@ -94,24 +97,22 @@ class AttitudeControl:
         return f
 
     def update(self, rot: np.ndarray, force_sp: np.ndarray, yaw_sp: np.ndarray):
-        """Rate setpoint (N, 3) FLU and collective thrust (N,) in newtons."""
-        n = force_sp.shape[0]
-        rd = np.empty((n, 3, 3))                                          # columns b1, b2, b3
-        b3 = force_sp / np.sqrt((force_sp ** 2).sum(axis=1))[:, None]
-        rd[:, :, 2] = b3
-        # b2 = b3 × (cos ψ, sin ψ, 0), normalised; b1 = b2 × b3.
-        c, s_ = np.cos(yaw_sp), np.sin(yaw_sp)
-        b2 = np.empty((n, 3))
-        b2[:, 0] = -b3[:, 2] * s_
-        b2[:, 1] = b3[:, 2] * c
-        b2[:, 2] = b3[:, 0] * s_ - b3[:, 1] * c
-        b2 /= np.maximum(np.sqrt((b2 ** 2).sum(axis=1)), 1e-9)[:, None]
-        rd[:, :, 1] = b2
-        rd[:, :, 0] = _cross(b2, b3)
-        e = np.transpose(rd, (0, 2, 1)) @ rot                             # R_dᵀ R
-        e_r = 0.5 * np.stack([e[:, 2, 1] - e[:, 1, 2], e[:, 0, 2] - e[:, 2, 0], e[:, 1, 0] - e[:, 0, 1]], axis=1)
-        rate_sp = np.clip(-self.kp * e_r, -10.0, 10.0)
-        thrust = (force_sp * rot[:, :, 2]).sum(axis=1)                    # project on body z (PX4)
+        """Rate setpoint (N, 3) FLU and collective thrust (N,) in newtons; ``yaw_sp`` ENU rad."""
+        b3_d = force_sp / np.sqrt((force_sp ** 2).sum(axis=1))[:, None]
+        z = rot[:, :, 2]                                                  # current thrust axis
+        axis = _cross(z, b3_d)
+        s = np.sqrt((axis ** 2).sum(axis=1))
+        angle = np.arctan2(s, (z * b3_d).sum(axis=1))
+        # Upside down (axis undefined): turn about the body x axis.
+        axis = np.where((s > 1e-9)[:, None], axis / np.maximum(s, 1e-12)[:, None], rot[:, :, 0])
+        tilt_body = np.einsum("nji,nj->ni", rot, axis * angle[:, None])   # Rᵀ (world error)
+        heading = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+        yaw_err = np.mod(yaw_sp - heading + np.pi, 2 * np.pi) - np.pi
+        rate_sp = np.empty_like(tilt_body)
+        rate_sp[:, :2] = self.kp[:2] * tilt_body[:, :2]
+        rate_sp[:, 2] = self.kp[2] * yaw_err                              # tilt_body[:, 2] is 0
+        np.clip(rate_sp, -10.0, 10.0, out=rate_sp)
+        thrust = (force_sp * z).sum(axis=1)                               # project on body z (PX4)
         return rate_sp, np.maximum(thrust, 0.0)
 
 

@@ -15,6 +15,7 @@ import pybullet as p
 from .params import CF2X, GRAVITY, QuadParams
 
 URDF = os.path.join(os.path.dirname(__file__), "assets", "cf2x.urdf")
+START_YAW = np.pi / 2   # ENU yaw: every drone spawns facing north (NED yaw 0), docs/sim.md
 
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -79,8 +80,9 @@ class QuadPhysics:
         homes = np.asarray(homes, dtype=float)
         self.rest_z = params.collision_height / 2.0
         self.bodies = []
+        north = p.getQuaternionFromEuler([0.0, 0.0, START_YAW])
         for h in homes:
-            b = p.loadURDF(URDF, [h[0], h[1], h[2] + self.rest_z], flags=p.URDF_USE_INERTIA_FROM_FILE,
+            b = p.loadURDF(URDF, [h[0], h[1], h[2] + self.rest_z], north, flags=p.URDF_USE_INERTIA_FROM_FILE,
                            physicsClientId=cid)
             p.changeDynamics(b, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
             self.bodies.append(b)

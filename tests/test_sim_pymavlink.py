@@ -173,3 +173,50 @@ def test_tcp_like_ardupilot_sitl_pymavlink_and_a_second_client():
         assert sim.endpoints[1].connections == 2 and sim.endpoints[1].bad_frames == 0
     finally:
         sim.stop()
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 177.0, 180.0])
+def test_velocity_reversal_with_a_yaw_flip_reverses_at_once(yaw_deg):
+    """Flying north at 2 m/s, one setpoint asks for 2 m/s south and a heading turned by
+    ``yaw_deg`` (MAVSDK's velocity+yaw type_mask): the velocity reverses within the same vehicle
+    time whatever the yaw, without overshoot, and the heading ends where it was asked. The
+    simulator is stepped here (vehicle time, not wall time). Drones start facing north."""
+    vb, cb = free_port_bases(1)
+    sim = Simulator(num_drones=1, speedup=0, vehicle_base=vb, client_base=cb, bind_host="127.0.0.1")
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{cb}", source_system=255)
+    try:
+        sim.run_for(0.5)
+        assert m.wait_heartbeat(timeout=5) is not None
+        att = latest(m, "ATTITUDE", fresh=False)
+        assert abs(att.yaw) < 1e-3                     # facing north at rest
+        ap, pos = sim.autopilot, sim.physics.pos
+        ap.arm(0, pos)
+        ap.takeoff(0, 2.0, pos)
+        sim.run_for(5.0)
+
+        def send(vn, yaw):
+            m.mav.set_position_target_local_ned_send(int(sim.time * 1000), 1, 1, mav.MAV_FRAME_LOCAL_NED, 2503,
+                                                     0, 0, 0, vn, 0, 0, 0, 0, 0, yaw, 0)
+        send(2.0, 0.0)
+        sim.run_for(0.05)
+        m.set_mode("OFFBOARD")
+        for _ in range(60):
+            send(2.0, 0.0)
+            sim.run_for(0.05)
+        assert sim.state()["mode"][0] == "OFFBOARD" and sim.physics.vel[0, 1] > 1.8
+        t0, reversed_at, slowest = sim.time, None, 0.0
+        for _ in range(60):
+            send(-2.0, math.radians(yaw_deg))
+            sim.run_for(0.05)
+            vn = sim.physics.vel[0, 1]                  # ENU y = north
+            slowest = min(slowest, vn)
+            if reversed_at is None and vn < 0:
+                reversed_at = sim.time - t0
+        yaw = math.atan2(sim.physics.rot[0, 1, 0], sim.physics.rot[0, 0, 0])   # ENU heading
+        assert reversed_at is not None and reversed_at < 0.8, reversed_at   # 0.5 s without a yaw change
+        assert slowest > -2.5                                               # no overshoot past 2 m/s
+        heading_ned = math.degrees(math.pi / 2 - yaw) % 360
+        assert abs((heading_ned - yaw_deg + 180) % 360 - 180) < 2
+    finally:
+        m.close()
+        sim.close()
