@@ -41,9 +41,11 @@ class SimProcess:
     def __init__(self, drones: int, speedup: float, autopilot: str = "px4", base_port: int = 14580,
                  client_port: int = 14540, homes=None, signing_key: str | None = None, kills=(),
                  seed: int = 0, extra=()):
+        # No ground-station stream (sitl_sim's default is 14550): several flights at once would all
+        # send system ids 1..N there; add ["--gcs-port", "14550"] to ``extra`` to watch one in a GCS.
         self.cmd = [sys.executable, "-m", "sitl_sim", "--drones", str(drones), "--speedup", f"{speedup:g}",
                     "--autopilot", autopilot, "--base-port", str(base_port), "--client-port", str(client_port),
-                    "--status-period", "0", "--json", "--seed", str(seed), *extra]
+                    "--status-period", "0", "--json", "--seed", str(seed), "--gcs-port", "off", *extra]
         if homes is not None:
             # "=" form: a first home with a negative x would otherwise read as an option
             self.cmd.append("--homes=" + ";".join(f"{x:.3f},{y:.3f}" for x, y in homes))

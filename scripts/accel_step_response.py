@@ -17,7 +17,7 @@ def main() -> None:
     nan3, z = np.full(3, np.nan), ph.pos[0, 2]
     hold = np.array([np.nan, np.nan, z])
     ap.setpoint(0, hold, nan3, np.array([0.0, 0.0, np.nan]), 0.0)
-    ap._enter(0, modes.OFFBOARD, ph.pos)
+    ap.enter(0, modes.OFFBOARD, ph.pos)
     sim.run_for(1.0)
     v0, t0 = ph.vel[0, 0], ph.time
     try:

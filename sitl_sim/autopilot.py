@@ -3,7 +3,8 @@
 PX4 semantics (flavour ``px4``): arming only when landed; OFFBOARD accepted only while setpoints
 stream; no setpoint for ``COM_OF_LOSS_T`` in OFFBOARD → Hold; takeoff to ``MIS_TAKEOFF_ALT`` then
 Hold; land then auto-disarm after ``COM_DISARM_LAND``; disarm ``COM_DISARM_PRFLT`` after arming
-without takeoff; battery at ``BAT_LOW_THR`` → Land, empty → motors stop.
+without takeoff; battery at ``BAT_LOW_THR`` → Land, empty → motors stop. AUTO.MISSION (only with
+a mission), AUTO.RTL and orbits are flown by ``sitl_sim.navigator``.
 ArduCopter semantics (flavour ``ardupilot``): GUIDED takes position, velocity and acceleration
 targets at any time; ``GUID_TIMEOUT`` without a velocity/acceleration target → stop and hold,
 still GUIDED; NAV_TAKEOFF in GUIDED with param7 = altitude above home.
@@ -20,7 +21,9 @@ from pymavlink import mavutil
 from . import fence
 from . import modes as M
 from .control import Cascade
+from .navigator import Navigator
 from .params import QuadParams
+from .physics import START_YAW
 
 R = mavutil.mavlink
 NAN3 = (np.nan, np.nan, np.nan)
@@ -47,7 +50,7 @@ class Autopilot:
         self.pos_sp = np.full((n, 3), np.nan)
         self.vel_sp = np.full((n, 3), np.nan)
         self.acc_sp = np.full((n, 3), np.nan)
-        self.yaw_sp = np.full(n, np.pi / 2)    # facing north (NED yaw 0), as the drones spawn
+        self.yaw_sp = np.full(n, START_YAW)    # as the drones spawn
         self.off_sp = np.full((n, 9), np.nan)  # last offboard setpoint (pos, vel, acc), kept in any mode
         self.off_yaw = np.full(n, np.nan)
         self.last_sp = np.full(n, -np.inf)     # sim time of the last valid setpoint
@@ -64,23 +67,33 @@ class Autopilot:
         self.idle_rpm = 0.35 * quad.hover_rpm
         self.rest_z = quad.collision_height / 2.0
         self.time = 0.0
+        self.landing = np.zeros(n, bool)          # descending to land (LAND, or a mission's or RTL's landing)
         self.fence_breached = np.zeros(n, bool)   # outside the autopilot's own fence now
         self.fence_breaches = np.zeros(n, int)    # how often it acted
-        self.events: list[tuple[int, str]] = []   # (drone, STATUSTEXT) for the MAVLink layer
+        self.zones = [fence.Zones([]) for _ in range(n)]   # each drone's uploaded fence plan
+        self.events: list[tuple[int, str, int]] = []   # (drone, STATUSTEXT, severity) for the MAVLink layer
+        self.nav = Navigator(self)
 
     # -- events (per drone, from MAVLink commands or the Python API) -------------------------------
-    def _enter(self, i: int, mode: int, pos: np.ndarray, custom: int | None = None) -> None:
+    def enter(self, i: int, mode: int, pos: np.ndarray, custom: int | None = None) -> None:
+        """Fly ``mode`` from now on (a STATUSTEXT says so when the mode changes)."""
+        before = self.custom_mode[i]
         self.mode[i] = mode
         self.custom_mode[i] = self.modes.encode(mode, custom)
+        if self.custom_mode[i] != before:
+            self.events.append((i, f"Flight mode {self.modes.labels[mode]}", R.MAV_SEVERITY_INFO))
         self.acc_sp[i] = NAN3
         self.vel_sp[i] = NAN3
         self.sp_timed[i] = False
+        self.landing[i] = mode == M.LAND
+        self.cascade.position.speed_xy[i] = np.inf
         if mode in (M.HOLD, M.POSCTL):
             self.pos_sp[i] = pos[i]
         elif mode == M.LAND:
             self.pos_sp[i] = (pos[i, 0], pos[i, 1], np.nan)
-            speed = self.params["LAND_SPEED"] / 100 if self.ardupilot else self.params["MPC_LAND_SPEED"]
-            self.vel_sp[i] = (np.nan, np.nan, -speed)
+            self.vel_sp[i] = (np.nan, np.nan, -self.land_speed())
+        elif mode in M.NAVIGATED:
+            self.nav.enter(i, mode, pos)
         elif mode == M.TAKEOFF:
             self.pos_sp[i] = (pos[i, 0], pos[i, 1], self.takeoff_z[i])
         elif mode == M.OFFBOARD:
@@ -89,6 +102,9 @@ class Autopilot:
             else:
                 self._apply_setpoint(i)
 
+    def land_speed(self) -> float:
+        return self.params["LAND_SPEED"] / 100 if self.ardupilot else self.params["MPC_LAND_SPEED"]
+
     def set_mode(self, i: int, custom_mode: int, pos: np.ndarray) -> int:
         """Switch drone i to a flavour-encoded custom mode; returns a MAV_RESULT."""
         mode = self.modes.decode(custom_mode)
@@ -96,12 +112,15 @@ class Autopilot:
             return R.MAV_RESULT_UNSUPPORTED
         if self.dead[i]:
             return R.MAV_RESULT_DENIED
+        if mode == M.MISSION and not self.nav.has_mission(i) and not self.ardupilot:
+            self.events.append((i, "No mission available", R.MAV_SEVERITY_WARNING))
+            return R.MAV_RESULT_DENIED          # PX4 refuses; ArduCopter takes AUTO and holds
         if mode == M.OFFBOARD and not self.ardupilot:
             if self.time - self.last_sp[i] > self.params["COM_OF_LOSS_T"]:
                 return R.MAV_RESULT_DENIED      # PX4: setpoints must already be streaming
         if mode == M.TAKEOFF:
             self.takeoff_z[i] = self.homes[i, 2] + self.params["MIS_TAKEOFF_ALT"]
-        self._enter(i, mode, pos, custom_mode)
+        self.enter(i, mode, pos, custom_mode)
         return R.MAV_RESULT_ACCEPTED
 
     def arm(self, i: int, pos: np.ndarray) -> int:
@@ -119,6 +138,7 @@ class Autopilot:
         self.cascade.position.vel_int[i] = 0.0
         if self.mode[i] in (M.HOLD, M.POSCTL):
             self.pos_sp[i] = pos[i]
+        self.nav.on_arm(i)
         return R.MAV_RESULT_ACCEPTED
 
     def disarm(self, i: int, force: bool = False) -> int:
@@ -138,13 +158,50 @@ class Autopilot:
         if self.ardupilot and (self.mode[i] != M.OFFBOARD or not self.armed[i] or not self.landed[i]):
             return R.MAV_RESULT_FAILED          # ArduCopter: GUIDED, armed and on the ground
         self.takeoff_z[i] = self.homes[i, 2] + rel_alt
-        self._enter(i, M.TAKEOFF, pos)
+        self.enter(i, M.TAKEOFF, pos)
         return R.MAV_RESULT_ACCEPTED
 
     def land(self, i: int, pos: np.ndarray) -> int:
         if self.dead[i]:
             return R.MAV_RESULT_DENIED
-        self._enter(i, M.LAND, pos)
+        self.enter(i, M.LAND, pos)
+        return R.MAV_RESULT_ACCEPTED
+
+    def return_to_launch(self, i: int, pos: np.ndarray) -> int:
+        """RTL (NAV_RETURN_TO_LAUNCH or the mode): on the ground it is accepted and stays there."""
+        if self.dead[i]:
+            return R.MAV_RESULT_DENIED
+        self.enter(i, M.RTL, pos)
+        return R.MAV_RESULT_ACCEPTED
+
+    def reposition(self, i: int, target, speed: float, yaw: float, change_mode: bool, pos: np.ndarray) -> int:
+        """DO_REPOSITION to ``target`` (world ENU, NaN = keep that coordinate): PX4 holds there
+        (AUTO.LOITER), ArduCopter flies there in GUIDED; in the air only. The mode switches only
+        with MAV_DO_REPOSITION_FLAGS_CHANGE_MODE unless it is already the one."""
+        mode = M.OFFBOARD if self.ardupilot else M.HOLD
+        if self.dead[i] or not self.armed[i] or self.landed[i]:
+            return R.MAV_RESULT_DENIED
+        if self.mode[i] != mode:
+            if not change_mode:
+                return R.MAV_RESULT_DENIED
+            self.enter(i, mode, pos)
+        self.pos_sp[i] = np.where(np.isfinite(target), target, pos[i])
+        self.vel_sp[i], self.acc_sp[i], self.sp_timed[i] = NAN3, NAN3, False
+        self.cascade.position.speed_xy[i] = speed if np.isfinite(speed) and speed > 0 else np.inf
+        if np.isfinite(yaw):
+            self.yaw_sp[i] = yaw
+        return R.MAV_RESULT_ACCEPTED
+
+    def orbit(self, i: int, centre, z: float, radius: float, speed: float, yaw_mode: float, radians: float,
+              pos: np.ndarray) -> int:
+        """DO_ORBIT (PX4 flavour, in the air): see ``sitl_sim.navigator``."""
+        if self.ardupilot:
+            return R.MAV_RESULT_UNSUPPORTED
+        if self.dead[i] or not self.armed[i] or self.landed[i]:
+            return R.MAV_RESULT_DENIED
+        if not (np.isfinite(radius) and 0.5 <= abs(radius) <= 1000):
+            return R.MAV_RESULT_DENIED
+        self.nav.orbit(i, pos, centre, z, radius, speed, yaw_mode, radians)
         return R.MAV_RESULT_ACCEPTED
 
     def setpoint(self, i: int, pos, vel, acc, yaw) -> bool:
@@ -190,11 +247,13 @@ class Autopilot:
         self.landed_at[new_landed] = t
         for i in np.nonzero(new_landed)[0]:
             if self.mode[i] == M.TAKEOFF or self.mode[i] == M.HOLD:
-                self._enter(i, self.mode[i], pos)
+                self.enter(i, self.mode[i], pos)
+            elif self.mode[i] in M.NAVIGATED:
+                self.nav.on_landed(i, pos)
         # Takeoff complete → Hold (PX4) / keep holding the target in GUIDED (ArduCopter).
         done = (self.mode == M.TAKEOFF) & self.armed & (pos[:, 2] >= self.takeoff_z - 0.1)
         for i in np.nonzero(done)[0]:
-            self._enter(i, M.OFFBOARD if self.ardupilot else M.HOLD, pos)
+            self.enter(i, M.OFFBOARD if self.ardupilot else M.HOLD, pos)
             self.pos_sp[i, 2] = self.takeoff_z[i]
         stale = t - self.last_sp
         if self.ardupilot:
@@ -202,16 +261,23 @@ class Autopilot:
         else:
             lost = (self.mode == M.OFFBOARD) & (stale > prm["COM_OF_LOSS_T"])
         for i in np.nonzero(lost)[0]:
+            if not self.ardupilot:
+                self.events.append((int(i), f"Failsafe: no offboard setpoint for {prm['COM_OF_LOSS_T']:g} s, Hold",
+                                    R.MAV_SEVERITY_WARNING))
             self.offboard_lost(i, pos)
+        self.nav.update(t, pos)
         self._fence(pos)
         # Battery: drains with thrust (power ∝ thrust^1.5, hover current from the datasheet).
         remaining = self.battery_remaining()
         low = (remaining <= prm["BAT_LOW_THR"]) & self.armed & ~self.landed & ~self.low_battery_acted
         for i in np.nonzero(low)[0]:
             self.low_battery_acted[i] = True
+            self.events.append((int(i), "Failsafe: low battery, land", R.MAV_SEVERITY_CRITICAL))
             if self.mode[i] != M.LAND:
-                self._enter(i, M.LAND, pos)
+                self.enter(i, M.LAND, pos)
         empty = (remaining <= 0.0) & ~self.dead
+        for i in np.nonzero(empty & self.armed)[0]:
+            self.events.append((int(i), "Battery empty: motors stop", R.MAV_SEVERITY_EMERGENCY))
         self.dead |= empty
         self.armed &= ~self.dead
         # Auto-disarm on the ground.
@@ -223,21 +289,27 @@ class Autopilot:
 
     def _fence(self, pos: np.ndarray) -> None:
         hor, ver, action = fence.limits(self.params, self.ardupilot)
-        if not (np.isfinite(hor) or np.isfinite(ver)):
+        zoned = [i for i, z in enumerate(self.zones) if z] if fence.zones_on(self.params, self.ardupilot) else []
+        if not (np.isfinite(hor) or np.isfinite(ver) or zoned):
             self.fence_breached[:] = False
             return
-        out = fence.breached(pos, self.homes, hor, ver) & self.armed & ~self.landed
+        out = fence.breached(pos, self.homes, hor, ver)
+        for i in zoned:
+            out[i] |= not self.zones[i].allows(pos[i], every_inclusion=self.ardupilot)
+        out &= self.armed & ~self.landed
         for i in np.nonzero(out & ~self.fence_breached)[0]:
             self.fence_breaches[i] += 1
             if action == "terminate":
                 self.kill(i)
                 label = "terminate"
             elif action is not None and self.mode[i] != M.LAND:
-                self._enter(i, action, pos)
                 label = self.modes.labels[action]
+                self.events.append((int(i), f"Geofence breach: {label}", R.MAV_SEVERITY_CRITICAL))
+                self.enter(i, action, pos)
+                continue
             else:
                 label = "report only"
-            self.events.append((int(i), f"Geofence breach: {label}"))
+            self.events.append((int(i), f"Geofence breach: {label}", R.MAV_SEVERITY_CRITICAL))
         self.fence_breached = out
 
     def offboard_lost(self, i: int, pos: np.ndarray) -> None:
@@ -249,7 +321,7 @@ class Autopilot:
             self.pos_sp[i], self.vel_sp[i], self.acc_sp[i] = pos[i], NAN3, NAN3
             self.sp_timed[i] = False
         else:
-            self._enter(i, M.HOLD, pos)
+            self.enter(i, M.HOLD, pos)
 
     def battery_remaining(self) -> np.ndarray:
         return np.clip(1.0 - self.used_mah / self.capacity_mah, 0.0, 1.0)
@@ -263,7 +335,8 @@ class Autopilot:
         """Motor RPM commands (N, 4) for this control tick."""
         rpm = self.cascade.update(dt, pos, vel, rot, omega_body, self.pos_sp, self.vel_sp,
                                   self.acc_sp, self.yaw_sp)
-        flying_mode = (self.mode == M.TAKEOFF) | (self.mode == M.OFFBOARD) & ~(self.ardupilot & self.landed)
+        flying_mode = ((self.mode == M.TAKEOFF) | (self.mode == M.OFFBOARD) & ~(self.ardupilot & self.landed)
+                       | M.navigated(self.mode) & ~self.landing)
         idle = self.armed & self.landed & ~flying_mode
         off = ~self.armed | self.dead
         rpm[idle] = self.idle_rpm

@@ -31,6 +31,18 @@ def _homes(text: str) -> list:
         raise argparse.ArgumentTypeError(f"expected 'x,y;x,y;...' in metres, got {text!r}")
 
 
+def _gcs_port(text: str) -> int | None:
+    if text.strip().lower() in ("0", "off", "none"):
+        return None
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 < port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a UDP port 1..65535, or 0 / off, got {text!r}")
+    return port
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drones", type=int, default=1, help="number of drones (default 1)")
     parser.add_argument("--speedup", type=float, default=1.0,
@@ -46,8 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tcp", nargs="?", type=int, const=5760, default=None, metavar="BASE",
                         help="serve drone i on TCP BASE+10*i like ArduPilot SITL (BASE default 5760) "
                              "instead of UDP; clients connect with tcp:127.0.0.1:5760, ...")
-    parser.add_argument("--gcs-port", type=int, default=None,
-                        help="also stream to CLIENT_HOST:PORT for a GCS (e.g. 14550); default off")
+    parser.add_argument("--gcs-port", type=_gcs_port, default=14550, metavar="PORT",
+                        help="every drone also streams to CLIENT_HOST:PORT for a ground station, as PX4 "
+                             "multi-vehicle SITL does (default 14550; 0 or off: none; not with --tcp)")
     parser.add_argument("--homes", type=_homes, default=None,
                         help="home positions 'x,y;x,y;...' in metres ENU (default: a grid)")
     parser.add_argument("--home-spacing", type=float, default=1.0, help="grid spacing in metres (default 1)")
@@ -145,8 +158,10 @@ def run(args) -> int:
         host = "127.0.0.1" if args.bind_host in ("0.0.0.0", "") else args.bind_host
         urls = [f"tcp:{host}:{v}" if c is None else f"udpin:0.0.0.0:{c}" for v, c in ports]
         if args.json:
+            gcs = sim.endpoints[0].gcs if args.tcp is None else None
             print(json.dumps({"ready": {"drones": sim.n, "autopilot": args.autopilot, "speedup": sim.speedup,
                                         "lockstep": sim.lockstep is not None,
+                                        "gcs_port": None if gcs is None else gcs[1],
                                         "origin": [sim.origin.lat, sim.origin.lon, sim.origin.alt],
                                         "endpoints": [{"id": i, "sysid": i + 1, "vehicle_port": v,
                                                        "client_port": c, "connect": url,
@@ -154,10 +169,14 @@ def run(args) -> int:
                                                       for i, ((v, c), url) in enumerate(zip(ports, urls))]}}),
                   flush=True)
         else:
+            gcs = sim.endpoints[0].gcs if args.tcp is None else None
             for i, ((v, c), url) in enumerate(zip(ports, urls)):
                 hx, hy, _ = sim.homes[i]
                 link = f"TCP {v}" if c is None else f"UDP {v} -> {args.client_host}:{c}"
                 print(f"drone {i}: sysid {i + 1}, {link} (connect {url}), home enu ({hx:.2f},{hy:.2f})", flush=True)
+            if gcs is not None:
+                print(f"ground station: every drone also streams to {gcs[0]}:{gcs[1]} (--gcs-port off: none)",
+                      flush=True)
             pace = f"lockstep, at most {sim.speedup:g}x" if sim.lockstep is not None else f"speedup {sim.speedup:g}"
             print(f"ready: {sim.n} drones, autopilot {args.autopilot}, {pace}", flush=True)
         period = args.status_period

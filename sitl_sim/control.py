@@ -35,6 +35,7 @@ class PositionControl:
         self.n = n
         self.params = params
         self.vel_int = np.zeros((n, 3))
+        self.speed_xy = np.full(n, np.inf)   # per-drone horizontal speed limit under MPC_XY_VEL_MAX (missions)
         self.refresh()
 
     def refresh(self) -> None:
@@ -54,6 +55,7 @@ class PositionControl:
         vel_cmd = np.where(has_pos, self.kp * (pos_sp - pos), 0.0) + _nan0(vel_sp)
         # Horizontal speed limit on the norm, vertical asymmetric (PX4 MPC_* limits).
         vxy, vdn, vup = self.vmax
+        vxy = np.minimum(vxy, self.speed_xy)
         hnorm = np.sqrt(vel_cmd[:, 0] ** 2 + vel_cmd[:, 1] ** 2)
         vel_cmd[:, :2] *= np.minimum(1.0, vxy / np.maximum(hnorm, 1e-9))[:, None]
         np.clip(vel_cmd[:, 2], -vdn, vup, out=vel_cmd[:, 2])
@@ -105,7 +107,7 @@ class AttitudeControl:
         angle = np.arctan2(s, (z * b3_d).sum(axis=1))
         # Upside down (axis undefined): turn about the body x axis.
         axis = np.where((s > 1e-9)[:, None], axis / np.maximum(s, 1e-12)[:, None], rot[:, :, 0])
-        tilt_body = np.einsum("nji,nj->ni", rot, axis * angle[:, None])   # Rᵀ (world error)
+        tilt_body = (rot * (axis * angle[:, None])[:, :, None]).sum(axis=1)   # Rᵀ (world error)
         heading = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
         yaw_err = np.mod(yaw_sp - heading + np.pi, 2 * np.pi) - np.pi
         rate_sp = np.empty_like(tilt_body)

@@ -12,9 +12,16 @@ from pymavlink import mavutil
 
 mav = mavutil.mavlink
 
-# Internal modes (what the vehicle does).
-POSCTL, HOLD, TAKEOFF, LAND, OFFBOARD = 1, 2, 3, 4, 5
-NAMES = {POSCTL: "POSCTL", HOLD: "HOLD", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD"}
+# Internal modes (what the vehicle does). MISSION, RTL and ORBIT are flown by sitl_sim.navigator.
+POSCTL, HOLD, TAKEOFF, LAND, OFFBOARD, MISSION, RTL, ORBIT = 1, 2, 3, 4, 5, 6, 7, 8
+NAMES = {POSCTL: "POSCTL", HOLD: "HOLD", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD",
+         MISSION: "MISSION", RTL: "RTL", ORBIT: "ORBIT"}
+NAVIGATED = (MISSION, RTL, ORBIT)
+
+
+def navigated(mode):
+    """Bool array: which drones fly a mode of ``sitl_sim.navigator`` (cheaper than np.isin)."""
+    return (mode == MISSION) | (mode == RTL) | (mode == ORBIT)
 
 
 _ACM_NUMBER = {name: number for number, name in mavutil.mode_mapping_acm.items()}
@@ -28,13 +35,18 @@ class PX4Modes:
     autopilot = mav.MAV_AUTOPILOT_PX4
     name = "px4"
     # pymavlink's PX4 name for each internal mode; ALTCTL and POSCTL have no RC here, so they hold.
-    _flies_as = {POSCTL: "POSCTL", HOLD: "LOITER", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD"}
+    _flies_as = {POSCTL: "POSCTL", HOLD: "LOITER", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD",
+                 MISSION: "MISSION", RTL: "RTL"}
     _decode = {name: mode for mode, name in _flies_as.items()} | {"ALTCTL": POSCTL}
     _by_main_sub = {(main, sub): name for name, (_, main, sub) in mavutil.px4_map.items()}
     _encode = {mode: px4_mode(*mavutil.px4_map[name][1:]) for mode, name in _flies_as.items()}
     # PX4's own labels: AUTO sub-modes as AUTO.<sub> (AUTO.LOITER is what QGC calls Hold).
     labels = {mode: ("AUTO." if mavutil.px4_map[name][1] == mavutil.PX4_CUSTOM_MAIN_MODE_AUTO else "") + name
               for mode, name in _flies_as.items()}
+    # Orbit (MAV_CMD_DO_ORBIT only): PX4's POSCTL main mode with its ORBIT sub-mode (px4_custom_mode.h),
+    # which pymavlink does not name; entered by a mode switch it reads as POSCTL.
+    _encode[ORBIT] = px4_mode(mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL, 1)
+    labels[ORBIT] = "ORBIT"
 
     def encode(self, mode: int, custom: int | None = None) -> int:
         return self._encode[mode]
@@ -57,11 +69,13 @@ class ArduCopterModes:
     autopilot = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
     name = "ardupilot"
     # ArduCopter's name for each internal mode (also its label), and the other modes it accepts.
-    labels = {POSCTL: "STABILIZE", HOLD: "LOITER", TAKEOFF: "GUIDED", LAND: "LAND", OFFBOARD: "GUIDED"}
+    # ORBIT is PX4's (DO_ORBIT is unsupported in this flavour); it only needs a label and a number.
+    labels = {POSCTL: "STABILIZE", HOLD: "LOITER", TAKEOFF: "GUIDED", LAND: "LAND", OFFBOARD: "GUIDED",
+              MISSION: "AUTO", RTL: "RTL", ORBIT: "CIRCLE"}
     _encode = {mode: _ACM_NUMBER[name] for mode, name in labels.items()}
     _decode = {_ACM_NUMBER[name]: mode for name, mode in {
         "STABILIZE": POSCTL, "ALT_HOLD": POSCTL, "GUIDED": OFFBOARD, "LOITER": HOLD, "LAND": LAND,
-        "POSHOLD": HOLD, "BRAKE": HOLD}.items()}
+        "POSHOLD": HOLD, "BRAKE": HOLD, "AUTO": MISSION, "RTL": RTL}.items()}
 
     def encode(self, mode: int, custom: int | None = None) -> int:
         # Keep the number the client asked for (BRAKE, POSHOLD) while it means the same mode.

@@ -91,7 +91,14 @@ def px4_defaults() -> dict:
         "BAT_CAPACITY": 250.0,     # mAh
         "GF_MAX_HOR_DIST": 0.0,    # m from home, 0 = off (sitl_sim.fence)
         "GF_MAX_VER_DIST": 0.0,    # m above home, 0 = off
-        "GF_ACTION": 2.0,          # 0 none, 1 warning, 2 Hold, 3 Return (lands here), 4 Terminate, 5 Land
+        "GF_ACTION": 2.0,          # 0 none, 1 warning, 2 Hold, 3 Return, 4 Terminate, 5 Land
+        # Missions and Return (sitl_sim.navigator), PX4's names and defaults.
+        "NAV_ACC_RAD": 2.0,        # m, waypoint acceptance radius when the item gives none
+        "NAV_MC_ALT_RAD": 0.8,     # m, vertical acceptance
+        "RTL_RETURN_ALT": 60.0,    # m above the destination, limited by the cone below
+        "RTL_CONE_ANG": 45.0,      # deg half-angle of the cone above the destination (0 = none)
+        "RTL_MIN_DIST": 10.0,      # m, within this horizontal distance the cone applies
+        "RTL_LAND_DELAY": 0.0,     # s hovering at the destination before landing (-1 = hover)
     }
 
 
@@ -104,11 +111,17 @@ def ardupilot_defaults() -> dict:
         "LAND_SPEED": 50.0,        # cm/s
         "PILOT_TKOFF_ALT": 250.0,  # cm (used when NAV_TAKEOFF carries no altitude)
         "FENCE_ENABLE": 0.0,       # sitl_sim.fence
-        "FENCE_TYPE": 7.0,         # bit 1 max altitude, bit 2 circle (bit 4 polygon: not simulated)
+        "FENCE_TYPE": 7.0,         # bit 1 max altitude, bit 2 circle, bit 4 the uploaded fence (polygons, circles)
         "FENCE_RADIUS": 300.0,     # m
         "FENCE_ALT_MAX": 100.0,    # m
-        "FENCE_ACTION": 1.0,       # 0 report, 1 RTL or Land (lands here), 2 Land, 4 Brake, ...
+        "FENCE_ACTION": 1.0,       # 0 report, 1 RTL or Land, 2 Land, 3 SmartRTL or RTL, 4 Brake, 5 Land
+        "WPNAV_RADIUS": 200.0,     # cm, waypoint acceptance radius
+        "RTL_ALT": 1500.0,         # cm above home to return at, limited by the cone
+        "RTL_CONE_SLOPE": 3.0,     # return altitude at most slope × distance (≥ 2.5 m; < 0.5 = no cone)
+        "RTL_CLIMB_MIN": 0.0,      # cm climbed at least before returning
+        "RTL_LOIT_TIME": 5000.0,   # ms hovering above home before landing
     })
-    for name in ("GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "GF_ACTION"):
+    for name in ("GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "GF_ACTION", "NAV_ACC_RAD", "RTL_RETURN_ALT",
+                 "RTL_CONE_ANG", "RTL_MIN_DIST", "RTL_LAND_DELAY"):
         params.pop(name)
     return params

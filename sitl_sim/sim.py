@@ -21,10 +21,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from .autopilot import Autopilot
 from .lockstep import Lockstep
-from .modes import LAND, TAKEOFF
+from .modes import TAKEOFF
 from .frames import DEFAULT_ORIGIN, GeodeticOrigin
 from .mavlink import Endpoint, PortInUseError, TcpEndpoint
 from .mavlink.commands import CommandHandler
@@ -60,7 +61,8 @@ class Simulator:
         autopilot: ``"px4"`` or ``"ardupilot"`` (heartbeat, mode numbers, GUIDED semantics).
         vehicle_base, client_base: drone i binds UDP ``vehicle_base + i`` and sends to
             ``client_host:client_base + i`` (PX4 SITL: 14580 and 14540).
-        gcs_port: also send telemetry to ``client_host:gcs_port`` (e.g. 14550), None = off.
+        gcs_port: also send telemetry to ``client_host:gcs_port`` (the command line's default is
+            14550, as PX4 SITL; here None = off, so scripts and tests do not reach a ground station).
         tcp_base: serve drone i on TCP ``tcp_base + 10·i`` instead of UDP (ArduPilot SITL: 5760);
             None = UDP (vehicle_base / client_base / gcs_port).
         homes: (N, 2|3) ENU home positions in metres; default ``grid_homes(N, home_spacing)``.
@@ -115,6 +117,7 @@ class Simulator:
                                    self.physics.spin)
         self.streams = Streams(self, num_drones)
         self.commands = CommandHandler(self)
+        self.missions = self.commands.missions       # plans and transfers (sitl_sim.mavlink.mission)
         self.faults = sorted((Fault(int(d), float(t)) for d, t in kills), key=lambda f: f.time)
         for f in self.faults:
             if not 0 <= f.drone < num_drones:
@@ -227,17 +230,29 @@ class Simulator:
             ap.kill(f.drone)
             self.endpoints[f.drone].silent = True
         self.receive()
+        self.missions.tick()
         self._io_ticks += 1
         if self._io_ticks % self.supervise_every == 0:
             ap.supervise(t, ph.pos, ph.vel)
-            while ap.events:
-                i, text = ap.events.pop(0)
-                self.streams.statustext(self.endpoints[i], text)
-            ph.expect_ground = ap.landed | ap.dead | (ap.mode == TAKEOFF) | (ap.mode == LAND)
+            self.report()
+            ph.expect_ground = ap.landed | ap.dead | (ap.mode == TAKEOFF) | ap.landing
         ph.count_contacts()
         self.streams.tick(t, self.endpoints, self.alive())
         for e in self.endpoints:
             e.flush()
+
+    def report(self) -> None:
+        """Send what the autopilots have to tell every client: STATUSTEXT (mode changes, failsafes,
+        fence breaches), MISSION_ITEM_REACHED and MISSION_CURRENT when it changes."""
+        ap, nav = self.autopilot, self.autopilot.nav
+        while ap.events:
+            i, text, severity = ap.events.pop(0)
+            self.streams.statustext(self.endpoints[i], text, severity)
+        while nav.reached:
+            i, seq = nav.reached.pop(0)
+            self.endpoints[i].send(mavlink.MAVLink_mission_item_reached_message(seq))
+        while nav.changed:
+            self.missions.send_current(nav.changed.pop())
 
     def receive(self, timeout: float = 0.0) -> bool:
         """Handle what arrived (waiting up to ``timeout`` s for something); True if anything did."""
@@ -247,7 +262,10 @@ class Simulator:
             e = self.endpoints[i]
             for msg in e.poll():
                 self.commands.handle(i, msg)
-            e.flush()
+        if events:
+            self.report()
+            for e in self.endpoints:
+                e.flush()
         return bool(events)
 
     def run_for(self, sim_seconds: float) -> None:
@@ -292,7 +310,7 @@ class Simulator:
 
     def _owing(self) -> np.ndarray:
         ap = self.autopilot
-        flying = (ap.mode != TAKEOFF) & (ap.mode != LAND)
+        flying = (ap.mode != TAKEOFF) & ~ap.landing
         return self.lockstep.owing(self.alive(), ap.armed & ~ap.dead, flying)
 
     def await_answers(self) -> None:

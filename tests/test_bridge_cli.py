@@ -106,3 +106,4 @@ def test_simulator_command_takes_homes_whose_first_x_is_negative():
     add_arguments(parser)
     args = parser.parse_args(proc.cmd[3:])  # after "python -m sitl_sim"
     assert [tuple(h[:2]) for h in args.homes] == homes
+    assert args.gcs_port is None          # fly's simulator sends nothing to a ground station's 14550

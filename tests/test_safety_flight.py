@@ -200,7 +200,7 @@ def test_a_stalled_controller_process_ends_in_hold(tmp_path):
     """SIGSTOP the controller of one drone for 2 s, as a stuck companion computer."""
     base, client = free_udp_block(1), free_udp_block(1)
     sim = subprocess.Popen([sys.executable, "-m", "sitl_sim", "--drones", "1", "--base-port", str(base),
-                            "--client-port", str(client), "--status-period", "0", "--json"],
+                            "--client-port", str(client), "--status-period", "0", "--json", "--gcs-port", "off"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     agent = None
     try:

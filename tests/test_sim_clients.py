@@ -127,10 +127,31 @@ def test_example_offboard_mavsdk():
     assert "landed and disarmed" in r.stdout
 
 
-def test_child_process_ready_line_and_clean_stop():
+def test_gcs_port_defaults_to_14550_like_px4_sitl_and_turns_off():
+    import argparse
+
+    from sitl_sim.cli import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert parser.parse_args([]).gcs_port == 14550
+    assert parser.parse_args(["--gcs-port", "off"]).gcs_port is None
+    assert parser.parse_args(["--gcs-port", "0"]).gcs_port is None
+    assert parser.parse_args(["--gcs-port", "14551"]).gcs_port == 14551
+    r = subprocess.run([sys.executable, "-m", "sitl_sim", "--gcs-port", "many"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=30)
+    assert r.returncode == 2 and "--gcs-port" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_child_process_ready_line_gcs_stream_and_clean_stop():
+    from pymavlink import mavutil
+
     vb, cb = free_port_bases(3)
+    gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255)   # a ground station's port
+    gcs_port = gcs.port.getsockname()[1]
     p = subprocess.Popen([sys.executable, "-m", "sitl_sim", "--drones", "3", "--speedup", "5",
-                          "--base-port", str(vb), "--client-port", str(cb), "--status-period", "0"],
+                          "--base-port", str(vb), "--client-port", str(cb), "--status-period", "0",
+                          "--gcs-port", str(gcs_port)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     lines = []
     while True:
@@ -141,6 +162,14 @@ def test_child_process_ready_line_and_clean_stop():
             break
     assert sum(l.startswith("drone ") for l in lines) == 3
     assert f"UDP {vb + 2} -> 127.0.0.1:{cb + 2}" in "".join(lines)
+    assert f"streams to 127.0.0.1:{gcs_port}" in "".join(lines)
+    systems, end = set(), time.monotonic() + 20
+    while systems != {1, 2, 3} and time.monotonic() < end:      # every vehicle, as PX4 multi-vehicle SITL
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+        if hb is not None:
+            systems.add(hb.get_srcSystem())
+    gcs.close()
+    assert systems == {1, 2, 3}
     # The port is taken now: a second simulator fails with one line naming it.
     r = subprocess.run([sys.executable, "-m", "sitl_sim", "--base-port", str(vb)],
                        capture_output=True, text=True, cwd=ROOT, timeout=30)
@@ -150,3 +179,205 @@ def test_child_process_ready_line_and_clean_stop():
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=15)
     assert p.returncode == 0 and "stopped" in out
+
+
+@pytest.mark.slow
+def test_mavsdk_mission_goto_orbit_geofence_rtl_and_parameters():
+    """MAVSDK-Python 4's own plugins against one drone: upload a mission and fly it to the end,
+    goto_location, do_orbit, a geofence upload and download, the RTL altitude parameter, RTL home
+    and land, and an unknown parameter refused at once (PARAM_ERROR)."""
+    import math
+
+    import numpy as np
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync, OrbitYawBehavior
+    from mavsdk.asyncio.plugins.geofence import Circle, FenceType, GeofenceAsync, GeofenceData, Point, Polygon
+    from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
+    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+    sim = start_sim(1, speedup=4)
+    track = []                                  # (mode, ENU position), sampled by the test
+    nan = float("nan")
+
+    def waypoint(lat, lon, alt):
+        return MissionItem(lat, lon, alt, 2.0, False, nan, nan, MissionItem.CameraAction.NONE, nan, nan, 0.3,
+                           nan, nan, MissionItem.VehicleAction.NONE)
+
+    async def sample(until, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            st = sim.state()
+            track.append((st["mode"][0], st["pos"][0].copy()))
+            if await until():
+                return True
+            await asyncio.sleep(0.05)
+        return False
+
+    async def fly():
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(config) as mavsdk:
+            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{sim.client_base}")
+            drone = await mavsdk.first_autopilot(timeout_s=10)
+            action, mission, tel = ActionAsync(drone), MissionAsync(drone), TelemetryAsync(drone)
+            home = await tel.home()
+            while not math.isfinite(home.latitude_deg):
+                await asyncio.sleep(0.2)
+                home = await tel.home()
+            lat0, lon0, amsl0 = home.latitude_deg, home.longitude_deg, home.absolute_altitude_m
+
+            def at(east, north):
+                lat, lon, _ = sim.origin.to_geodetic(np.array([[east, north, 0.0]]))
+                return float(lat[0]), float(lon[0])
+
+            # Geofence: a 30 m inclusion circle and a square inclusion polygon, read back raw.
+            square = [Point(*at(e, n)) for e, n in [(-20, -20), (20, -20), (20, 20), (-20, 20)]]
+            await GeofenceAsync(drone).upload_geofence(GeofenceData(
+                [Polygon(square, FenceType.INCLUSION)], [Circle(Point(lat0, lon0), 30.0, FenceType.INCLUSION)]))
+            raw = MissionRawAsync(drone)
+            fence_items = await raw.download_geofence()
+            assert len(fence_items) == 5 and bool(sim.autopilot.zones[0])
+
+            wps = [(0.0, 4.0, 3.0), (3.0, 4.0, 3.0)]
+            await mission.upload_mission(MissionPlan([waypoint(*at(e, n), a) for e, n, a in wps]))
+            assert len(await raw.download_mission()) == len(sim.missions.plans[0][0])
+            await action.arm()
+            await mission.start_mission()
+            assert await sample(mission.is_mission_finished, 60)
+            progress = await mission.mission_progress()
+            assert progress.current == progress.total == 2
+            for e, n, a in wps:
+                assert min(np.linalg.norm(p - [e, n, a]) for _, p in track) < 0.4
+
+            # goto_location: PX4 holds there.
+            lat, lon = at(-2.0, 2.0)
+            await action.goto_location(lat, lon, amsl0 + 2.5, nan)
+            near = lambda: _near(sim, [-2.0, 2.0, 2.5], 0.15)   # noqa: E731
+            assert await sample(near, 30)
+            assert await tel.flight_mode() == FlightMode.HOLD
+
+            # do_orbit round (-2, 4) at 1 m/s: on a 2 m circle within a few seconds.
+            lat, lon = at(-2.0, 4.0)
+            await action.do_orbit(2.0, 1.0, OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER, lat, lon, amsl0 + 2.5)
+            start = len(track)
+            await sample(lambda: _false(), 8)
+            radii = [np.hypot(p[0] + 2.0, p[1] - 4.0) for mode, p in track[start + 60:] if mode == "ORBIT"]
+            assert len(radii) > 20 and abs(np.median(radii) - 2.0) < 0.2
+
+            # RTL: the altitude parameter MAVSDK reads and sets, then home and land.
+            assert await action.get_return_to_launch_altitude() == 60.0
+            await action.set_return_to_launch_altitude(4.0)
+            assert sim.params["RTL_RETURN_ALT"] == 4.0
+            await action.return_to_launch()
+            start = len(track)
+            assert await sample(lambda: _not(tel.armed), 60)
+            rtl = np.array([p for mode, p in track[start:] if mode == "AUTO.RTL"])
+            assert 3.8 < rtl[:, 2].max() < 4.3 and np.hypot(*rtl[-1, :2]) < 0.2
+
+            # A parameter the vehicle does not have: refused at once, not after a timeout.
+            from mavsdk.plugins.param import ParamResult
+            try:
+                await ParamAsync(drone).get_param_float("NO_SUCH_PARAM")
+                raise AssertionError("an unknown parameter was read")
+            except Exception as exc:
+                assert getattr(exc, "result", None) == ParamResult.DOES_NOT_EXIST, exc
+
+    try:
+        asyncio.run(asyncio.wait_for(fly(), 240))
+    finally:
+        sim.stop()
+
+
+def _near(sim, enu, tol):
+    async def check():
+        import numpy as np
+        return bool(np.linalg.norm(sim.state()["pos"][0] - enu) < tol)
+    return check()
+
+
+async def _false():
+    return False
+
+
+class _Console:
+    """A MAVProxy process driven through its console (stdin), its output read line by line."""
+
+    def __init__(self, args):
+        import threading
+
+        self.lines = []
+        self.p = subprocess.Popen(["mavproxy.py", *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True, bufsize=1)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def send(self, command):
+        self.p.stdin.write(command + "\n")
+        self.p.stdin.flush()
+
+    def wait_for(self, text, timeout=30.0, since=0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(text in line for line in self.lines[since:]):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self):
+        try:
+            self.send("exit")
+            self.p.wait(timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            self.p.kill()
+            self.p.wait()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("mavproxy.py") is None, reason="MAVProxy not installed")
+def test_mavproxy_wp_load_list_auto_and_rtl(tmp_path):
+    """MAVProxy, ArduPilot's ground station, on the ArduPilot flavour: `wp load` uploads a QGC WPL
+    file (item 0 home), `wp list` reads it back, `mode auto` flies it, `mode rtl` brings the drone
+    home and lands it. (MAVProxy's `mode NAME` fails on PX4 vehicles in MAVProxy itself: pymavlink's
+    PX4 mode table holds tuples, which its set_mode cannot send.)"""
+    import numpy as np
+
+    sim = start_sim(1, speedup=4, autopilot="ardupilot")
+    lat, lon, _ = sim.origin.to_geodetic(np.array([[0.0, 0.0, 0.0], [0.0, 4.0, 0.0], [3.0, 4.0, 0.0]]))
+    plan = tmp_path / "mission.txt"
+    plan.write_text("QGC WPL 110\n"
+                    f"0\t1\t0\t16\t0\t0\t0\t0\t{lat[0]:.7f}\t{lon[0]:.7f}\t{sim.origin.alt}\t1\n"
+                    "1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t3.0\t1\n"
+                    f"2\t0\t3\t16\t0\t0.3\t0\t0\t{lat[1]:.7f}\t{lon[1]:.7f}\t3.0\t1\n"
+                    f"3\t0\t3\t16\t30\t0.3\t0\t0\t{lat[2]:.7f}\t{lon[2]:.7f}\t3.0\t1\n")
+    console = _Console(["--master", f"udpin:127.0.0.1:{sim.client_base}", "--state-basedir", str(tmp_path)])
+    try:
+        assert console.wait_for("online system 1"), "\n".join(console.lines)
+        console.send(f"wp load {plan}")
+        assert console.wait_for("Got MISSION_ACK: TYPE_MISSION: ACCEPTED"), "\n".join(console.lines)
+        assert [it.command for it in sim.missions.plans[0][0]] == [16, 22, 16, 16]
+        mark = len(console.lines)
+        console.send("wp list")
+        assert console.wait_for("Saved 4 waypoints", since=mark), "\n".join(console.lines[mark:])
+        listed = [line for line in console.lines[mark:] if line.startswith(("16 ", "22 "))]
+        assert [line.split()[0] for line in listed] == ["16", "22", "16", "16"]
+        console.send("arm throttle")
+        assert console.wait_for("ARMED")
+        console.send("mode auto")
+        end = time.monotonic() + 60
+        while time.monotonic() < end and np.linalg.norm(sim.state()["pos"][0] - [3.0, 4.0, 3.0]) > 0.3:
+            time.sleep(0.05)
+        assert sim.state()["mode"][0] == "AUTO", "\n".join(console.lines)   # holding 30 s at the last waypoint
+        console.send("mode rtl")
+        end = time.monotonic() + 60
+        while time.monotonic() < end and sim.state()["armed"][0]:
+            time.sleep(0.1)
+        st = sim.state()
+        assert st["mode"][0] == "RTL" and st["landed"][0] and np.hypot(*st["pos"][0][:2]) < 0.2
+        assert console.wait_for("AP: Flight mode RTL", timeout=1)       # the STATUSTEXT, shown by MAVProxy
+    finally:
+        console.close()
+        sim.stop()

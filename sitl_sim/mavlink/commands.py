@@ -1,7 +1,10 @@
-"""What a drone does with each message it receives: commands, modes, setpoints, parameters.
+"""What a drone does with each message it receives: commands, modes, setpoints, parameters
+(the mission protocol's messages go to ``sitl_sim.mavlink.mission``).
 
 Every COMMAND_LONG / COMMAND_INT is answered with a COMMAND_ACK addressed to its sender
-(``UNSUPPORTED`` for commands this simulator does not implement).
+(``UNSUPPORTED`` for commands this simulator does not implement). Every parameter request is
+answered: PARAM_VALUE, or PARAM_ERROR for a name or index the vehicle does not have (as PX4's
+``mavlink_parameters.cpp`` and ArduPilot 4.7 do; older firmware sent nothing at all).
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from .. import frames
+from .. import modes as M
+from .mission import GLOBAL_FRAMES, MissionProtocol, RELATIVE_FRAMES
 from .telemetry import build, Snapshot
 
 ACK = mavlink.MAVLink_command_ack_message
@@ -33,9 +38,13 @@ class CommandHandler:
     def __init__(self, sim):
         self.sim = sim
         self.rejected_setpoints = np.zeros(sim.n, int)
+        self.missions = MissionProtocol(sim)
 
     def handle(self, i: int, msg) -> None:
         kind = msg.get_type()
+        if kind in MissionProtocol.MESSAGES:
+            self.missions.handle(i, msg)
+            return
         fn = getattr(self, "on_" + kind.lower(), None)
         if fn is not None:
             fn(i, msg)
@@ -43,17 +52,39 @@ class CommandHandler:
     # -- commands ----------------------------------------------------------------------------------
     def on_command_long(self, i: int, msg) -> None:
         p = [_param(getattr(msg, f"param{k}")) for k in range(1, 8)]
-        self._command(i, msg, msg.command, p)
+        self._command(i, msg, msg.command, p, None)
 
     def on_command_int(self, i: int, msg) -> None:
         p = [_param(msg.param1), _param(msg.param2), _param(msg.param3), _param(msg.param4),
              float(msg.x), float(msg.y), _param(msg.z)]
-        self._command(i, msg, msg.command, p)
+        self._command(i, msg, msg.command, p, msg.frame)
+
+    def _location(self, i: int, p: list, frame: int | None) -> np.ndarray:
+        """World ENU (3,) from a command's param5..7, the drone's own coordinates where unset
+        (NaN; INT32_MAX or INT32_MIN in COMMAND_INT; lat/lon 0/0). COMMAND_INT in a global frame
+        carries degE7, COMMAND_LONG degrees. The altitude is AMSL, except in a relative frame in the
+        ArduPilot flavour: PX4 reads param7 of DO_REPOSITION and DO_ORBIT as AMSL whatever the frame
+        (MAVSDK's do_orbit sends an AMSL altitude in MAV_FRAME_GLOBAL_RELATIVE_ALT)."""
+        sim = self.sim
+        if frame is not None:
+            p = [math.nan if k in (4, 5) and abs(v) >= 2 ** 31 - 1 else v for k, v in enumerate(p)]
+        scale = 1e-7 if frame is not None and frame in GLOBAL_FRAMES else 1.0
+        lat, lon, alt = p[4] * scale, p[5] * scale, p[6]
+        if frame in RELATIVE_FRAMES and sim.autopilot.ardupilot:
+            alt = alt + sim.origin.alt + sim.homes[i, 2]
+        here = sim.physics.pos[i]
+        if math.isfinite(lat) and math.isfinite(lon) and not (lat == 0 and lon == 0):
+            enu = np.array(sim.origin.to_enu(lat, lon, alt if math.isfinite(alt) else sim.origin.alt), float)
+        else:
+            enu = np.array([np.nan, np.nan, alt - sim.origin.alt])
+        if not math.isfinite(alt):
+            enu[2] = np.nan
+        return np.where(np.isfinite(enu), enu, here)
 
     def _ack(self, i: int, msg, command: int, result: int) -> None:
         self.sim.endpoints[i].send(ACK(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
 
-    def _command(self, i: int, msg, command: int, p: list) -> None:
+    def _command(self, i: int, msg, command: int, p: list, frame: int | None) -> None:
         sim, ap = self.sim, self.sim.autopilot
         pos = sim.physics.pos
         after = None
@@ -68,6 +99,29 @@ class CommandHandler:
             result = ap.takeoff(i, self._takeoff_alt(i, p[6]), pos)
         elif command == mavlink.MAV_CMD_NAV_LAND:
             result = ap.land(i, pos)
+        elif command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            result = ap.return_to_launch(i, pos)
+            self._mode_entered(i, result)
+        elif command == mavlink.MAV_CMD_DO_REPOSITION:
+            flags = int(p[1]) if math.isfinite(p[1]) else 0
+            yaw = frames.yaw_ned_to_enu(math.radians(p[3])) if math.isfinite(p[3]) else math.nan
+            result = ap.reposition(i, self._location(i, p, frame), p[0], float(yaw),
+                                   bool(flags & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE), pos)
+        elif command == mavlink.MAV_CMD_DO_ORBIT:
+            centre = self._location(i, p, frame)
+            given = [math.isfinite(v) and v != 0 for v in p[4:6]]
+            result = ap.orbit(i, centre[:2] if all(given) else (math.nan, math.nan),
+                              centre[2] if math.isfinite(p[6]) else math.nan, p[0], p[1], p[2], p[3], pos)
+        elif command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:     # param1 -1: keep the current item
+            keep = not math.isfinite(p[0]) or p[0] < 0
+            ok = keep or self.missions.set_current(i, int(p[0]))
+            result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
+        elif command == mavlink.MAV_CMD_MISSION_START:              # param1 > 0: start at that item
+            if math.isfinite(p[0]) and p[0] > 0 and not self.missions.set_current(i, int(p[0])):
+                result = mavlink.MAV_RESULT_DENIED
+            else:
+                result = ap.set_mode(i, ap.modes.encode(M.MISSION), pos)
+                self._mode_entered(i, result)
         elif command == mavlink.MAV_CMD_DO_SET_MODE:
             if not all(math.isfinite(x) for x in p[:2]):
                 result = mavlink.MAV_RESULT_DENIED
@@ -152,6 +206,10 @@ class CommandHandler:
             name.encode(), float(self.sim.params[name]), mavlink.MAV_PARAM_TYPE_REAL32,
             len(names), names.index(name)))
 
+    def _param_error(self, i: int, msg, name: str, index: int, error: int) -> None:
+        self.sim.endpoints[i].send(mavlink.MAVLink_param_error_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), name.encode(), index, error))
+
     def on_param_request_list(self, i: int, msg) -> None:
         for name in self.sim.params:
             self._param_value(i, name)
@@ -162,13 +220,20 @@ class CommandHandler:
         if msg.param_index >= 0:
             if msg.param_index < len(names):
                 self._param_value(i, names[msg.param_index])
+            else:
+                self._param_error(i, msg, "", msg.param_index, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
         elif name in self.sim.params:
             self._param_value(i, name)
+        else:
+            self._param_error(i, msg, name, -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
 
     def on_param_set(self, i: int, msg) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
         if name not in self.sim.params:
+            self._param_error(i, msg, name, -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
             return
         if math.isfinite(msg.param_value) and abs(msg.param_value) < 1e6:
             self.sim.set_param(name, float(msg.param_value))
+        else:   # ArduPilot's answer to NaN/inf; then the value it keeps, as a client waiting for one wants
+            self._param_error(i, msg, name, -1, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
         self._param_value(i, name)

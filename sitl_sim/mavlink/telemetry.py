@@ -2,7 +2,8 @@
 
 Rates are in simulated time (as PX4 SITL with a speed factor). Defaults follow PX4's onboard
 link where MAVLINK.md names one (LOCAL_POSITION_NED ~30 Hz), else modest rates;
-SET_MESSAGE_INTERVAL changes them per drone.
+SET_MESSAGE_INTERVAL changes them per drone. VFR_HUD, ALTITUDE and MISSION_CURRENT are what a
+ground station shows (QGroundControl's instruments and plan view).
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ DEFAULT_RATES_HZ = {
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 30.0,
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: 4.0,          # PX4's rates on its normal (GCS) link
+    mavlink.MAVLINK_MSG_ID_ALTITUDE: 1.0,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
 }
 STREAMED = list(DEFAULT_RATES_HZ)
 SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -61,6 +65,12 @@ class Snapshot:
                              np.rint(rel_alt * 1000), vel_cm[:, 0], vel_cm[:, 1], vel_cm[:, 2],
                              np.rint(hdg * 100) % 36000], axis=1).astype(np.int64).tolist()
         ground = np.hypot(vel_ned[:, 0], vel_ned[:, 1])
+        throttle = 100.0 * ap.cascade.thrust / (4.0 * ap.quad.max_motor_thrust)
+        # VFR_HUD (no wind: airspeed = ground speed) and ALTITUDE, one row per drone.
+        self.hud = np.stack([ground, ground, np.rint(hdg) % 360, np.clip(np.rint(throttle), 0, 100), alt,
+                             vel_ned[:, 2] * -1.0], axis=1).tolist()
+        self.alt = np.stack([alt, alt, rel[:, 2], rel_alt, world[:, 2] - ap.rest_z], axis=1).tolist()
+        self.terrain_amsl = sim.origin.alt      # the ground is flat at world z = 0
         cog = np.mod(np.degrees(np.arctan2(vel_ned[:, 1], vel_ned[:, 0])), 360.0)
         self.gps = np.stack([np.rint(ground * 100), np.rint(cog * 100) % 36000], axis=1).astype(np.int64).tolist()
         remaining = ap.battery_remaining()
@@ -118,7 +128,7 @@ class Streams:
                 ls.sent[i] = t
 
     def statustext(self, endpoint, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> None:
-        """STATUSTEXT (failsafes, fence breaches), as autopilots report them to every client."""
+        """STATUSTEXT (mode changes, failsafes, fence breaches), as autopilots report them to every client."""
         endpoint.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
 
 
@@ -142,7 +152,7 @@ def landed_state(ap, i: int) -> int:
         return mavlink.MAV_LANDED_STATE_ON_GROUND
     if ap.mode[i] == M.TAKEOFF:
         return mavlink.MAV_LANDED_STATE_TAKEOFF
-    if ap.mode[i] == M.LAND:
+    if ap.landing[i]:
         return mavlink.MAV_LANDED_STATE_LANDING
     return mavlink.MAV_LANDED_STATE_IN_AIR
 
@@ -170,7 +180,8 @@ def _gps_raw(sim, s, i):
 def _sys_status(sim, s, i):
     ap = sim.autopilot
     mv, ca, pct, _ = s.battery[i]
-    fence_on = GEOFENCE if any(np.isfinite(fence.limits(sim.params, ap.ardupilot)[:2])) else 0
+    zoned = bool(ap.zones[i]) and fence.zones_on(sim.params, ap.ardupilot)
+    fence_on = GEOFENCE if zoned or any(np.isfinite(fence.limits(sim.params, ap.ardupilot)[:2])) else 0
     health = SENSORS | GEOFENCE * (not ap.fence_breached[i]) | (PREARM if ap.landed[i] and not ap.dead[i] else 0)
     return mavlink.MAVLink_sys_status_message(SENSORS | PREARM | GEOFENCE, SENSORS | PREARM | fence_on, health,
                                               250, mv, ca, pct,
@@ -196,10 +207,30 @@ def _home(sim, s, i):
         0.0, 0.0, 0.0, s.time_usec)
 
 
+def _vfr_hud(sim, s, i):
+    return mavlink.MAVLink_vfr_hud_message(*s.hud[i][:2], int(s.hud[i][2]), int(s.hud[i][3]), *s.hud[i][4:])
+
+
+def _altitude(sim, s, i):
+    amsl, mono, local, rel, ground = s.alt[i]
+    return mavlink.MAVLink_altitude_message(s.time_usec, mono, amsl, local, rel, s.terrain_amsl, ground)
+
+
+def _mission_current(sim, s, i):
+    return mavlink.MAVLink_mission_current_message(*sim.autopilot.nav.state(i))
+
+
+# Only what works (docs/sim.md): mission protocol with MISSION_ITEM_INT and legacy MISSION_ITEM for
+# plans, fences and rally points, COMMAND_INT, float parameters, local-NED setpoints, MAVLink 2.
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+
+
 def _autopilot_version(sim, s, i):
-    caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-            | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-            | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+    caps = CAPABILITIES
     version = (1 << 24) | (15 << 16) | (0 << 8) | 255   # 1.15.0 release, PX4 style
     return mavlink.MAVLink_autopilot_version_message(
         caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1000 + i, [0] * 18)
@@ -216,6 +247,9 @@ BUILDERS = {
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: _battery,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: _home,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _autopilot_version,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: _vfr_hud,
+    mavlink.MAVLINK_MSG_ID_ALTITUDE: _altitude,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: _mission_current,
 }
 
 
