@@ -144,9 +144,10 @@ def test_ardupilot_flavour_guided_takeoff_velocity_timeout():
         for _ in range(10):                         # velocity east, once: GUIDED takes it any time
             m.mav.set_position_target_local_ned_send(0, 1, 1, 1, 3527, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0)
             time.sleep(0.02)
-        time.sleep(0.5)                             # < GUID_TIMEOUT (3 s sim)
+        last = sim.time                             # waits below in vehicle time: a loaded machine slows it
+        _wait_sim(sim, last + 1.0)                  # < GUID_TIMEOUT (3 s)
         assert sim.state()["pos"][0, 0] - p0[0] > 1.0
-        time.sleep(0.6)                             # > GUID_TIMEOUT: stops, still GUIDED
+        _wait_sim(sim, last + 3.0 + 2.0)            # > GUID_TIMEOUT: stops, still GUIDED
         v = sim.state()["vel"][0]
         assert np.linalg.norm(v) < 0.3 and sim.state()["mode"][0] == "GUIDED"
         m.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9)            # LAND
@@ -156,6 +157,12 @@ def test_ardupilot_flavour_guided_takeoff_velocity_timeout():
         assert sim.state()["landed"][0] and not sim.state()["armed"][0]
     finally:
         sim.stop()
+
+
+def _wait_sim(sim, until: float, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    while sim.time < until and time.monotonic() < end:
+        time.sleep(0.02)
 
 
 def test_kill_fault_stops_motors_and_silences_link():
