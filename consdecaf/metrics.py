@@ -69,19 +69,6 @@ def min_sum_assignment(cost: torch.Tensor, row_mask: torch.Tensor | None = None,
     return torch.from_numpy(partner).to(cost.device).reshape(*lead, R)
 
 
-def matched_distances(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
-                      b_mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Each point's distance to its partner under the min-sum matching of ``A`` to ``B``:
-    ``(..., Na)``, 0 where ``a_mask`` is off (or where a point is left unmatched because ``B`` has
-    fewer points). The matching is solved afresh for every leading index
-    (:func:`min_sum_assignment`), so it follows the geometry: no slot is fixed in advance, and two
-    points of ``A`` never share a partner, unlike :func:`nearest_distances`."""
-    dist = _pairwise(a, b)
-    partner = min_sum_assignment(dist, a_mask, b_mask)
-    out = torch.gather(dist, -1, partner.clamp(min=0).unsqueeze(-1)).squeeze(-1)
-    return out.masked_fill(partner < 0, 0.0)
-
-
 def directed_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
                        b_mask: torch.Tensor | None = None) -> torch.Tensor:
     """``h(A, B) = max_{x in A} min_{y in B} d(x, y)`` over the masked points; ``(...)`` tensor.
@@ -105,27 +92,6 @@ def hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = No
     if b_mask is not None:
         h_ba = h_ba.masked_fill(~b_mask, 0.0)
     return torch.maximum(h_ab.max(dim=-1).values, h_ba.max(dim=-1).values)
-
-
-def average_hausdorff(a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor | None = None,
-                      b_mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean instead of max in both directions: ``(mean_x min_y d + mean_y min_x d) / 2``; ``(...)``.
-
-    Zero exactly when the Hausdorff distance is, still assignment-free, but every point counts,
-    not only the worst one (a smoother formation reward; not the paper's eq. 1)."""
-    dist = _pairwise(a, b)
-    big = torch.tensor(math.inf, dtype=dist.dtype, device=dist.device)
-    d_ab = dist if b_mask is None else torch.where(b_mask.unsqueeze(-2), dist, big)
-    d_ba = dist if a_mask is None else torch.where(a_mask.unsqueeze(-1), dist, big)
-    near_a, near_b = d_ab.min(dim=-1).values, d_ba.min(dim=-2).values
-
-    def mean(x, mask):
-        if mask is None:
-            return x.mean(dim=-1)
-        m = mask.to(x.dtype)
-        return (x.masked_fill(~mask, 0.0) * m).sum(-1) / m.sum(-1).clamp_min(1.0)
-
-    return 0.5 * (mean(near_a, a_mask) + mean(near_b, b_mask))
 
 
 def ptp_distances(positions: torch.Tensor, targets: torch.Tensor, assignment: torch.Tensor,

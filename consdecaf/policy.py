@@ -4,9 +4,13 @@ A policy file is ONE ``torch.save`` of plain containers and tensors — loadable
 ``torch.load(path, weights_only=True)`` — holding the weights, the full config that built them
 (model and environment), and the metrics and command that produced them::
 
-    {"format": "consdecaf-policy", "version": 1, "algo": "consmac", "n_max": 8,
+    {"format": "consdecaf-policy", "version": 2, "algo": "consmac", "n_max": 8,
      "model_config": {...}, "env_config": {...}, "action_scale": 2.0,
      "state_dict": {...}, "metrics": {...}, "provenance": {...}}
+
+Version 2 dropped the config fields of ``RETIRED_FIELDS`` (switches no recipe used). A version-1
+file still loads: ``read_policy_file`` removes those fields where they hold the value the code now
+fixes, and refuses in one line a file whose field selects the removed behaviour.
 
 Flight, one drone, one control period at a time (CPU, batch of one, no grad)::
 
@@ -33,7 +37,15 @@ from consdecaf.models import ModelConfig, build_model
 from consdecaf.observation import Observation, local_observation
 
 FORMAT = "consdecaf-policy"
-VERSION = 1
+VERSION = 2
+#: config fields retired in format 2, each with the one value its behaviour is now fixed to
+#: (docs/config.md): ``hd_reduce`` "mean" (the average-Hausdorff reward), ``local_target``
+#: "matched" (per-agent credit against a min-sum matching) and ``match_frame`` "centroid" (the
+#: match hint in the centroid frame) were tried in results now archived; no recipe used them since
+RETIRED_FIELDS = {
+    "env_config": {"hd_reduce": "max", "local_target": "nearest"},
+    "model_config": {"match_frame": "destination"},
+}
 
 
 class PolicyError(ValueError):
@@ -88,9 +100,35 @@ def read_policy_file(path) -> dict:
         data = data["policy"]  # a training checkpoint: use the policy inside it
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise PolicyError(f"{path}: not a consdecaf policy file (train one with `consdecaf train`)")
-    if data.get("version") != VERSION:
-        raise PolicyError(f"{path}: policy format version {data.get('version')!r}, this code reads {VERSION}")
-    return data
+    version = data.get("version")
+    if version not in range(1, VERSION + 1):
+        raise PolicyError(f"{path}: policy format version {version!r}, this code reads 1 to {VERSION}")
+    return migrate(data, path)
+
+
+def drop_retired(values: dict, retired: dict, where: str = "") -> dict:
+    """``values`` without the ``retired`` fields (name → the value now fixed) that hold that value;
+    ``ValueError`` (one line, naming ``where`` + the field) if one holds another: the behaviour it
+    selects was removed."""
+    out = dict(values)
+    for name, fixed in retired.items():
+        if name in out and out.pop(name) != fixed:
+            raise ValueError(f"{where}{name} = {values[name]!r} selects a removed behaviour (only {fixed!r} "
+                             f"remains, docs/config.md); a consdecaf from before policy format 2 has it")
+    return out
+
+
+def migrate(data: dict, path="policy") -> dict:
+    """A policy dict of any readable version as the current version (``RETIRED_FIELDS``)."""
+    out = dict(data)
+    try:
+        for key, retired in RETIRED_FIELDS.items():
+            if isinstance(out.get(key), dict):
+                out[key] = drop_retired(out[key], retired, f"{key}.")
+    except ValueError as exc:
+        raise PolicyError(f"{path}: {exc}") from None
+    out["version"] = VERSION
+    return out
 
 
 def model_from_dict(data: dict, path="policy"):

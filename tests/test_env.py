@@ -2,7 +2,6 @@ import math
 
 import pytest
 import torch
-from scipy.optimize import linear_sum_assignment
 
 from consdecaf.formations import formation
 from consdecaf.metrics import hausdorff
@@ -219,24 +218,6 @@ def test_compiled_step_equals_eager():
     assert torch.allclose(outs[0][1], outs[1][1], atol=1e-5)
 
 
-def test_hd_reduce_mean_changes_only_the_reward():
-    from consdecaf.metrics import average_hausdorff
-
-    pos = torch.zeros(1, 8, 2)
-    shape = formation(5)
-    pos[0, :5] = shape + torch.tensor([[0.0, 0.0], [0.3, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
-    out = {}
-    for reduce in ("max", "mean"):
-        env = FormationEnv(num_envs=1, seed=0, agents=5, hd_reduce=reduce)
-        env.reset(positions=pos)
-        _, reward, _, info = env.step(torch.zeros(1, 8, 2))
-        out[reduce] = (reward.item(), info["hd"].item(), info["metric"].item(), info["r_f"].item())
-    assert out["max"][1:3] == out["mean"][1:3]  # HD and the formed criterion are unchanged
-    rel = pos[0, :5] - pos[0, :5].mean(0)
-    assert out["mean"][3] == pytest.approx(-average_hausdorff(rel, shape).item(), rel=1e-5)
-    assert out["max"][3] == pytest.approx(-out["max"][1], rel=1e-5)
-
-
 def test_local_reward_charges_each_agent_its_own_distance_to_the_nearest_point():
     pos = torch.zeros(1, 8, 2)
     shape = formation(5)
@@ -314,51 +295,6 @@ def test_local_reward_under_ptp_is_the_distance_to_the_own_slot():
     swap = (shape[0] - shape[1]).norm()
     own = torch.tensor([swap, swap, 0.0, 0.0, 0.0])
     torch.testing.assert_close(info["agent_reward"][0, :5], reward[0] - 5.0 * own, atol=1e-4, rtol=0)
-
-
-def test_matched_local_target_charges_a_shared_point_to_one_agent_only():
-    pos = torch.zeros(1, 8, 2)
-    shape = formation(5)
-    pos[0, :5] = shape
-    pos[0, 1] = shape[0] + torch.tensor([0.05, 0.0])  # agents 0 and 1 both at point 0, point 1 empty
-    rel = pos[0, :5] - pos[0, :5].mean(0)
-    rewards = {}
-    for target in ("nearest", "matched"):
-        env = FormationEnv(num_envs=1, seed=0, agents=5, local_reward=5.0, local_target=target)
-        env.reset(positions=pos)
-        _, reward, _, info = env.step(torch.zeros(1, 8, 2))
-        rewards[target] = (reward[0], info["agent_reward"][0])
-    torch.testing.assert_close(rewards["nearest"][0], rewards["matched"][0])  # the shared reward is the same
-    own_nearest = rewards["nearest"][0] - rewards["nearest"][1][:5]
-    own_matched = rewards["matched"][0] - rewards["matched"][1][:5]
-    near = (rel.unsqueeze(1) - shape.unsqueeze(0)).norm(dim=-1)
-    torch.testing.assert_close(own_nearest, 5.0 * near.min(-1).values)
-    # matched: the min-sum matching sends one of agents 0 and 1 to the empty point 1
-    rows, cols = linear_sum_assignment(near.numpy())
-    torch.testing.assert_close(own_matched, 5.0 * near[rows, cols])
-    assert own_matched[:2].max() > own_nearest[:2].max() + 5.0 * 0.5  # one of the two pays for the empty point
-    assert torch.all(rewards["matched"][1][5:] == 0)
-    with pytest.raises(ValueError, match="local_target"):
-        EnvConfig(local_target="slot")
-    with pytest.raises(ValueError, match="HD metric"):
-        EnvConfig(local_target="matched", metric="ptp")
-
-
-def test_matched_distances_follow_the_min_sum_matching_under_masks():
-    from consdecaf.metrics import matched_distances
-    gen = torch.Generator().manual_seed(3)
-    a, b = torch.randn(4, 6, 2, generator=gen), torch.randn(4, 6, 2, generator=gen)
-    a_mask = torch.ones(4, 6, dtype=torch.bool)
-    a_mask[1, [0, 4]] = False  # a drop-out in the middle of the slots
-    b_mask = torch.ones(4, 6, dtype=torch.bool)
-    b_mask[1, 4:] = False
-    out = matched_distances(a, b, a_mask, b_mask)
-    for k in range(4):
-        ia, ib = a_mask[k].nonzero().squeeze(-1), b_mask[k].nonzero().squeeze(-1)
-        d = torch.cdist(a[k, ia], b[k, ib])
-        r, c = linear_sum_assignment(d.numpy())
-        torch.testing.assert_close(out[k, ia], d[r, c])
-        assert torch.all(out[k, ~a_mask[k]] == 0)
 
 
 def test_spawn_dropout_starts_from_the_bigger_formation_minus_one():

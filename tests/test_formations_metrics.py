@@ -130,19 +130,3 @@ def test_oracle_time_is_bang_bang():
     d = bound["distance"].item()
     assert d == pytest.approx(1.0, abs=1e-9)
     assert bound["time"].item() == pytest.approx(2 * math.sqrt(1.0 / 0.5), rel=1e-6)
-
-
-def test_average_hausdorff():
-    from consdecaf.metrics import average_hausdorff
-
-    gen = torch.Generator().manual_seed(3)
-    a = torch.randn(4, 6, 2, generator=gen, dtype=torch.float64)
-    assert torch.allclose(average_hausdorff(a, a[:, torch.randperm(6, generator=gen)]),
-                          torch.zeros(4, dtype=torch.float64))
-    b = torch.randn(4, 5, 2, generator=gen, dtype=torch.float64)
-    d = torch.cdist(a, b)
-    expected = 0.5 * (d.min(-1).values.mean(-1) + d.min(-2).values.mean(-1))
-    assert torch.allclose(average_hausdorff(a, b), expected)
-    assert torch.all(average_hausdorff(a, b) <= hausdorff(a, b) + 1e-12)
-    mask = torch.tensor([True, True, True, False, False, False])
-    assert average_hausdorff(a[0], b[0], a_mask=mask).item() == pytest.approx(average_hausdorff(a[0, :3], b[0]).item())

@@ -80,7 +80,7 @@ def test_update_ignores_inactive_agent_slots():
             inactive = ~steps["active"]
             steps["actions"][inactive] = 7.0
             steps["logprobs"][inactive] = -50.0
-        mappo.update(model, critic, opt, steps, cfg, lambda: torch.tensor(0.5), None, torch.Generator().manual_seed(0))
+        mappo.update(model, critic, opt, steps, cfg, lambda: torch.tensor(0.5), mappo.ValueNorm(), torch.Generator().manual_seed(0))
         return torch.cat([p.detach().flatten() for p in model.parameters()])
 
     torch.testing.assert_close(run(False), run(True))
@@ -161,7 +161,7 @@ def test_ce_epochs_fixes_the_ce_module_after_its_epochs_and_keeps_the_policy_inp
         model, critic = build_model("consmac", 4, cfg.model), Critic(env.state_size, 8)
         opt = torch.optim.Adam([*model.parameters(), *critic.parameters()], lr=cfg.lr)
         steps, _ = collect(env, model, critic, torch.tensor(0.5), 1.0, 0.02)
-        log = mappo.update(model, critic, opt, steps, cfg, lambda: torch.tensor(0.5), None,
+        log = mappo.update(model, critic, opt, steps, cfg, lambda: torch.tensor(0.5), mappo.ValueNorm(),
                            torch.Generator().manual_seed(0))
         flat = lambda ps: torch.cat([p.detach().flatten() for p in ps])  # noqa: E731
         pe = [p for n, p in model.named_parameters() if n.split(".")[0] in ("observation_encoder", "weight_encoder", "executor")]

@@ -104,8 +104,6 @@ def test_a_stored_point_gives_the_same_input_as_solving_it_and_bad_configs_are_r
         TrainConfig(model=dict(slot_hint=True, match_hint=True))
     with pytest.raises(ConfigError, match="slot_spacing"):
         TrainConfig(model=dict(match_hint=True), env=dict(spacing=1.5))
-    with pytest.raises(ConfigError, match="match_frame"):
-        TrainConfig(model=dict(match_hint=True, match_frame="world"))
 
 
 def test_training_with_the_match_hint_stores_the_points_it_solved():
@@ -127,14 +125,10 @@ def test_training_with_the_match_hint_stores_the_points_it_solved():
     torch.testing.assert_close(model.own_point(obs), steps["own_point"][t])
 
 
-def test_in_the_centroid_frame_a_formed_swarm_anywhere_needs_no_correction():
+def test_a_formed_swarm_off_the_destination_is_pointed_back_by_its_offset():
     gen = torch.Generator().manual_seed(4)
-    model = build_model("mappo", 8, ModelConfig(hidden=16, match_hint=True, match_frame="centroid"))
     shape = formation(6)
     pos = shape[torch.randperm(6, generator=gen)] + DEST + torch.tensor([1.5, -0.7])  # formed, off the destination
     obs = build_observation(pos.unsqueeze(0), torch.zeros(1, 6, 2), torch.ones(1, 6, dtype=torch.bool), DEST, 100.0, n_max=8)
-    assert torch.allclose(model.encode_observation(obs)[..., -4:-2], torch.zeros(1, 6, 2), atol=1e-5)
-    at_destination = build_model("mappo", 8, ModelConfig(hidden=16, match_hint=True))
-    assert torch.allclose(_points(at_destination, obs) + torch.tensor([1.5, -0.7]), pos - DEST, atol=1e-5)
-    with pytest.raises(ValueError, match="match_frame"):
-        build_model("mappo", 8, ModelConfig(match_hint=True, match_frame="world"))
+    model = build_model("mappo", 8, ModelConfig(hidden=16, match_hint=True))
+    assert torch.allclose(_points(model, obs) + torch.tensor([1.5, -0.7]), pos - DEST, atol=1e-5)

@@ -43,3 +43,37 @@ def test_a_shipped_policy_reproduces_its_recorded_actions_and_evaluation(name):
     torch.testing.assert_close(actions(policy).flatten(), want, atol=1e-5, rtol=0)
     got = evaluation(policy)
     assert got == pytest.approx(RECORDED[name]["evaluation"], rel=1e-5, abs=1e-6)
+
+
+def test_a_version_1_file_loads_without_its_retired_fields_and_one_needing_them_is_refused(tmp_path):
+    from consdecaf.policy import VERSION, PolicyError, read_policy_file
+
+    data = torch.load(bundled_policy_path("consmac_n7_ce1.pt"), weights_only=True)
+    assert data["version"] == 1 and data["model_config"]["match_frame"] == "destination"
+    migrated = read_policy_file(bundled_policy_path("consmac_n7_ce1.pt"))
+    assert migrated["version"] == VERSION
+    assert "match_frame" not in migrated["model_config"] and "hd_reduce" not in migrated["env_config"]
+    for key, field, value in (("model_config", "match_frame", "centroid"), ("env_config", "hd_reduce", "mean"),
+                              ("env_config", "local_target", "matched")):
+        bad = {**data, key: {**data[key], field: value}}
+        torch.save(bad, tmp_path / "old.pt")
+        with pytest.raises(PolicyError) as err:
+            load_policy(tmp_path / "old.pt")
+        message = str(err.value)
+        assert f"{key}.{field} = {value!r} selects a removed behaviour" in message and "\n" not in message
+    torch.save({**data, "version": VERSION + 1}, tmp_path / "new.pt")
+    with pytest.raises(PolicyError, match=f"version {VERSION + 1}, this code reads 1 to {VERSION}"):
+        load_policy(tmp_path / "new.pt")
+
+
+def test_an_old_training_config_loads_without_its_retired_fields_and_one_needing_them_is_refused():
+    from training.config import ConfigError, config_from_dict
+
+    old = {"value_norm": True, "norm_advantages": True, "env": {"hd_reduce": "max", "local_target": "nearest"},
+           "model": {"match_frame": "destination"}}
+    assert config_from_dict(old) == config_from_dict({})
+    for section, field, value in (("", "value_norm", False), ("", "norm_advantages", False),
+                                  ("env", "local_target", "matched"), ("model", "match_frame", "centroid")):
+        bad = {field: value} if not section else {section: {field: value}}
+        with pytest.raises(ConfigError, match=f"{field} = {value!r} selects a removed behaviour"):
+            config_from_dict(bad)

@@ -46,7 +46,7 @@ def measure(algo: str, agents: int, num_envs: int, hidden: int, message: int, up
     rollout_s = update_s = 0.0
     for i in range(updates + 1):  # the first update warms up and is not timed
         t0 = time.perf_counter()
-        steps, _ = collect(env, model, critic, sigma().detach(), cfg.action_scale, cfg.reward_scale, norm)
+        steps, _ = collect(env, model, critic, sigma().detach(), cfg.action_scale, cfg.reward_scale)
         t1 = time.perf_counter()
         mappo.update(model, critic, optimizer, steps, cfg, sigma, norm)
         t2 = time.perf_counter()

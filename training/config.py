@@ -15,6 +15,7 @@ import tomllib
 from dataclasses import MISSING, asdict, dataclass, field, fields
 
 from consdecaf.models import MODELS, ModelConfig
+from consdecaf.policy import RETIRED_FIELDS, drop_retired
 from training.env import EnvConfig
 
 
@@ -48,8 +49,6 @@ class TrainConfig:
     ce_epochs: int = 0  #: epochs of each update that train the CE module (its loss, eq. 12); after them it is fixed and ConsMAC computes its h once per update, so the later epochs run only the policy (``freeze_auxiliary``); 0 = every epoch (the paper). Other models: every epoch
     max_grad_norm: float = 0.5  #: gradient-norm clip
     reward_scale: float = 0.02  #: rewards are multiplied by this before GAE
-    value_norm: bool = True  #: normalise value targets with running statistics
-    norm_advantages: bool = True  #: normalise advantages per minibatch
     sigma_mode: str = "anneal"  #: action std: "anneal" (paper: sigma_start → sigma_end linearly) or "learned" (log-std parameter)
     sigma_start: float = 0.5  #: initial action std (paper: 0.5), in units of action_scale
     sigma_end: float = 0.01  #: final action std when annealing (paper: 0.01)
@@ -177,12 +176,24 @@ def _build(cls, values: dict, section: str):
         raise ConfigError(str(exc)) from None
 
 
+#: fields retired from the three sections (``consdecaf.policy.RETIRED_FIELDS``, docs/config.md),
+#: each with the value its behaviour is now fixed to; ``config_from_dict`` drops them where they
+#: hold it (a checkpoint or config.toml of an older run) and refuses any other value
+RETIRED = {"": {"value_norm": True, "norm_advantages": True},
+           "env": RETIRED_FIELDS["env_config"], "model": RETIRED_FIELDS["model_config"]}
+
+
 def config_from_dict(data: dict) -> TrainConfig:
     """A TrainConfig from a nested dict (TOML file or checkpoint); unknown fields are errors."""
     data = dict(data)
     env, model = data.pop("env", {}), data.pop("model", {})
     if not isinstance(env, dict) or not isinstance(model, dict):
         raise ConfigError("env and model must be tables ([env], [model])")
+    try:
+        data, env, model = (drop_retired(values, RETIRED[section], f"[{section}] " if section else "")
+                            for section, values in (("", data), ("env", env), ("model", model)))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     return _build(TrainConfig, {**data, "env": env, "model": model}, "")
 
 

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from consdecaf.formations import formation_table
-from consdecaf.metrics import average_hausdorff, hausdorff, matched_distances, nearest_distances, ptp_distances
+from consdecaf.metrics import hausdorff, nearest_distances, ptp_distances
 from consdecaf.observation import Observation, build_observation
 
 
@@ -53,11 +53,9 @@ class EnvConfig:
     omega_v: float = 5.0  #: navigation weight ω_v, eq. (4)
     omega_c: float = 6.0  #: collision weight ω_c, eq. (4)
     metric: str = "hd"  #: formation metric: "hd" (Hausdorff) or "ptp" (point-to-point)
-    hd_reduce: str = "max"  #: HD reward: "max" (paper eq. 1) or "mean" (average Hausdorff; formed/success still use the max)
     formed_tol: float = 0.15  #: formation counts as formed when its metric is under this (m)
     arrive_tol: float = 0.5  #: centroid within this of the destination counts as arrived (m)
     local_reward: float = 0.0  #: ω_l: each agent's reward also gets -ω_l x its distance to the nearest formation point (its part of the directed HD; under PTP: to its own slot); 0 = the paper's shared reward only. Not in the paper: per-agent credit, see docs/training.md
-    local_target: str = "nearest"  #: under HD, what local_reward measures each agent against: "nearest" (its nearest formation point; two agents may share one) or "matched" (its partner in the min-sum matching of agents to points, solved afresh every step, so no slot is fixed and no point is shared). PTP always uses the own slot. Not in the paper, see docs/training.md
     local_collision: float = 0.0  #: ω_lc: each agent's reward also gets -ω_lc x its own contacts (neighbours closer than delta_safe) this step; 0 = collisions only in the shared reward (eq. 4). Not in the paper: per-agent credit for separation, see docs/training.md
     proximity_radius: float = 0.0  #: r_p (m): with local_collision, a neighbour at distance d counts clamp((r_p - d) / (r_p - delta_safe), 0, 1) instead of 1 if d < delta_safe, so the charge ramps up while drones close in; 0 = contacts only. Must lie between delta_safe and delta_obs
     spawn_dropout: float = 0.0  #: fraction of episodes that start in the state right after a drop-out: the formation of n + 1 agents with one random agent removed (n the episode's agent count; n + 1 <= n_max), centred at a random point between the spawn square and the destination, jittered by up to 0.05 m; the rest spawn uniformly (Table I). Training only: evaluations always use the uniform spawn. Not in the paper, see docs/training.md
@@ -83,15 +81,8 @@ class EnvConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if self.hd_reduce not in ("max", "mean"):
-            raise ValueError(f"hd_reduce must be 'max' or 'mean', got {self.hd_reduce!r}")
         if self.metric not in ("hd", "ptp"):
             raise ValueError(f"metric must be 'hd' or 'ptp', got {self.metric!r}")
-        if self.local_target not in ("nearest", "matched"):
-            raise ValueError(f"local_target must be 'nearest' or 'matched', got {self.local_target!r}")
-        if self.local_target == "matched" and self.metric != "hd":
-            raise ValueError("local_target 'matched' is for the HD metric; under PTP each agent's local "
-                             "reward is already its distance to its own slot")
         if self.episode_length < 1 or self.dropout_interval < 0 or self.drag < 0:
             raise ValueError("episode_length must be >= 1, dropout_interval and drag >= 0")
         if not (math.isfinite(self.accel_lag) and self.accel_lag >= 0):
@@ -259,8 +250,8 @@ class FormationEnv:
             new_pos, new_vel, accel = new_pos * keep, new_vel * keep, accel * keep
         obs = build_observation(new_pos, new_vel, active, self.destination, c.delta_obs, self.n_max,
                                 messages=messages)
-        metric, hd, centroid_dist, collisions, shaped, nearest, charge = self._metrics(new_pos, active, obs)
-        r_f = -shaped - c.omega_1 * r_f  # eq. (1)
+        metric, hd, centroid_dist, collisions, nearest, charge = self._metrics(new_pos, active, obs)
+        r_f = -metric - c.omega_1 * r_f  # eq. (1)
         r_v = -centroid_dist - c.omega_2 * r_v  # eq. (2)
         reward = c.omega_f * r_f + c.omega_v * r_v - c.omega_c * collisions  # eq. (4)
         formed = metric < c.formed_tol
@@ -324,9 +315,6 @@ class FormationEnv:
             rank = (active.long().cumsum(-1) - 1).clamp(min=0)
             own = ptp_distances(rel, targets, rank, active)
             metric = own.max(dim=-1).values
-        shaped = metric  # what the formation reward uses
-        if c.metric == "hd" and c.hd_reduce == "mean":
-            shaped = average_hausdorff(rel, targets, active, valid)
         centroid_dist = (centroid - self.destination).norm(dim=-1)
         contacts = ((obs.distance < c.delta_safe) & obs.visible).sum(-1).to(pos.dtype)  # (B, N) per agent
         collisions = contacts.sum(-1)
@@ -334,17 +322,12 @@ class FormationEnv:
         if c.proximity_radius:  # validated: only together with local_collision
             ramp = ((c.proximity_radius - obs.distance) / (c.proximity_radius - c.delta_safe)).clamp(0.0, 1.0)
             charge = (ramp * obs.visible.to(pos.dtype)).sum(-1)
-        # the local reward: under HD each active agent's distance to its nearest formation point
-        # (or to its partner in this step's min-sum matching), under PTP to its own slot
+        # the local reward: under HD each active agent's distance to its nearest formation point,
+        # under PTP to its own slot
         nearest = None
         if c.local_reward:
-            if own is not None:
-                nearest = own
-            elif c.local_target == "matched":
-                nearest = matched_distances(rel, targets, active, valid)
-            else:
-                nearest = nearest_distances(rel, targets, active, valid)
-        return metric, hd, centroid_dist, collisions, shaped, nearest, charge
+            nearest = own if own is not None else nearest_distances(rel, targets, active, valid)
+        return metric, hd, centroid_dist, collisions, nearest, charge
 
     def _observe(self, messages: torch.Tensor | None = None) -> Observation:
         s = self.state

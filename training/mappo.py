@@ -90,13 +90,13 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
-def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: ValueNorm | None,
+def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: ValueNorm,
            generator: torch.Generator | None = None) -> dict:
-    """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms."""
+    """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms.
+    The critic predicts value targets normalised by ``value_norm``, which the update advances."""
     # --- advantages and returns (real units), then flatten (T, B) → N env-steps
-    values = steps["values"]
-    real_values = value_norm.denormalize(values) if value_norm is not None else values
-    real_last = value_norm.denormalize(steps["last_value"]) if value_norm is not None else steps["last_value"]
+    real_values = value_norm.denormalize(steps["values"])
+    real_last = value_norm.denormalize(steps["last_value"])
     dones = steps["dones"]
     per_agent = steps["rewards"].dim() == 3  # (T, B, A): per-agent rewards and values
     if per_agent:  # a slot that drops out ends its own episode there (no bootstrap from a dead slot)
@@ -104,12 +104,8 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
         gone[:-1] = (~steps["active"][1:]).to(gone.dtype)
         dones = torch.maximum(dones.unsqueeze(-1), gone)
     advantages, returns = gae(steps["rewards"], real_values, dones, real_last, cfg.gamma, cfg.gae_lambda)
-    if value_norm is not None:
-        value_norm.update(returns[steps["active"]] if per_agent else returns)
-        old_values = value_norm.normalize(real_values)
-        targets = value_norm.normalize(returns)
-    else:
-        old_values, targets = values, returns
+    value_norm.update(returns[steps["active"]] if per_agent else returns)
+    old_values, targets = value_norm.normalize(real_values), value_norm.normalize(returns)
     flat = lambda x: x.flatten(0, 1)  # noqa: E731
     # the whole batch's messages gathered and its weight-free inputs computed once, not per minibatch
     obs = model.precompute(observation_from({k: flat(steps[k]) for k in (*OBS_FIELDS, "own_point") if k in steps},
@@ -137,14 +133,12 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
             log_ratio = logprob - old_logprobs[idx]
             ratio = log_ratio.exp()
             mb_adv = advantages[idx]
-            if per_agent:
-                if cfg.norm_advantages:
-                    live = mb_adv[active]
-                    mb_adv = (mb_adv - live.mean()) / (live.std() + 1e-8)
-            else:
-                if cfg.norm_advantages:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)  # shared reward: one advantage per agent
+            if per_agent:  # advantages normalised per minibatch, over its active agent slots
+                live = mb_adv[active]
+                mb_adv = (mb_adv - live.mean()) / (live.std() + 1e-8)
+            else:  # over its env steps; shared reward: one advantage per agent
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)
             policy_loss = masked_mean(clipped_surrogate(ratio, mb_adv, cfg.clip), active)
             entropy_loss = masked_mean(entropy, active)
             value = critic(state[idx])

@@ -8,8 +8,6 @@ critic's global state, actions, log-probabilities, values, rewards and done flag
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
 from consdecaf.models.base import gather_senders
@@ -32,23 +30,7 @@ def observation_from(fields: dict[str, torch.Tensor], message_size: int) -> Obse
                        global_obs=fields["global_obs"], own_point=fields.get("own_point"))
 
 
-@dataclass
-class Batch:
-    """``(T * B, ...)`` flattened rollout; ``obs`` fields per OBS_FIELDS."""
-
-    obs: dict[str, torch.Tensor]
-    state: torch.Tensor
-    actions: torch.Tensor  #: (N, A, 2) sampled u, in units of the action scale
-    logprobs: torch.Tensor  #: (N, A)
-    values: torch.Tensor  #: (N,) critic output (normalised units when value_norm is on)
-    advantages: torch.Tensor  #: (N,)
-    returns: torch.Tensor  #: (N,) real (scaled-reward) units
-
-    def __len__(self):
-        return self.state.shape[0]
-
-
-def collect(env, model, critic, sigma: torch.Tensor, action_scale: float, reward_scale: float, value_norm=None):
+def collect(env, model, critic, sigma: torch.Tensor, action_scale: float, reward_scale: float):
     """Run one episode in every env. Returns ``(steps dict of (T, B, ...) tensors, episode stats)``."""
     obs = env.reset()
     T = env.config.episode_length

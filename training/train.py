@@ -71,7 +71,7 @@ def _init_weights(cfg: TrainConfig, env, model, critic, value_norm, log_std) -> 
     except RuntimeError:
         raise ResumeError(f"init_from {path}: its critic does not fit this run (per-agent values "
                           f"come with env.local_reward or env.local_collision > 0 on both sides)") from None
-    if value_norm is not None and data.get("value_norm"):
+    if data.get("value_norm"):
         value_norm.load_state_dict(data["value_norm"])
     if log_std is not None and data["config"].get("sigma_mode") == "learned":
         log_std.data.copy_(data["log_std"])
@@ -120,7 +120,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
     env = FormationEnv(cfg.env, num_envs=cfg.num_envs, seed=cfg.seed, device=device)
     model = build_model(cfg.algo, env.n_max, cfg.model).to(device)
     critic = Critic(env.state_size, cfg.model.hidden, env.n_max if env.per_agent_reward else None).to(device)
-    value_norm = mappo.ValueNorm().to(device) if cfg.value_norm else None
+    value_norm = mappo.ValueNorm().to(device)
     log_std = nn.Parameter(torch.full((2,), math.log(cfg.sigma_start), device=device)) if cfg.sigma_mode == "learned" else None
     params = list(model.parameters()) + list(critic.parameters()) + ([log_std] if log_std is not None else [])
     optimizer = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
@@ -129,8 +129,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
         model.load_state_dict(saved["model"])
         critic.load_state_dict(saved["critic"])
         optimizer.load_state_dict(saved["optimizer"])
-        if value_norm is not None:
-            value_norm.load_state_dict(saved["value_norm"])
+        value_norm.load_state_dict(saved["value_norm"])
         if log_std is not None:
             log_std.data.copy_(saved["log_std"])
         torch.set_rng_state(saved["rng"]["torch"])
@@ -163,7 +162,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
         atomic_save({"format": "consdecaf-checkpoint", "config": cfg.to_dict(), "update": update + 1,
                      "wall_s": wall(), "model": model.state_dict(), "critic": critic.state_dict(),
                      "optimizer": optimizer.state_dict(),
-                     "value_norm": value_norm.state_dict() if value_norm is not None else {},
+                     "value_norm": value_norm.state_dict(),
                      "log_std": log_std.detach().clone() if log_std is not None else torch.zeros(2),
                      "rng": {"torch": torch.get_rng_state(), "env": env.generator.get_state()},
                      "best": best, "policy": policy_dict(model, cfg.algo, cfg.to_dict()["env"], cfg.action_scale,
@@ -184,7 +183,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress_bar: bool = True, com
         if cfg.time_budget_s:
             progress = max(progress, wall() / cfg.time_budget_s)
         sigma_fn = _sigma(cfg, log_std, progress)
-        steps, stats = collect(env, model, critic, sigma_fn().detach(), cfg.action_scale, cfg.reward_scale, value_norm)
+        steps, stats = collect(env, model, critic, sigma_fn().detach(), cfg.action_scale, cfg.reward_scale)
         losses = mappo.update(model, critic, optimizer, steps, cfg, sigma_fn, value_norm)
         row = {"update": update + 1, "agent_steps": int((update + 1) * cfg.env.episode_length * agents_per_step),
                "wall_s": round(wall(), 2), "sigma": float(sigma_fn().detach().mean()), **stats, **losses}

@@ -35,12 +35,9 @@ class ModelConfig:
     relay_map: bool = False  #: messages carry a map instead: every drone's last known position by id, flooded hop by hop (``relay_map``); rank and size are read off it. Needs each drone's id (its slot; ``agent_index`` in flight)
     slot_hint: bool = False  #: append the offset from the own slot at the destination (slot = rank-th formation point of the estimated size, ``slot_offsets``); a deviation from the paper, see docs/training.md
     match_hint: bool = False  #: like ``slot_hint``, but the own point is the drone's partner in the min-sum matching of itself and its visible neighbours to the formation's points at the destination (``matched_point``), computed by each drone from its own view, for the swarm size it estimates (``_swarm_size``: with ``relay_map`` the ids on its map; ``relay_rank``'s relayed size overcounts a moving swarm); a deviation from the paper, see docs/training.md
-    match_frame: str = "destination"  #: where ``match_hint`` places the formation: "destination" (at the destination) or "centroid" (at the centroid of the drones the drone knows of: itself and its visible neighbours, the frame the Hausdorff metric is measured in)
     slot_spacing: float = 1.0  #: formation spacing the slot or match hint assumes (must equal the env's spacing)
 
     def __post_init__(self):
-        if self.match_frame not in ("destination", "centroid"):
-            raise ValueError(f"match_frame must be 'destination' or 'centroid', got {self.match_frame!r}")
         if self.slot_hint and self.match_hint:
             raise ValueError("slot_hint and match_hint are two ways to point a drone at its own formation "
                              "point; choose one")
@@ -178,8 +175,7 @@ class FormationModel(nn.Module):
         """``match_hint``: each drone's own formation point ``(B, A, 2)`` relative to the destination
         (``matched_point``) for the swarm size it estimates."""
         size = self._swarm_size(obs, agent_index)
-        return matched_point(obs, self.match_targets[size], self.match_valid[size],
-                             centroid=self.config.match_frame == "centroid")
+        return matched_point(obs, self.match_targets[size], self.match_valid[size])
 
     def _relayed(self, obs: Observation, agent_index: torch.Tensor | None = None):
         """``(rank, size, relayed channels to send)`` of ``obs`` (``relay_consensus`` or
@@ -344,12 +340,11 @@ def slot_offsets(n_max: int, spacing: float = 1.0) -> torch.Tensor:
     return table
 
 
-def matched_point(obs: Observation, points: torch.Tensor, valid: torch.Tensor, centroid: bool = False) -> torch.Tensor:
+def matched_point(obs: Observation, points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """``(B, A, 2)``: each drone's own formation point (relative to the destination) under the
     min-sum matching of the drones it knows of — itself and its visible neighbours, placed by its
     own observation — to ``points (B, A, P, 2)`` (the formation centred at the origin, ``valid
-    (B, A, P)`` marking its points), placed at the destination or, with ``centroid``, at the
-    centroid of the drones it knows of; solved by every drone for itself
+    (B, A, P)`` marking its points), placed at the destination; solved by every drone for itself
     (``consdecaf.metrics.min_sum_assignment``).
 
     Drones that see one another solve the same problem, so they pick distinct points without
@@ -361,9 +356,6 @@ def matched_point(obs: Observation, points: torch.Tensor, valid: torch.Tensor, c
     own = obs.own[..., :2]
     drones = torch.cat([own.unsqueeze(-2), own.unsqueeze(-2) + obs.neighbours[..., :2]], dim=-2)
     known = torch.cat([torch.ones_like(obs.visible[..., :1]), obs.visible], dim=-1)
-    if centroid:
-        weight = known.unsqueeze(-1).to(drones.dtype)
-        points = points + ((drones * weight).sum(-2) / weight.sum(-2)).unsqueeze(-2)
     cost = _pairwise(drones, points)  # (B, A, 1 + K, P)
     mine = min_sum_assignment(cost, known, valid)[..., 0]
     nearest = cost[..., 0, :].masked_fill(~valid, float("inf")).argmin(-1)
