@@ -210,3 +210,22 @@ def test_plot_label_joins_several_config_fields():
     assert _label(config, "algo,local_reward,hidden") == "mappo_relay, local_reward=5.0, hidden=128"
     assert _label(config, "nope") == "?"
     assert _label({"algo": "mappo", "env": {}}, "local_reward") == "0.0"  # a run older than the field
+
+
+def test_every_config_field_has_its_docstring_as_help(capsys):
+    """``field_docs`` reads each field's docstring (several lines joined into one) from the source;
+    ``consdecaf train --help`` shows it whole beside the default."""
+    from dataclasses import fields
+
+    from training.config import SECTIONS, field_docs
+
+    for cls in SECTIONS.values():
+        docs = field_docs(cls)
+        assert set(docs) == {f.name for f in fields(cls)}, cls.__name__
+        assert all(doc and "\n" not in doc and "  " not in doc for doc in docs.values()), cls.__name__
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "``relay_rank``'s relayed size overcounts a moving swarm); a deviation from the paper" in text
+    assert "--ce-epochs INT epochs of each update that train the CE module" in text
+    assert "(default 0.0)" in text

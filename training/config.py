@@ -3,14 +3,16 @@
 Settings come from, in rising priority: the defaults below, a TOML file (``--config FILE``; top-level
 keys for the training fields, ``[env]`` and ``[model]`` tables for the nested configs) and
 command-line flags (``--num-envs``, ``--delta-obs``, ``--hidden`` ...: every field of the three
-dataclasses, flattened, one flag each). Each field's ``#:`` comment is its help text.
+dataclasses, flattened, one flag each). Each field's docstring, the string literal under it, is its
+help text (``field_docs``).
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import inspect
-import re
+import textwrap
 import tomllib
 from dataclasses import MISSING, asdict, dataclass, field, fields
 
@@ -27,36 +29,72 @@ class ConfigError(ValueError):
 class TrainConfig:
     """A MAPPO training run. Defaults follow the paper's Table I where it gives a value."""
 
-    algo: str = "consmac"  #: network: consmac, consmac_no_ce, tarmac, tarmac_ce, masia or mappo
-    seed: int = 0  #: seed for torch and the environment
-    num_envs: int = 64  #: parallel episodes per update (each update collects one episode per env)
-    updates: int = 500  #: number of PPO updates (rollout + optimisation)
-    time_budget_s: float = 0.0  #: stop after this many seconds of wall clock (0 = no limit)
-    device: str = "cpu"  #: torch device
-    threads: int = 1  #: torch CPU threads (the machine is shared: keep 1)
-    out: str = "runs/train"  #: output directory (checkpoints, metrics.csv, TensorBoard events)
-    init_from: str = ""  #: start from another run's weights (its checkpoint.pt: actor, critic, value norm, log-std; a policy file: the actor), with a fresh optimiser and update count, e.g. to fine-tune in a new scenario
-    lr: float = 1e-4  #: Adam learning rate (paper: 1e-4)
-    gamma: float = 0.8  #: discount (paper: 0.8)
-    gae_lambda: float = 0.95  #: GAE lambda (paper: 0.95)
-    clip: float = 0.2  #: PPO ratio clip epsilon (eq. 5)
-    value_clip: float = 0.2  #: clip of the (normalised) value update (eq. 5)
-    epochs: int = 5  #: optimisation epochs per update
-    minibatches: int = 4  #: minibatches per epoch
-    entropy_coef: float = 0.0  #: entropy bonus alpha (eq. 6); constant under an annealed sigma
-    value_coef: float = 0.5  #: weight of the value loss
-    ce_coef: float = 1.0  #: weight of the model's auxiliary (CE / reconstruction) loss (eq. 16)
-    ce_epochs: int = 0  #: epochs of each update that train the CE module (its loss, eq. 12); after them it is fixed and ConsMAC computes its h once per update, so the later epochs run only the policy (``freeze_auxiliary``); 0 = every epoch (the paper). Other models: every epoch
-    max_grad_norm: float = 0.5  #: gradient-norm clip
-    reward_scale: float = 0.02  #: rewards are multiplied by this before GAE
-    sigma_mode: str = "anneal"  #: action std: "anneal" (paper: sigma_start → sigma_end linearly) or "learned" (log-std parameter)
-    sigma_start: float = 0.5  #: initial action std (paper: 0.5), in units of action_scale
-    sigma_end: float = 0.01  #: final action std when annealing (paper: 0.01)
-    eval_every: int = 10  #: evaluate the deterministic policy every this many updates (0 = never)
-    eval_episodes: int = 50  #: episodes per evaluation (paper protocol: 50)
-    checkpoint_every: int = 10  #: write the resumable checkpoint every this many updates
-    env: EnvConfig = field(default_factory=EnvConfig)  #: the formation scenario ([env] table)
-    model: ModelConfig = field(default_factory=ModelConfig)  #: the network ([model] table)
+    algo: str = "consmac"
+    """network (``consdecaf.models.MODELS``): consmac, consmac_no_ce, tarmac, tarmac_ce, masia,
+    mappo or mappo_relay"""
+    seed: int = 0
+    """seed for torch and the environment"""
+    num_envs: int = 64
+    """parallel episodes per update (each update collects one episode per env)"""
+    updates: int = 500
+    """number of PPO updates (rollout + optimisation)"""
+    time_budget_s: float = 0.0
+    """stop after this many seconds of wall clock (0 = no limit)"""
+    device: str = "cpu"
+    """torch device"""
+    threads: int = 1
+    """torch CPU threads (the machine is shared: keep 1)"""
+    out: str = "runs/train"
+    """output directory (checkpoints, metrics.csv, TensorBoard events)"""
+    init_from: str = ""
+    """start from another run's weights (its checkpoint.pt: actor, critic, value norm, log-std; a
+    policy file: the actor), with a fresh optimiser and update count, e.g. to fine-tune in a
+    new scenario"""
+    lr: float = 1e-4
+    """Adam learning rate (paper: 1e-4)"""
+    gamma: float = 0.8
+    """discount (paper: 0.8)"""
+    gae_lambda: float = 0.95
+    """GAE lambda (paper: 0.95)"""
+    clip: float = 0.2
+    """PPO ratio clip epsilon (eq. 5)"""
+    value_clip: float = 0.2
+    """clip of the (normalised) value update (eq. 5)"""
+    epochs: int = 5
+    """optimisation epochs per update"""
+    minibatches: int = 4
+    """minibatches per epoch"""
+    entropy_coef: float = 0.0
+    """entropy bonus alpha (eq. 6); constant under an annealed sigma"""
+    value_coef: float = 0.5
+    """weight of the value loss"""
+    ce_coef: float = 1.0
+    """weight of the model's auxiliary (CE / reconstruction) loss (eq. 16)"""
+    ce_epochs: int = 0
+    """epochs of each update that train the CE module (its loss, eq. 12); after them it is fixed
+    and ConsMAC computes its h once per update, so the later epochs run only the policy
+    (``freeze_auxiliary``); 0 = every epoch (the paper). Other models: every epoch"""
+    max_grad_norm: float = 0.5
+    """gradient-norm clip"""
+    reward_scale: float = 0.02
+    """rewards are multiplied by this before GAE"""
+    sigma_mode: str = "anneal"
+    """action std: "anneal" (paper: sigma_start → sigma_end linearly) or "learned" (log-std
+    parameter)"""
+    sigma_start: float = 0.5
+    """initial action std (paper: 0.5), in units of action_scale"""
+    sigma_end: float = 0.01
+    """final action std when annealing (paper: 0.01)"""
+    eval_every: int = 10
+    """evaluate the deterministic policy every this many updates (0 = never)"""
+    eval_episodes: int = 50
+    """episodes per evaluation (paper protocol: 50)"""
+    checkpoint_every: int = 10
+    """write the resumable checkpoint every this many updates"""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """the formation scenario ([env] table)"""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """the network ([model] table)"""
 
     def __post_init__(self):
         if isinstance(self.env, dict):
@@ -104,12 +142,15 @@ SECTIONS = {"": TrainConfig, "env": EnvConfig, "model": ModelConfig}
 
 
 def field_docs(cls) -> dict[str, str]:
-    """``name -> help`` from the ``#:`` comment on each field's line."""
+    """``name -> help``: the docstring under each field of the dataclass ``cls`` (a string literal
+    right after the annotated assignment, as Sphinx and tyro read them), joined into one line."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
     docs = {}
-    for line in inspect.getsource(cls).splitlines():
-        m = re.match(r"\s+(\w+)\s*:[^=]+=.*#:\s*(.+)$", line)
-        if m:
-            docs[m.group(1)] = m.group(2).strip()
+    for node, after in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
     return docs
 
 
@@ -219,7 +260,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
             group.add_argument(f"--{f.name.replace('_', '-')}", dest=f"cfg_{section}_{f.name}", default=None,
                                metavar=f.type.split("[")[0].upper(),
-                               help=f"{docs.get(f.name, '')} (default {shown})")
+                               help=f"{docs[f.name]} (default {shown})".replace("%", "%%"))
 
 
 def config_from_args(args) -> TrainConfig:

@@ -34,33 +34,72 @@ from consdecaf.observation import Observation, build_observation
 class EnvConfig:
     """The formation scenario; defaults follow the paper's Table I where it gives a value."""
 
-    n_max: int = 8  #: agent slots per episode (N_max)
-    agents: tuple[int, int] = (5, 8)  #: active agents per episode, drawn uniformly from [lo, hi]
-    dt: float = 0.1  #: control period (s)
-    accel_limit: float = 0.5  #: per-axis acceleration clip (m/s²), Table I: [-0.5, 0.5]
-    speed_limit: float = 2.0  #: speed clip (m/s)
-    drag: float = 0.0  #: linear velocity damping (1/s)
-    accel_lag: float = 0.0  #: time constant (s) of a first-order lag between commanded and applied acceleration; 0 = none (the paper's double integrator). A PX4-style cascade in sitl_sim responds with about 0.15 s
-    episode_length: int = 100  #: steps per episode
-    spawn_half_width: float = 2.0  #: initial positions uniform in [-w, w]² (m), Table I
-    destination: tuple[float, float] = (0.0, 10.0)  #: Δ_p (m), Table I
-    spacing: float = 1.0  #: formation slot spacing (m)
-    delta_obs: float = 3.0  #: observation and communication range (m)
-    delta_safe: float = 0.3  #: collision distance (m), eq. (3)
-    omega_1: float = 0.9  #: formation lag ω1, eq. (1)
-    omega_2: float = 0.7  #: navigation lag ω2, eq. (2)
-    omega_f: float = 10.0  #: formation weight ω_f, eq. (4)
-    omega_v: float = 5.0  #: navigation weight ω_v, eq. (4)
-    omega_c: float = 6.0  #: collision weight ω_c, eq. (4)
-    metric: str = "hd"  #: formation metric: "hd" (Hausdorff) or "ptp" (point-to-point)
-    formed_tol: float = 0.15  #: formation counts as formed when its metric is under this (m)
-    arrive_tol: float = 0.5  #: centroid within this of the destination counts as arrived (m)
-    local_reward: float = 0.0  #: ω_l: each agent's reward also gets -ω_l x its distance to the nearest formation point (its part of the directed HD; under PTP: to its own slot); 0 = the paper's shared reward only. Not in the paper: per-agent credit, see docs/training.md
-    local_collision: float = 0.0  #: ω_lc: each agent's reward also gets -ω_lc x its own contacts (neighbours closer than delta_safe) this step; 0 = collisions only in the shared reward (eq. 4). Not in the paper: per-agent credit for separation, see docs/training.md
-    proximity_radius: float = 0.0  #: r_p (m): with local_collision, a neighbour at distance d counts clamp((r_p - d) / (r_p - delta_safe), 0, 1) instead of 1 if d < delta_safe, so the charge ramps up while drones close in; 0 = contacts only. Must lie between delta_safe and delta_obs
-    spawn_dropout: float = 0.0  #: fraction of episodes that start in the state right after a drop-out: the formation of n + 1 agents with one random agent removed (n the episode's agent count; n + 1 <= n_max), centred at a random point between the spawn square and the destination, jittered by up to 0.05 m; the rest spawn uniformly (Table I). Training only: evaluations always use the uniform spawn. Not in the paper, see docs/training.md
-    dropout_interval: int = 0  #: deactivate a random active agent every this many steps (0 = off)
-    dropout_floor: int = 5  #: never drop below this many active agents
+    n_max: int = 8
+    """agent slots per episode (N_max)"""
+    agents: tuple[int, int] = (5, 8)
+    """active agents per episode, drawn uniformly from [lo, hi]"""
+    dt: float = 0.1
+    """control period (s)"""
+    accel_limit: float = 0.5
+    """per-axis acceleration clip (m/s²), Table I: [-0.5, 0.5]"""
+    speed_limit: float = 2.0
+    """speed clip (m/s)"""
+    drag: float = 0.0
+    """linear velocity damping (1/s)"""
+    accel_lag: float = 0.0
+    """time constant (s) of a first-order lag between commanded and applied acceleration; 0 =
+    none (the paper's double integrator). A PX4-style cascade in sitl_sim responds with about
+    0.15 s"""
+    episode_length: int = 100
+    """steps per episode"""
+    spawn_half_width: float = 2.0
+    """initial positions uniform in [-w, w]² (m), Table I"""
+    destination: tuple[float, float] = (0.0, 10.0)
+    """Δ_p (m), Table I"""
+    spacing: float = 1.0
+    """formation slot spacing (m)"""
+    delta_obs: float = 3.0
+    """observation and communication range (m)"""
+    delta_safe: float = 0.3
+    """collision distance (m), eq. (3)"""
+    omega_1: float = 0.9
+    """formation lag ω1, eq. (1)"""
+    omega_2: float = 0.7
+    """navigation lag ω2, eq. (2)"""
+    omega_f: float = 10.0
+    """formation weight ω_f, eq. (4)"""
+    omega_v: float = 5.0
+    """navigation weight ω_v, eq. (4)"""
+    omega_c: float = 6.0
+    """collision weight ω_c, eq. (4)"""
+    metric: str = "hd"
+    """formation metric: "hd" (Hausdorff) or "ptp" (point-to-point)"""
+    formed_tol: float = 0.15
+    """formation counts as formed when its metric is under this (m)"""
+    arrive_tol: float = 0.5
+    """centroid within this of the destination counts as arrived (m)"""
+    local_reward: float = 0.0
+    """ω_l: each agent's reward also gets -ω_l x its distance to the nearest formation point (its
+    part of the directed HD; under PTP: to its own slot); 0 = the paper's shared reward only.
+    Not in the paper: per-agent credit, see docs/training.md"""
+    local_collision: float = 0.0
+    """ω_lc: each agent's reward also gets -ω_lc x its own contacts (neighbours closer than
+    delta_safe) this step; 0 = collisions only in the shared reward (eq. 4). Not in the paper:
+    per-agent credit for separation, see docs/training.md"""
+    proximity_radius: float = 0.0
+    """r_p (m): with local_collision, a neighbour at distance d counts clamp((r_p - d) / (r_p -
+    delta_safe), 0, 1) instead of 1 if d < delta_safe, so the charge ramps up while drones
+    close in; 0 = contacts only. Must lie between delta_safe and delta_obs"""
+    spawn_dropout: float = 0.0
+    """fraction of episodes that start in the state right after a drop-out: the formation of n +
+    1 agents with one random agent removed (n the episode's agent count; n + 1 <= n_max),
+    centred at a random point between the spawn square and the destination, jittered by up to
+    0.05 m; the rest spawn uniformly (Table I). Training only: evaluations always use the
+    uniform spawn. Not in the paper, see docs/training.md"""
+    dropout_interval: int = 0
+    """deactivate a random active agent every this many steps (0 = off)"""
+    dropout_floor: int = 5
+    """never drop below this many active agents"""
 
     def __post_init__(self):
         if isinstance(self.agents, int):

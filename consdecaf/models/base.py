@@ -25,17 +25,37 @@ VALUE_GAIN = 1.0
 class ModelConfig:
     """Network sizes and options; defaults are the paper's Table I."""
 
-    hidden: int = 256  #: width of every hidden MLP layer (paper: 256)
-    message_size: int = 256  #: message and aggregated-vector size M (paper: 256)
-    distance_code: int = 32  #: distance-encoder output size (eq. 8, Φ_d)
-    heads: int = 4  #: attention heads (paper: 4)
-    agent_id: bool = False  #: append a one-hot agent slot index to o_i (symmetry breaker, see docs/training.md)
-    rank_feature: bool = False  #: append a one-hot of the own rank by x + 0.3 y among the visible neighbours (a local symmetry breaker)
-    relay_rank: bool = False  #: messages also carry a rank and swarm-size consensus (``relay_consensus``); o_i gets their one-hots. Models without messages use the local rank instead
-    relay_map: bool = False  #: messages carry a map instead: every drone's last known position by id, flooded hop by hop (``relay_map``); rank and size are read off it. Needs each drone's id (its slot; ``agent_index`` in flight)
-    slot_hint: bool = False  #: append the offset from the own slot at the destination (slot = rank-th formation point of the estimated size, ``slot_offsets``); a deviation from the paper, see docs/training.md
-    match_hint: bool = False  #: like ``slot_hint``, but the own point is the drone's partner in the min-sum matching of itself and its visible neighbours to the formation's points at the destination (``matched_point``), computed by each drone from its own view, for the swarm size it estimates (``_swarm_size``: with ``relay_map`` the ids on its map; ``relay_rank``'s relayed size overcounts a moving swarm); a deviation from the paper, see docs/training.md
-    slot_spacing: float = 1.0  #: formation spacing the slot or match hint assumes (must equal the env's spacing)
+    hidden: int = 256
+    """width of every hidden MLP layer (paper: 256)"""
+    message_size: int = 256
+    """message and aggregated-vector size M (paper: 256)"""
+    distance_code: int = 32
+    """distance-encoder output size (eq. 8, Φ_d)"""
+    heads: int = 4
+    """attention heads (paper: 4)"""
+    agent_id: bool = False
+    """append a one-hot agent slot index to o_i (symmetry breaker, see docs/training.md)"""
+    rank_feature: bool = False
+    """append a one-hot of the own rank by x + 0.3 y among the visible neighbours (a local
+    symmetry breaker)"""
+    relay_rank: bool = False
+    """messages also carry a rank and swarm-size consensus (``relay_consensus``); o_i gets their
+    one-hots. Models without messages use the local rank instead"""
+    relay_map: bool = False
+    """messages carry a map instead: every drone's last known position by id, flooded hop by hop
+    (``relay_map``); rank and size are read off it. Needs each drone's id (its slot;
+    ``agent_index`` in flight)"""
+    slot_hint: bool = False
+    """append the offset from the own slot at the destination (slot = rank-th formation point of
+    the estimated size, ``slot_offsets``); a deviation from the paper, see docs/training.md"""
+    match_hint: bool = False
+    """like ``slot_hint``, but the own point is the drone's partner in the min-sum matching of
+    itself and its visible neighbours to the formation's points at the destination
+    (``matched_point``), computed by each drone from its own view, for the swarm size it
+    estimates (``_swarm_size``: with ``relay_map`` the ids on its map; ``relay_rank``'s
+    relayed size overcounts a moving swarm); a deviation from the paper, see docs/training.md"""
+    slot_spacing: float = 1.0
+    """formation spacing the slot or match hint assumes (must equal the env's spacing)"""
 
     def __post_init__(self):
         if self.slot_hint and self.match_hint:
