@@ -167,6 +167,58 @@ def test_mqtt_no_broker_is_one_clear_line():
         asyncio.run(main())
 
 
+def test_the_pinned_aiomqtt_takes_the_fast_paths(tmp_path):
+    """The link's workarounds under aiomqtt (``bridge/link/mqtt.py``, pinned in pyproject.toml)
+    reach the paho client of the installed aiomqtt: a burst published without awaiting arrives
+    whole, and through the draining reader. A newer aiomqtt that hid its paho client would fall
+    back to the slow public calls and fail here, before a flight falls behind."""
+    from bridge.link.mqtt import _paho, publish_now, read_all_pending
+
+    broker = Broker(tmp_path).start()
+    config = BrokerConfig.from_url(broker.url)
+
+    async def main():
+        got = []
+        async with config.client("drain", got.append) as rx, config.client("burst") as tx:
+            read_all_pending(rx)
+            paho = _paho(rx)
+            assert paho is not None and _paho(tx) is not None
+            assert paho.loop_read.__qualname__.startswith("read_all_pending")
+            await rx.subscribe("test/burst", qos=0)
+            await asyncio.sleep(0.2)
+            assert all(publish_now(tx, "test/burst", bytes([i])) for i in range(200))
+            for _ in range(100):
+                if len(got) == 200:
+                    break
+                await asyncio.sleep(0.05)
+        return [bytes(m.payload)[0] for m in got]
+
+    try:
+        assert asyncio.run(main()) == list(range(200))
+    finally:
+        broker.stop()
+
+
+def test_the_disconnect_race_filter_drops_only_that_error():
+    """``quiet_socket_race``: a scheduled ``add_writer`` on a socket closed under it (aiomqtt's
+    race at a disconnect) is dropped; any other callback error still reaches the handler before."""
+    from bridge.link.mqtt import quiet_socket_race
+
+    seen = []
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(lambda lp, context: seen.append(context["message"]))
+        quiet_socket_race(loop)
+        quiet_socket_race(loop)            # once per loop: the handler is not stacked
+        loop.call_soon(loop.add_writer, -1, print)    # the race: an fd already closed
+        loop.call_soon(int, "not a number")            # an error of someone else's
+        await asyncio.sleep(0.05)
+
+    asyncio.run(main())
+    assert len(seen) == 1 and "int" in seen[0], seen
+
+
 def test_bench_link_measures_both_links(tmp_path, capsys):
     import json
 

@@ -29,10 +29,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import re
 import select
 import socket
 import ssl
 import uuid
+import weakref
 from dataclasses import dataclass
 from urllib.parse import unquote, urlsplit
 
@@ -50,27 +52,44 @@ LOGGER.addHandler(logging.NullHandler())
 _NO_NAGLE = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 
 
+# Where aiomqtt has no public way to do what a flight needs, three workarounds below reach
+# underneath it; pyproject.toml pins aiomqtt and paho-mqtt to the versions they were checked
+# against and says why. Only ``_paho`` touches a private attribute (``Client._client``, the paho
+# client aiomqtt drives); everything done with what it returns is paho's public API
+# (``loop_read``, ``socket``, ``publish``). If a newer aiomqtt hides it, ``_paho`` returns None and
+# the link falls back to aiomqtt's public, slower calls.
+_QUIET_LOOPS: weakref.WeakSet = weakref.WeakSet()
+_SCHEDULED_WATCH = re.compile(r"Exception in callback \w*EventLoop\.add_(reader|writer)\(")
+_DRAINING: weakref.WeakSet = weakref.WeakSet()
+
+
+def _paho(client):
+    """The ``paho.mqtt.client.Client`` under an aiomqtt client, or None (see above)."""
+    import paho.mqtt.client as paho_mqtt
+
+    paho = getattr(client, "_client", None)
+    return paho if isinstance(paho, paho_mqtt.Client) else None
+
+
 def quiet_socket_race(loop: asyncio.AbstractEventLoop) -> None:
     """Filter one known aiomqtt 2.x race out of ``loop``'s exception handler (once per loop).
 
     When the broker drops the connection, paho may ask aiomqtt to watch the socket for writing
-    just before closing it; aiomqtt schedules ``loop.add_writer(fd, ...)`` with
-    ``call_soon_threadsafe`` and it runs on the closed fd: "Exception in callback
-    BaseSelectorEventLoop.add_writer(...)" with a traceback on stderr. The connection is already
-    gone and the session loop reconnects, so only that callback's error is dropped; every
-    other error goes to the previous handler."""
-    if getattr(loop, "_consdecaf_quiet_race", False):
+    just before closing it; aiomqtt schedules ``loop.add_writer(fd, ...)`` (``add_reader`` at
+    socket open) with ``call_soon_threadsafe`` and it runs on the closed fd: "Exception in
+    callback BaseSelectorEventLoop.add_writer(...)" with a traceback on stderr. The connection is
+    already gone and the session loop reconnects, so that error is logged at debug level and
+    dropped. It is recognised by asyncio's message alone (a scheduled ``add_reader`` or
+    ``add_writer`` that failed on a bad fd; asyncio shortens the callback's name past
+    recognition); every other error goes to the previous handler."""
+    if loop in _QUIET_LOOPS:
         return
     previous = loop.get_exception_handler()
 
     def handler(lp, context):
-        handle, exc = context.get("handle"), context.get("exception")
-        args = getattr(handle, "_args", None) or ()
-        cb = args[1] if len(args) > 1 else None
-        if (isinstance(exc, (OSError, ValueError, KeyError)) and cb is not None
-                and getattr(cb, "__module__", "").startswith("aiomqtt")
-                and "_on_socket_" in getattr(cb, "__qualname__", "")):
-            LOGGER.debug("aiomqtt socket race after a disconnect: %r", exc)
+        message, exc = str(context.get("message", "")), context.get("exception")
+        if isinstance(exc, (OSError, ValueError, KeyError)) and _SCHEDULED_WATCH.match(message):
+            LOGGER.debug("aiomqtt socket race after a disconnect: %s: %r", message, exc)
             return
         if previous is not None:
             previous(lp, context)
@@ -78,7 +97,7 @@ def quiet_socket_race(loop: asyncio.AbstractEventLoop) -> None:
             lp.default_exception_handler(context)
 
     loop.set_exception_handler(handler)
-    loop._consdecaf_quiet_race = True
+    _QUIET_LOOPS.add(loop)
 
 
 @dataclass
@@ -177,13 +196,15 @@ def read_all_pending(client) -> None:
     """Make each of ``client``'s socket reads take every MQTT packet already received.
 
     aiomqtt hands a readable socket to paho's ``loop_read``, which for QoS 0 reads one packet per
-    call, so a client took one packet per event-loop pass. The relay, which hears every drone,
-    then fell behind the control rate on a busy loop (8 drones, or a simulator sped up) and its
-    backlog grew without bound. Reading until the socket is drained (at most 256 packets per
-    pass, to stay fair to the rest of the loop) keeps packets as fresh as the broker sends them.
+    call (its ``max_packets`` counts only QoS 1/2 messages in flight), so a client took one packet
+    per event-loop pass. The relay, which hears every drone, then fell behind the control rate on
+    a busy loop (8 drones, or a simulator sped up) and its backlog grew without bound. Reading
+    until the socket is drained (at most 256 packets per pass, to stay fair to the rest of the
+    loop) keeps packets as fresh as the broker sends them. The wrapper replaces ``loop_read`` on
+    this one paho client, the method aiomqtt's reader calls.
     """
-    paho = getattr(client, "_client", None)
-    if paho is None or getattr(paho, "_consdecaf_drains", False):
+    paho = _paho(client)
+    if paho is None or paho in _DRAINING:
         return
     read_one = paho.loop_read
 
@@ -200,7 +221,7 @@ def read_all_pending(client) -> None:
         return rc
 
     paho.loop_read = loop_read
-    paho._consdecaf_drains = True
+    _DRAINING.add(paho)
 
 
 def publish_now(client, topic: str, data: bytes) -> bool:
@@ -212,8 +233,8 @@ def publish_now(client, topic: str, data: bytes) -> bool:
     neighbours' packets by 10 ms and more per control period. paho's own ``publish`` only puts
     the bytes on the client's outgoing queue, which aiomqtt writes out on the next loop pass.
     """
-    paho = getattr(client, "_client", None)
-    if paho is None:   # an aiomqtt without the paho client underneath: the slow, public way
+    paho = _paho(client)
+    if paho is None:   # an aiomqtt that hides its paho client: the slow, public way
         task = asyncio.get_running_loop().create_task(client.publish(topic, data, qos=0))
         task.add_done_callback(lambda t: t.cancelled() or t.exception())
         return True
