@@ -45,10 +45,9 @@ SWITCHES: dict[str, str] = {
 
 
 def _has(model: FormationModel, switch: str) -> bool:
-    c = model.config
     if getattr(model, "ablation_inputs", None) is not None and switch not in model.ablation_inputs:
         return False
-    return {"hint": bool(c.match_hint or c.slot_hint), "relay": bool(model.relay),
+    return {"hint": model.hint is not None, "relay": model.relay is not None,
             "messages": model.learned_size > 0, "h": _h_layer(model) is not None,
             "rank": bool(model.local_rank_input)}[switch]
 

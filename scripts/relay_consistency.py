@@ -18,7 +18,7 @@ import argparse
 import torch
 
 from consdecaf.formations import formation
-from consdecaf.models.base import RANK_KEY_Y, local_rank, map_channels, relay_consensus, relay_map
+from consdecaf.models.relay import RANK_KEY_Y, local_rank, map_channels, relay_consensus, relay_map
 from consdecaf.observation import build_observation
 
 DEST = torch.tensor([0.0, 10.0])

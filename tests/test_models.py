@@ -43,6 +43,24 @@ def test_output_shapes(name):
     assert torch.all(mean[~obs.active] == 0)  # inactive slots are all-zero
 
 
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("inputs", [{}, {"relay_rank": True, "slot_hint": True}, {"relay_map": True, "match_hint": True},
+                                    {"agent_id": True, "rank_feature": True}])
+def test_the_pieces_follow_the_config_and_hold_no_weights(name, inputs):
+    from consdecaf.models.hints import MatchHint, SlotHint
+    from consdecaf.models.relay import MapRelay, RankRelay
+
+    model = _fresh(name, **inputs)
+    relay = {"relay_rank": RankRelay, "relay_map": MapRelay}
+    want = next((kind for key, kind in relay.items() if inputs.get(key)), RankRelay if model.relay_only else type(None))
+    assert type(model.relay) is (want if model.uses_messages else type(None))   # mappo: the local rank instead
+    hint = SlotHint if inputs.get("slot_hint") else MatchHint if inputs.get("match_hint") else type(None)
+    assert type(model.hint) is hint
+    assert model.encoding.agent_id == bool(inputs.get("agent_id"))
+    assert not any(key.startswith(("encoding.", "hint.")) for key in model.state_dict())
+    assert model.encode_observation(swarm_obs(model)).shape[-1] == model.obs_size
+
+
 def _perturb(obs: Observation) -> Observation:
     """Garbage everywhere an agent must not look: inactive agents and invisible neighbour rows."""
     g = torch.Generator().manual_seed(1)

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from consdecaf.models import ModelConfig, build_model
-from consdecaf.models.base import RANK_KEY_Y, local_rank
+from consdecaf.models.relay import RANK_KEY_Y, local_rank
 from consdecaf.observation import build_observation, local_observation
 
 DEST = torch.tensor([0.0, 10.0])
@@ -51,7 +51,7 @@ def test_relay_consensus_reaches_the_swarm_wide_rank_and_size_on_every_formed_sh
     """At delta_obs 2 m no drone of a formed shape sees the whole swarm; local ranks disagree, the
     relayed ones converge to the swarm-wide rank and size within one pass over the swarm."""
     from consdecaf.formations import formation
-    from consdecaf.models.base import relay_consensus
+    from consdecaf.models.relay import relay_consensus
 
     gen = torch.Generator().manual_seed(2)
     for n in (5, 6, 7, 8):
@@ -68,7 +68,7 @@ def test_relay_consensus_reaches_the_swarm_wide_rank_and_size_on_every_formed_sh
 
 
 def test_relay_estimates_never_exceed_the_true_rank_and_silence_gives_local_information():
-    from consdecaf.models.base import relay_consensus
+    from consdecaf.models.relay import relay_consensus
 
     gen = torch.Generator().manual_seed(3)
     pos = torch.rand(300, 7, 2, generator=gen) * 4 - 2  # spawn-like, many drones out of range
@@ -125,7 +125,7 @@ def _fly(model, pos, active, steps):
 
 def test_slot_offsets_are_each_formation_in_rank_order():
     from consdecaf.formations import formation
-    from consdecaf.models.base import slot_offsets
+    from consdecaf.models.hints import slot_offsets
 
     table = slot_offsets(8, spacing=1.5)
     for n in range(2, 9):
@@ -174,7 +174,7 @@ def test_slot_hint_without_messages_uses_the_local_rank_and_a_mismatched_spacing
 
 
 def _run_map(pos, active, steps, sent=None):
-    from consdecaf.models.base import map_channels, relay_map
+    from consdecaf.models.relay import map_channels, relay_map
 
     B, A, _ = pos.shape
     ids = torch.arange(A).expand(B, A)
@@ -190,7 +190,7 @@ def test_relay_map_stays_swarm_consistent_where_the_rank_relay_breaks():
     """Formed shapes jittered by +-0.4 m at delta_obs 2 m: some drone misses its predecessor, so
     the rank relay undercounts; the flooded map only needs the link graph to be connected."""
     from consdecaf.formations import formation
-    from consdecaf.models.base import relay_consensus
+    from consdecaf.models.relay import relay_consensus
 
     gen = torch.Generator().manual_seed(6)
     for n in (5, 6, 7, 8):
@@ -251,7 +251,7 @@ def test_size_from_the_map_never_overcounts_a_moving_swarm_where_the_rank_relay_
     orders by stale ranks and then overcounts the swarm (so a match hint would target the wrong
     shape), the flooded map counts ids and cannot (docs/results/table2/README.md)."""
     from consdecaf.formations import formation
-    from consdecaf.models.base import map_channels, relay_consensus, relay_map
+    from consdecaf.models.relay import map_channels, relay_consensus, relay_map
 
     gen = torch.Generator().manual_seed(3)
     B, n, steps = 200, 7, 30

@@ -1,4 +1,9 @@
-"""Building blocks every formation network shares: config, init, input encoding, masked attention.
+"""Building blocks every formation network shares: config, init, the base class, masked attention.
+
+``FormationModel`` is composed of named pieces without weights, each in its own module:
+``encoding.ObservationEncoding`` (the scaled observation and its one-hots), ``relay`` (what
+messages carry besides the learned part: ``RankRelay``, ``MapRelay``) and ``hints`` (the offset
+from the drone's own formation point: ``SlotHint``, ``MatchHint``).
 
 Every model maps one ``consdecaf.observation.Observation`` of ``(batch, agents)`` local states to
 ``(action_mean (B, A, 2), next_message (B, A, M) or None, h (B, A, H) or None,
@@ -14,7 +19,11 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from consdecaf.observation import Observation, observation_size
+from consdecaf.observation import Observation
+
+from .encoding import ObservationEncoding
+from .hints import SLOT_HINT_FEATURES, MatchHint, SlotHint
+from .relay import MapRelay, RankRelay, local_rank
 
 HIDDEN_GAIN = math.sqrt(2.0)
 POLICY_GAIN = 0.01
@@ -83,14 +92,15 @@ def mlp(inputs: int, hidden: int, outputs: int, layers: int = 2, out_gain: float
     return nn.Sequential(*mods)
 
 
-# Fixed input scaling so tanh layers are not saturated: positions relative to the destination
-# start ~10 m away, neighbour offsets are within delta_obs, speeds within a few m/s.
-_OWN_SCALE = (0.2, 0.2, 0.5, 0.5)
-_NEIGHBOUR_SCALE = (0.5, 0.5, 0.5, 0.5, 0.5, 1.0)
-
-
 class FormationModel(nn.Module):
-    """Base class: observation encoding shared by all models. Subclasses implement ``forward``."""
+    """Base class of every formation network: the pieces it is composed of, and message plumbing.
+
+    From its ``ModelConfig``: ``encoding`` (``ObservationEncoding``: the scaled observation and its
+    one-hots), ``relay`` (``RankRelay`` or ``MapRelay``, or None: what messages carry after their
+    learned part), ``hint`` (``SlotHint`` or ``MatchHint``, or None). ``encode_observation`` joins
+    them into the network input ``o_i``; ``finish`` appends the relay's channels to the message.
+    None of them has weights, so a policy file's ``state_dict`` holds the subclass's networks
+    alone. Subclasses implement ``forward``."""
 
     uses_messages = True
     relay_only = False  #: messages are only the relayed consensus (no learned part)
@@ -98,34 +108,26 @@ class FormationModel(nn.Module):
     def __init__(self, n_max: int, config: ModelConfig | None = None):
         super().__init__()
         self.n_max, self.config = n_max, config or ModelConfig()
-        relayed = bool(self.config.relay_rank) or bool(self.config.relay_map)
-        self.relay = self.uses_messages and (relayed or self.relay_only)
-        self.relay_kind = "map" if self.config.relay_map else "rank"
+        c = self.config
+        relayed = bool(c.relay_rank) or bool(c.relay_map)
         #: size of the learned part of a message; ``message_size`` is what is sent (learned part,
-        #: then the relayed numbers when ``relay``: ``RELAY_CHANNELS`` or the map's ``3 n_max``)
-        self.learned_size = self.config.message_size if self.uses_messages and not self.relay_only else 0
-        self.relay_size = (map_channels(n_max) if self.relay_kind == "map" else RELAY_CHANNELS) if self.relay else 0
-        self.message_size = self.learned_size + self.relay_size
+        #: then the relay's channels: ``RELAY_CHANNELS`` or the map's ``3 n_max``)
+        self.learned_size = c.message_size if self.uses_messages and not self.relay_only else 0
+        self.relay = None
+        if self.uses_messages and (relayed or self.relay_only):
+            self.relay = (MapRelay if c.relay_map else RankRelay)(n_max, offset=self.learned_size)
+        self.message_size = self.learned_size + (self.relay.channels if self.relay is not None else 0)
         #: the local-rank one-hot is an input: asked for, or the fallback of a relay or slot hint without messages
-        self.local_rank_input = bool(self.config.rank_feature) or (
-            (relayed or bool(self.config.slot_hint)) and not self.relay)
-        self.obs_size = (observation_size(n_max) + (n_max if self.config.agent_id else 0)
-                         + (n_max if self.local_rank_input else 0) + (2 * n_max if self.relay else 0)
-                         + (SLOT_HINT_FEATURES if self.config.slot_hint or self.config.match_hint else 0))
-        if self.config.slot_hint:
-            self.register_buffer("slot_table", slot_offsets(n_max, self.config.slot_spacing), persistent=False)
-        if self.config.match_hint:
-            from consdecaf.formations import formation_table
-
-            targets, valid = formation_table(n_max, self.config.slot_spacing)
-            self.register_buffer("match_targets", targets, persistent=False)
-            self.register_buffer("match_valid", valid, persistent=False)
-        self.register_buffer("own_scale", torch.tensor(_OWN_SCALE), persistent=False)
+        self.local_rank_input = bool(c.rank_feature) or ((relayed or bool(c.slot_hint)) and self.relay is None)
+        self.encoding = ObservationEncoding(n_max, c.agent_id, self.local_rank_input)
+        self.hint = (SlotHint(n_max, c.slot_spacing) if c.slot_hint
+                     else MatchHint(n_max, c.slot_spacing) if c.match_hint else None)
+        self.obs_size = (self.encoding.size + (2 * n_max if self.relay is not None else 0)
+                         + (SLOT_HINT_FEATURES if self.hint is not None else 0))
         #: inputs switched off at inference, for ablations (``consdecaf.ablation``): "hint" (the slot or
         #: match hint reads zero), "relay" (relayed rank and size replaced by the drone's local
         #: estimates: rank among and count of what it sees), "rank" (the local-rank one-hot reads zero)
         self.ablations: frozenset[str] = frozenset()
-        self.register_buffer("neighbour_scale", torch.tensor(_NEIGHBOUR_SCALE), persistent=False)
 
     def precompute(self, obs: Observation) -> Observation:
         """``obs`` with ``derived`` filled: everything the forward computes from the observation
@@ -139,7 +141,7 @@ class FormationModel(nn.Module):
         needs them (the relay) is in ``derived``, so a minibatch need not slice them."""
         with torch.no_grad():
             derived = {}
-            if self.relay:
+            if self.relay is not None:
                 rank, size, channels = self._relayed(obs)
                 self._relay_cache = None
                 derived.update(rank=rank, size=size, channels=channels)
@@ -151,71 +153,48 @@ class FormationModel(nn.Module):
         return replace(obs, derived=derived)
 
     def encode_observation(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
-        """``o_i (B, A, obs_size)``: own state and visible neighbours (padding rows forced to zero so
-        what is not visible cannot leak in), scaled; plus the one-hot slot index when configured.
-        ``agent_index (B, A)`` overrides the slot index (a single drone in flight passes its own)."""
+        """``o_i (B, A, obs_size)``: the observation encoding, then the relayed rank and size as
+        one-hots (``relay``), then the hint (``hint``). ``agent_index (B, A)`` overrides the slot
+        index (a single drone in flight passes its own)."""
         if agent_index is None and obs.derived is not None and "features" in obs.derived:
             return obs.derived["features"]
-        act = obs.active.unsqueeze(-1).to(obs.own.dtype)
-        own = obs.own * self.own_scale * act
-        nbr = obs.neighbours * self.neighbour_scale * obs.visible.unsqueeze(-1).to(obs.own.dtype)
-        parts = [own, nbr.flatten(-2) * act]
-        if self.config.agent_id:
-            B, A = obs.active.shape
-            if agent_index is None:
-                agent_index = torch.arange(A, device=own.device).expand(B, A)
-            parts.append(nn.functional.one_hot(agent_index.long(), self.n_max).to(own.dtype) * act)
-        if self.local_rank_input:
-            rank = local_rank(obs)
-            on = act * (0.0 if "rank" in self.ablations else 1.0)
-            parts.append(nn.functional.one_hot(rank, self.n_max).to(own.dtype) * on)
-        if self.relay:
+        rank = local_rank(obs) if self.local_rank_input else None
+        parts = [self.encoding(obs, agent_index, rank, rank_on="rank" not in self.ablations)]
+        size = None
+        if self.relay is not None:
+            act = obs.active.unsqueeze(-1).to(obs.own.dtype)
             rank, size, _ = self._relayed(obs, agent_index)
-            parts += [nn.functional.one_hot(rank, self.n_max).to(own.dtype) * act,
-                      nn.functional.one_hot(size - 1, self.n_max).to(own.dtype) * act]
-        if self.config.slot_hint or self.config.match_hint:
-            if self.config.slot_hint:  # the rank above: relayed, or the local one without messages
-                point = self.slot_table[self._swarm_size(obs, agent_index), rank]
-            else:
-                point = obs.own_point if obs.own_point is not None else self.own_point(obs, agent_index)
-            error = obs.own[..., :2] - point  # own position - own point at the destination
-            if "hint" in self.ablations:
-                error = torch.zeros_like(error)
-            parts += [error * 0.2 * act, error.clamp(-1.0, 1.0) * act]
+            parts += [nn.functional.one_hot(rank, self.n_max).to(obs.own.dtype) * act,
+                      nn.functional.one_hot(size - 1, self.n_max).to(obs.own.dtype) * act]
+        if self.hint is not None:  # the rank above: relayed, or the local one without messages
+            size = size if size is not None else self._swarm_size(obs, agent_index)
+            point = self.hint.point(obs, rank, size)
+            parts.append(self.hint.features(obs, point, off="hint" in self.ablations))
         return torch.cat(parts, dim=-1)
 
     def _swarm_size(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
         """``(B, A)`` the swarm size a drone estimates: relayed with the relay, else itself plus its
         visible neighbours."""
-        if self.relay:
+        if self.relay is not None:
             return self._relayed(obs, agent_index)[1]
         return (obs.visible.sum(-1) + 1).clamp(max=self.n_max)
 
     def own_point(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
         """``match_hint``: each drone's own formation point ``(B, A, 2)`` relative to the destination
-        (``matched_point``) for the swarm size it estimates."""
-        size = self._swarm_size(obs, agent_index)
-        return matched_point(obs, self.match_targets[size], self.match_valid[size])
+        (``matched_point``) for the swarm size it estimates, solved afresh."""
+        return self.hint.solve(obs, self._swarm_size(obs, agent_index))
 
     def _relayed(self, obs: Observation, agent_index: torch.Tensor | None = None):
-        """``(rank, size, relayed channels to send)`` of ``obs`` (``relay_consensus`` or
-        ``relay_map``), computed once per forward: ``encode_observation`` needs rank and size for
-        the one-hots and ``finish`` the channels to send. The cache is matched by the identity of
-        ``obs`` and dropped by ``finish``, so it never outlives one forward."""
+        """``(rank, size, relayed channels to send)`` of ``obs`` from ``relay``, computed once per
+        forward: ``encode_observation`` needs rank and size for the one-hots and ``finish`` the
+        channels to send. The cache is matched by the identity of ``obs`` and dropped by
+        ``finish``, so it never outlives one forward."""
         if agent_index is None and obs.derived is not None and "channels" in obs.derived:
             return obs.derived["rank"], obs.derived["size"], obs.derived["channels"]
         cached = getattr(self, "_relay_cache", None)
         if cached is not None and cached[0] is obs:
             return cached[1]
-        if self.relay_kind == "map":
-            if agent_index is None:
-                B, A = obs.active.shape
-                agent_index = torch.arange(A, device=obs.own.device).expand(B, A)
-            rank, size, table = relay_map(obs, self.learned_size, self.n_max, agent_index)
-            result = rank, size, table.flatten(-2)
-        else:
-            rank, size = relay_consensus(obs, self.learned_size, self.n_max)
-            result = rank, size, torch.stack([rank, size], dim=-1).to(obs.own.dtype)
+        result = self.relay(obs, agent_index)
         if "relay" in self.ablations:  # what the drone knows without the relay; it still sends its own
             result = local_rank(obs), (obs.visible.sum(-1) + 1).clamp(max=self.n_max), result[2]
         self._relay_cache = (obs, result)
@@ -268,8 +247,8 @@ class FormationModel(nn.Module):
 
     def finish(self, obs: Observation, action_mean, next_message, *outputs):
         """Zero every per-agent output in inactive slots (paper: inactive drones are all-zero), and
-        append the relayed rank and swarm size to the message when ``relay``."""
-        if self.relay and next_message is not None:
+        append the relay's channels to the message when there is a ``relay``."""
+        if self.relay is not None and next_message is not None:
             relayed = self._relayed(obs)[2]
             self._relay_cache = None  # the forward is over
             next_message = torch.cat([next_message, relayed.to(next_message.dtype)], dim=-1)
@@ -325,151 +304,6 @@ class MaskedAttention(nn.Module):
     def forward(self, query: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Plain form: ``query (N, Dq)``, ``tokens (N, T, D)``."""
         return self.attend(self.w_q(query), self.w_k(tokens), self.w_v(tokens), mask)
-
-
-RANK_KEY_Y = 0.3  # sort key x + 0.3 y: separates every slot of the shapes, ties included (hexagon)
-
-
-def local_rank(obs: Observation) -> torch.Tensor:
-    """``(B, A)`` long: how many visible neighbours lie before the agent in the order x + 0.3 y.
-
-    Computed from the agent's own observation only (neighbour offsets), so it is available in
-    flight; it equals the swarm-wide rank whenever the agent sees the whole swarm. Agents of one
-    swarm that agree on ranks can agree on slots (slot k = k-th formation point in that order)."""
-    rel = obs.neighbours[..., 0] + RANK_KEY_Y * obs.neighbours[..., 1]  # neighbour key - own key
-    return ((rel < 0) & obs.visible).sum(-1)
-
-
-SLOT_HINT_FEATURES = 4  # slot error scaled by 0.2 (coarse, the whole range) and clipped to 1 m (fine)
-
-
-def slot_offsets(n_max: int, spacing: float = 1.0) -> torch.Tensor:
-    """``(n_max + 1, n_max, 2)``: for a swarm of ``n`` drones, its formation's points (centroid at
-    the origin) in the order x + 0.3 y of ``local_rank``, so the drone of rank ``k`` owns row
-    ``[n, k]``; rows past ``n`` repeat the last point (a rank estimate can never exceed ``n - 1``,
-    see ``relay_consensus``, but the local fallback of a drone that sees more than it should can)."""
-    from consdecaf.formations import formation_table
-
-    targets, valid = formation_table(n_max, spacing)
-    table = torch.zeros(n_max + 1, n_max, 2)  # a lone drone (n = 1) owns the origin
-    for n in range(2, n_max + 1):
-        points = targets[n][valid[n]]
-        points = points[torch.argsort(points[:, 0] + RANK_KEY_Y * points[:, 1])]
-        table[n, :n] = points
-        table[n, n:] = points[-1]
-    return table
-
-
-def matched_point(obs: Observation, points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """``(B, A, 2)``: each drone's own formation point (relative to the destination) under the
-    min-sum matching of the drones it knows of — itself and its visible neighbours, placed by its
-    own observation — to ``points (B, A, P, 2)`` (the formation centred at the origin, ``valid
-    (B, A, P)`` marking its points), placed at the destination; solved by every drone for itself
-    (``consdecaf.metrics.min_sum_assignment``).
-
-    Drones that see one another solve the same problem, so they pick distinct points without
-    exchanging a word; and the matching is stable while drones fly straight at their points (each
-    such move shortens the chosen matching by its length and any other by at most that). A drone
-    left without a point (it sees more drones than the formation has points) takes its nearest."""
-    from consdecaf.metrics import _pairwise, min_sum_assignment
-
-    own = obs.own[..., :2]
-    drones = torch.cat([own.unsqueeze(-2), own.unsqueeze(-2) + obs.neighbours[..., :2]], dim=-2)
-    known = torch.cat([torch.ones_like(obs.visible[..., :1]), obs.visible], dim=-1)
-    cost = _pairwise(drones, points)  # (B, A, 1 + K, P)
-    mine = min_sum_assignment(cost, known, valid)[..., 0]
-    nearest = cost[..., 0, :].masked_fill(~valid, float("inf")).argmin(-1)
-    pick = torch.where(mine >= 0, mine, nearest)
-    return torch.gather(points, -2, pick[..., None, None].expand(*pick.shape, 1, 2)).squeeze(-2)
-
-
-RELAY_CHANNELS = 2  # relayed numbers at the end of a message: rank estimate, swarm-size estimate
-
-
-def relay_consensus(obs: Observation, offset: int, n_max: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(rank (B, A), size (B, A))`` long: a rank and swarm-size consensus over the message link.
-
-    Each drone relays its estimates (message channels ``offset`` and ``offset + 1``; silence reads
-    as 0) and updates them from what its visible neighbours sent one step earlier, in the order
-    x + 0.3 y of ``local_rank``:
-
-        rank_i = max over visible predecessors j of (rank_j + 1 + #visible drones between j and i), else 0
-        size_i = max(rank_i + 1, max over visible successors j of size_j)
-
-    Information flows one hop per step along the order, so there are no loops and stale values
-    wash out within one pass over the swarm. Every rank estimate is then at most the swarm-wide
-    rank, and equals it once each drone sees its predecessor in that order — true of every formed
-    shape here even at delta_obs 2 m, where ``local_rank`` is swarm-consistent in at most 18 % of
-    formed states (docs/training.md)."""
-    rel = obs.neighbours[..., 0] + RANK_KEY_Y * obs.neighbours[..., 1]  # (B, A, K), neighbour key - own key
-    pred, succ = (rel < 0) & obs.visible, (rel > 0) & obs.visible
-    if obs.messages is None or obs.messages.shape[-1] < offset + RELAY_CHANNELS:
-        got_rank = got_size = torch.zeros_like(rel)
-    else:
-        got_rank, got_size = obs.messages[..., offset].round(), obs.messages[..., offset + 1].round()
-    # between[b, a, j]: visible predecessors k of the agent that come after j
-    between = (pred.unsqueeze(-2) & (rel.unsqueeze(-2) > rel.unsqueeze(-1))).sum(-1)
-    cand = torch.where(pred, got_rank + 1 + between, torch.full_like(rel, -1.0))
-    rank = cand.max(-1).values.clamp(0, n_max - 1)
-    heard = torch.where(succ, got_size, torch.zeros_like(rel)).max(-1).values
-    size = torch.maximum(rank + 1, heard).clamp(1, n_max)
-    return rank.long(), size.long()
-
-
-def map_channels(n_max: int) -> int:
-    """Message channels of the ``relay_map``: ``(x, y, freshness)`` for each of ``n_max`` ids."""
-    return 3 * n_max
-
-
-def relay_map(obs: Observation, offset: int, n_max: int, agent_index: torch.Tensor
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(rank (B, A), size (B, A), map (B, A, n_max, 3))``: a swarm map flooded over the link.
-
-    Every message carries, from channel ``offset`` on, a row ``(x, y, freshness)`` per drone id:
-    that drone's last known position relative to the destination and how fresh it is (``n_max``
-    when it wrote it itself, one less per hop; 0 = unknown, which is also what silence reads as).
-    Each step a drone keeps, per id, the freshest row among its own previous map and what its
-    visible neighbours sent, ages it by one, and writes its own row (id ``agent_index``) anew.
-    A row travels one hop per step and is forgotten after ``n_max`` steps without a refresh, which
-    outlasts any path through ``n_max`` drones, so a dropped drone vanishes from every map within
-    ``n_max`` steps and nothing circulates for ever (every copy is older than its source).
-
-    Rank and size are read off the map: ``size`` = known drones, ``rank`` = known drones before this
-    one in the order x + 0.3 y of ``local_rank`` (ties by id). Unlike ``relay_consensus`` this only
-    needs the link graph to be connected, not each drone to see its predecessor; the positions it
-    orders are up to one step old per hop."""
-    B, A = obs.active.shape
-    K, C = obs.visible.shape[-1], map_channels(n_max)
-    dtype = obs.own.dtype
-    if obs.messages is None or obs.messages.shape[-1] < offset + C:
-        own, nbr = obs.own.new_zeros(B, A, n_max, 3), obs.own.new_zeros(B, A, K, n_max, 3)
-    else:
-        own = (obs.own_message[..., offset:offset + C] if obs.own_message is not None
-               else obs.own.new_zeros(B, A, C)).view(B, A, n_max, 3)
-        nbr = obs.messages[..., offset:offset + C].view(B, A, K, n_max, 3)
-    visible = obs.visible.view(B, A, K, 1)
-    own_f = own[..., 2].round()
-    nbr_f = torch.where(visible, nbr[..., 2].round(), torch.zeros_like(nbr[..., 2]))
-    newest = torch.maximum(own_f, nbr_f.amax(2))  # (B, A, n_max): the freshest copy of each id
-    # copies of one id with equal freshness come from the same write, so they are equal: average
-    # them rather than pick one (an argmax over the neighbour axis costs ~15x more)
-    own_pick = (own_f == newest).to(dtype)
-    nbr_pick = ((nbr_f == newest.unsqueeze(2)) & visible).to(dtype)
-    xy = own[..., :2] * own_pick.unsqueeze(-1) + (nbr[..., :2] * nbr_pick.unsqueeze(-1)).sum(2)
-    xy = xy / (own_pick + nbr_pick.sum(2)).clamp(min=1.0).unsqueeze(-1) * (newest > 0).unsqueeze(-1).to(dtype)
-    table = torch.cat([xy, (newest - 1).clamp(min=0).unsqueeze(-1)], dim=-1)  # one step older
-    mine = nn.functional.one_hot(agent_index.long().clamp(0, n_max - 1), n_max).bool()  # (B, A, n_max)
-    own_row = torch.cat([obs.own[..., :2], torch.full_like(obs.own[..., :1], float(n_max))], dim=-1)
-    table = torch.where(mine.unsqueeze(-1), own_row.unsqueeze(2), table)
-    table = table * obs.active.view(B, A, 1, 1).to(dtype)
-    known = table[..., 2] > 0
-    key = table[..., 0] + RANK_KEY_Y * table[..., 1]
-    own_key = obs.own[..., 0] + RANK_KEY_Y * obs.own[..., 1]
-    ids = torch.arange(n_max, device=key.device)
-    before = (key < own_key.unsqueeze(-1)) | ((key == own_key.unsqueeze(-1)) & (ids < agent_index.unsqueeze(-1)))
-    rank = (known & before & ~mine).sum(-1).clamp(0, n_max - 1)
-    size = known.sum(-1).clamp(1, n_max)
-    return rank, size, table
 
 
 def whole_swarms(obs: Observation) -> bool:

@@ -18,13 +18,13 @@ class MAPPOActor(FormationModel):
     def forward(self, obs: Observation, agent_index=None):
         action_mean = self.actor(self.encode_observation(obs, agent_index))
         # with the relay, an empty learned message that ``finish`` extends by the relayed numbers
-        message = action_mean.new_zeros(*action_mean.shape[:2], 0) if self.relay else None
+        message = action_mean.new_zeros(*action_mean.shape[:2], 0) if self.relay is not None else None
         return self.finish(obs, action_mean, message, None, None)
 
 
 class MAPPORelayActor(MAPPOActor):
     """Ablation: the MAPPO actor plus the relayed rank and swarm-size consensus
-    (``base.relay_consensus``) as its only messages — what the consensus alone buys, without
+    (``relay.relay_consensus``) as its only messages — what the consensus alone buys, without
     learned messages."""
 
     uses_messages = True
