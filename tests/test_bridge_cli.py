@@ -69,8 +69,8 @@ def test_fleet_size_outside_the_trained_range(tmp_path):
     r = consdecaf("fly", "--drones", 3, "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "--drones asks for 3 drones", "trained for 5 to 8")
     urls = ",".join(f"udpin:0.0.0.0:{14540 + i}" for i in range(9))
-    # --force: free-running, a loaded machine's speed check would otherwise speak first
-    r = consdecaf("fly", "--connect", urls, "--force", "--out", tmp_path / "o", "--quiet")
+    # checked before the free-running speed check, which a loaded machine may fail
+    r = consdecaf("fly", "--connect", urls, "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "--connect names 9 drones", "trained for 5 to 8")
 
 
