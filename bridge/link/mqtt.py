@@ -223,6 +223,49 @@ def publish_now(client, topic: str, data: bytes) -> bool:
         return False
 
 
+async def serve(config: BrokerConfig, name: str, who, topics: list[str], on_message, on_connect=None,
+                on_disconnect=None) -> None:
+    """One MQTT client's life, until cancelled: log in as ``who`` (:meth:`BrokerConfig.client`),
+    subscribe ``topics`` (QoS 0), hand every message to ``on_message(msg)`` as paho parses it
+    (:func:`direct_queue`); when the broker goes away, log in again with back-off (0.2 s doubling
+    to 2 s). ``on_connect(client)`` once subscribed, ``on_disconnect()`` when that session ends.
+    The first login's failure raises :class:`LinkError` (:func:`refused`); later ones retry."""
+    import aiomqtt
+
+    quiet_socket_race(asyncio.get_running_loop())
+    first, backoff = True, 0.2
+    while True:
+        try:
+            async with config.client(name, on_message, who) as client:
+                read_all_pending(client)
+                for topic in topics:
+                    await client.subscribe(topic, qos=0)
+                first, backoff = False, 0.2
+                if on_connect is not None:
+                    on_connect(client)
+                try:
+                    async for _ in client.messages:   # delivered by on_message; ends on disconnect
+                        pass
+                finally:
+                    if on_disconnect is not None:
+                        on_disconnect()
+        except aiomqtt.MqttError as exc:
+            if first:
+                raise refused(config, exc) from None
+        await asyncio.sleep(backoff)
+        backoff = min(2.0, backoff * 2)
+
+
+async def wait_connected(task: asyncio.Task, up: asyncio.Event) -> None:
+    """Wait until the session ``task`` (:func:`serve`) is subscribed (``up`` set by its
+    ``on_connect``); its first failure is raised here."""
+    waiter = asyncio.create_task(up.wait())
+    await asyncio.wait([task, waiter], return_when=asyncio.FIRST_COMPLETED)
+    if task.done():
+        waiter.cancel()
+        task.result()   # raises the LinkError
+
+
 class MqttEndpoint(Endpoint):
     def __init__(self, config: BrokerConfig, drone_id: int, key: bytes | None = None):
         super().__init__(drone_id, key)
@@ -232,41 +275,25 @@ class MqttEndpoint(Endpoint):
         self._topic = f"{config.prefix}/tx/{drone_id}"
         self._client = None                     #: the connected aiomqtt client, else None
         self._task: asyncio.Task | None = None
-        self._first: asyncio.Future | None = None
+        self._up = asyncio.Event()
 
     async def start(self) -> None:
-        loop = asyncio.get_running_loop()
-        quiet_socket_race(loop)
-        self._first = loop.create_future()
-        self._task = asyncio.create_task(self._session_loop())
-        error = await self._first
-        if error is not None:
+        self._task = asyncio.create_task(serve(
+            self.config, f"consdecaf-drone{self.id}", self.id, [f"{self.config.prefix}/rx/{self.id}/+"],
+            self._on_message, on_connect=self._connected, on_disconnect=self._disconnected))
+        try:
+            await wait_connected(self._task, self._up)
+        except LinkError:
             await self.close()
-            raise refused(self.config, error)
+            raise
 
-    async def _session_loop(self) -> None:
-        import aiomqtt
+    def _connected(self, client) -> None:
+        self._client, self.connected = client, True
+        self._up.set()
 
-        prefix, backoff = self.config.prefix, 0.2
-        while True:
-            try:
-                async with self.config.client(f"consdecaf-drone{self.id}", self._on_message, self.id) as client:
-                    read_all_pending(client)
-                    await client.subscribe(f"{prefix}/rx/{self.id}/+", qos=0)
-                    self._client, self.connected, backoff = client, True, 0.2
-                    if not self._first.done():
-                        self._first.set_result(None)
-                    async for _ in client.messages:   # delivered by _on_message; ends on disconnect
-                        pass
-            except aiomqtt.MqttError as exc:
-                if not self._first.done():
-                    self._first.set_result(exc)
-                    return
-            finally:
-                self.connected, self._client = False, None
-            self.reconnects += 1
-            await asyncio.sleep(backoff)
-            backoff = min(2.0, backoff * 2)
+    def _disconnected(self) -> None:
+        self.connected, self._client = False, None
+        self.reconnects += 1
 
     def _on_message(self, msg) -> None:
         self.receive(bytes(msg.payload), topic_id(msg.topic.value))

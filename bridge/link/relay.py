@@ -19,7 +19,7 @@ import time
 
 from .auth import Gate
 from .channel import ChannelModel
-from .mqtt import BrokerConfig, publish_now, quiet_socket_race, read_all_pending, refused, topic_id
+from .mqtt import BrokerConfig, publish_now, serve, topic_id, wait_connected
 
 WHY = {"malformed": "not a link packet", "unsigned": "no signature, and the swarm has a link key",
        "bad_mac": "bad MAC (wrong link key, or bytes changed)",
@@ -41,6 +41,7 @@ class Relay:
         self._told: set = set()
         self._counts_logged_at, self._counts_logged = 0.0, 0
         self.ready = asyncio.Event()
+        self._client = None
 
     @property
     def bad(self) -> int:
@@ -63,33 +64,17 @@ class Relay:
             counts = ", ".join(f"{k} {v}" for k, v in self.gate.rejected.items() if v)
             self.log(f"link-relay: rejected {self.gate.total} packets ({counts}); forwarded {self.forwarded}")
 
-    async def run(self, once_error=True) -> None:
+    async def run(self) -> None:
         """Serve until cancelled; reconnects when the broker goes away (the first failure raises
-        :class:`LinkError` when ``once_error``)."""
-        import aiomqtt
+        :class:`LinkError`)."""
+        def connected(client):
+            self._client = client
+            self.ready.set()
 
-        quiet_socket_race(asyncio.get_running_loop())
-        first, backoff = True, 0.2
         try:
-            while True:
-                try:
-                    holder = []
-                    async with self.config.client("consdecaf-relay",
-                                                  lambda m: self._on_packet(holder[0], m.topic.value,
-                                                                            bytes(m.payload))) as client:
-                        holder.append(client)
-                        read_all_pending(client)
-                        await client.subscribe(f"{self.config.prefix}/tx/+", qos=0)
-                        first, backoff = False, 0.2
-                        self.ready.set()
-                        async for _ in client.messages:   # handled by _on_packet; ends on disconnect
-                            pass
-                except aiomqtt.MqttError as exc:
-                    self.ready.clear()
-                    if first and once_error:
-                        raise refused(self.config, exc) from None
-                await asyncio.sleep(backoff)
-                backoff = min(2.0, backoff * 2)
+            await serve(self.config, "consdecaf-relay", "relay", [f"{self.config.prefix}/tx/+"],
+                        lambda m: self._on_packet(self._client, m.topic.value, bytes(m.payload)),
+                        on_connect=connected, on_disconnect=self.ready.clear)
         finally:
             self.log_counts()
 
@@ -126,11 +111,7 @@ async def start_relay(config: BrokerConfig, channel: ChannelModel, key: bytes | 
     refuses raises :class:`LinkError` here). End it with :func:`stop_relay`."""
     relay = Relay(config, channel, key=key, log=log)
     relay.task = asyncio.create_task(relay.run())
-    waiter = asyncio.create_task(relay.ready.wait())
-    await asyncio.wait([relay.task, waiter], return_when=asyncio.FIRST_COMPLETED)
-    if relay.task.done():
-        waiter.cancel()
-        relay.task.result()   # raises the LinkError
+    await wait_connected(relay.task, relay.ready)
     return relay
 
 
