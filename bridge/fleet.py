@@ -41,14 +41,21 @@ class MissionConfig:
     land_timeout: float = 30.0     #: wall s to land
     seed: int = 0                  #: which drone drops out next
     settle_s: float = 1.0          #: hold this long (vehicle s) after take-off before the policy
+    #: scheduled drop-outs ``(drone id, vehicle s after the hand-over)``, besides ``drop_every``
+    #: (``consdecaf agent --drop-at``: a drone that leaves a swarm spread over processes)
+    drops: tuple = ()
 
 
 class Fleet:
-    def __init__(self, agents: list[Agent], mission: MissionConfig, progress=None, notice=None, fence=None):
+    def __init__(self, agents: list[Agent], mission: MissionConfig, progress=None, notice=None, fence=None,
+                 roll_call=None):
         """``notice(text)``: one line for the person watching (failsafes); ``fence``: a
         :class:`bridge.fence.Fence`, a function ``(start_xy, destination) → Fence`` evaluated at
-        the hand-over, or None (no bridge fence)."""
+        the hand-over, or None (no bridge fence); ``roll_call``: a coroutine function awaited
+        after take-off, before the hand-over, while the drones hold (a swarm spread over
+        processes waits there for its other drones, :mod:`bridge.link.rollcall`)."""
         self.agents, self.mission, self.progress, self.notice = agents, mission, progress, notice
+        self.roll_call = roll_call
         self.fence_spec, self.fence = fence, None
         self._pending_drop: int | None = None
         cfg = agents[0].config
@@ -67,6 +74,8 @@ class Fleet:
         try:
             await self._connect()
             await self._take_off()
+            if self.roll_call is not None:
+                await self.roll_call()
             await self._fly()
             if self.outcome != "failsafe":
                 self.outcome = "completed"
@@ -147,6 +156,10 @@ class Fleet:
         for a in self.agents:
             a.config.fence = self.fence
             a.engage(self.t0)
+        slots = {a.id: a for a in self.agents}
+        for drone, after in m.drops:
+            if drone in slots:
+                slots[drone].schedule_release(self.t0 + after, "dropped")
         drops_possible = max(0, len(self.agents) - m.drop_floor) if m.drop_every else 0
         self._max_time = m.max_time_s or (drops_possible * m.drop_every * self.dt + 30.0)
         self._next_drop = m.drop_every if drops_possible else None
@@ -173,6 +186,8 @@ class Fleet:
                     if any(a.failsafe for a in self.agents):
                         self.outcome = "failsafe"
                         return   # every drone is held (and landed): the flight ends, safely
+                    if all(a.stop_reason == "dropped" for a in self.agents):
+                        return   # every drone left as scheduled (an agent process's own drone)
                     raise VehicleError("every drone was lost")
         finally:
             for lst, f in listeners:

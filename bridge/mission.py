@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import itertools
 import json
 from pathlib import Path
 
@@ -15,8 +17,10 @@ from .agent import Agent, AgentConfig
 from .fleet import Fleet, MissionConfig
 from .flightlog import FlightLog
 from .frames import GeodeticOrigin
-from .link import ChannelModel, LinkError, make_link
+from .link import ChannelModel, LinkError, make_link, rollcall
 from .link.auth import merge_counts
+from .link.mqtt import MqttLink
+from .link.packet import Packet
 from .link.relay import start_relay, stop_relay
 
 
@@ -41,13 +45,24 @@ def agent_config_from_policy(policy, speedup: float, altitude: float = 2.0, dest
                        speed_limit=float(env.get("speed_limit", 2.0)), lockstep=lockstep)
 
 
+def policy_mission(env: dict, mission: MissionConfig | None = None) -> MissionConfig:
+    """``mission`` (default: a fresh one) with the tolerances, collision distance and formation
+    spacing the policy was trained with (its ``env_config``): what formed and collided mean."""
+    mission = mission or MissionConfig()
+    mission.formed_tol = float(env.get("formed_tol", mission.formed_tol))
+    mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
+    mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
+    mission.spacing = float(env.get("spacing", mission.spacing))
+    return mission
+
+
 async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, link_url: str | None = None,
               channel: ChannelModel | None = None, mqtt_options: dict | None = None, relay: bool = True,
               mission: MissionConfig | None = None, backend: str = "pymavlink", origin=None,
               signing_key: bytes | None = None, altitude: float = 2.0, progress=None,
               ids: list[int] | None = None, lockstep: bool = False, fence=None,
               notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
-              observers=()) -> tuple[dict, "Fleet"]:
+              observers=(), swarm: int = 0, roll_call_timeout_s: float = 60.0) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
@@ -58,18 +73,17 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     ``link_key``: the swarm's link key (every packet signed and checked), None for an
     unauthenticated link. ``observers``: ``fn(fleet, status)`` after every recorded sample
     (:attr:`bridge.fleet.Fleet.observers`; the live view). The summary counts the packets the relay (or local hub) and the drones
-    rejected, per reason (``link_rejected``; the relay's lines also go to ``relay.log``)."""
+    rejected, per reason (``link_rejected``; the relay's lines also go to ``relay.log``).
+    ``swarm``: the swarm has this many drones, some flown by other processes over the MQTT link:
+    after take-off every drone here holds until all have announced themselves
+    (:mod:`bridge.link.rollcall`, at most ``roll_call_timeout_s`` wall s), then hands over."""
     out = Path(out) if out is not None else None
     policies = [policy_factory() for _ in urls]
     cfg = agent_config_from_policy(policies[0], speedup, altitude, lockstep=lockstep)
     cfg.decision_delay_s = decision_delay_s
     env = policies[0].env_config
     channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
-    mission = mission or MissionConfig()
-    mission.formed_tol = float(env.get("formed_tol", mission.formed_tol))
-    mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
-    mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
-    mission.spacing = float(env.get("spacing", mission.spacing))
+    mission = policy_mission(env, mission)
     link = make_link(link_url, channel, key=link_key, **(mqtt_options or {}))
     ids = ids or list(range(len(urls)))
     range_relay = None
@@ -87,7 +101,19 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
             agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
         if origin is None:
             origin = await first_home(agents, mission.connect_timeout)
-        fleet = Fleet(agents, mission, progress, notice=notice, fence=fence)
+        roll_call = None
+        if swarm > len(agents):
+            if not isinstance(link, MqttLink):
+                raise LinkError(f"a swarm of {swarm} drones across processes needs the MQTT link, not {link_url!r}")
+
+            async def roll_call():
+                if notice is not None:
+                    notice(f"holding until all {swarm} drones are up (roll call on {rollcall.ready_topic(link.config)})")
+                await asyncio.gather(*(rollcall.roll_call(link.config, a.id, swarm, _announcement(a), link_key,
+                                                          roll_call_timeout_s) for a in agents))
+                if notice is not None:
+                    notice(f"all {swarm} drones are up: handing over to the policy")
+        fleet = Fleet(agents, mission, progress, notice=notice, fence=fence, roll_call=roll_call)
         fleet.observers.extend(observers)
         summary = await fleet.run()
     finally:
@@ -119,6 +145,17 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary, fleet
+
+
+def _announcement(agent):
+    """What drone ``agent`` says in the roll call: a packet of its state now, no message."""
+    seq = itertools.count()
+
+    def packet() -> Packet:
+        tel = agent.vehicle.telemetry
+        return Packet(agent.id, next(seq), tel.time_s, tel.position.copy(), tel.velocity.copy(), None)
+
+    return packet
 
 
 def _relay_log(out: Path | None):

@@ -46,6 +46,7 @@ class FlightRecord:
         self.drops: list[dict] = []            # {"t", "drone", "reason"}
         self.collisions = 0
         self.min_separation = math.inf
+        self.closest_pair: dict | None = None   #: {"drones": [a, b], "t": vehicle s} of min_separation
         self._close_pairs: set = set()
         self.start_positions: np.ndarray | None = None
 
@@ -61,7 +62,10 @@ class FlightRecord:
         if len(live) >= 2:
             d = np.linalg.norm(live[:, None, :] - live[None, :, :], axis=-1)
             iu = np.triu_indices(len(live), 1)
-            self.min_separation = min(self.min_separation, float(d[iu].min()))
+            k = int(np.argmin(d[iu]))
+            if d[iu][k] < self.min_separation:
+                self.min_separation = float(d[iu][k])
+                self.closest_pair = {"drones": [int(idx[iu[0][k]]), int(idx[iu[1][k]])], "t": t}
             for a, b in zip(*iu):
                 if d[a, b] < self.delta_safe:
                     close.add((int(idx[a]), int(idx[b])))
@@ -123,6 +127,8 @@ class FlightRecord:
             "final_hd_m": round(final_hd, 3),
             "collisions": int(self.collisions),
             "min_separation_m": round(self.min_separation, 3) if math.isfinite(self.min_separation) else None,
+            "closest_pair": None if self.closest_pair is None else
+            {"drones": self.closest_pair["drones"], "t": round(self.closest_pair["t"] - t0, 2)},
             "distance_to_destination_m": round(final_dist, 3),
             "arrived": bool(final_dist < self.arrive_tol),
             "drones_start": self.n,

@@ -42,15 +42,20 @@ def _fmt(v) -> str:
 
 
 def print_summary(summary: dict, stream) -> None:
+    """The summary table; rows whose numbers the summary does not hold (an observer has no
+    decision latencies) are left out."""
     rows = [("formed", "formed"), ("time to form (s)", "time_to_form_s"), ("final HD (m)", "final_hd_m"),
             ("collisions", "collisions"), ("min separation (m)", "min_separation_m"),
+            ("closest pair", "closest_pair"),
             ("distance to destination (m)", "distance_to_destination_m"), ("arrived", "arrived"),
-            ("drones start / end", None), ("flight time (s)", "flight_time_s"),
-            ("decision latency p50 / p99 (ms)", None), ("missed deadlines", "missed_deadlines"),
-            ("late decisions braked", "late_decisions_braked"), ("failsafes", None),
-            ("neighbour packet age p50 / p95 (ms)", None)]
+            ("drones start / end", "drones_start"), ("flight time (s)", "flight_time_s"),
+            ("decision latency p50 / p99 (ms)", "latency_p50_ms"), ("missed deadlines", "missed_deadlines"),
+            ("late decisions braked", "late_decisions_braked"), ("failsafes", "failsafes"),
+            ("neighbour packet age p50 / p95 (ms)", "packet_age_p50_ms")]
     stream.write("\nsummary\n")
     for label, key in rows:
+        if key not in summary:
+            continue
         if label.startswith("drones"):
             value = f"{summary['drones_start']} / {summary['drones_end']}"
         elif label.startswith("decision"):
@@ -58,6 +63,9 @@ def print_summary(summary: dict, stream) -> None:
         elif label == "failsafes":
             fs = summary.get("failsafes") or []
             value = ", ".join(f"drone {f['drone']} {f['reason']}" for f in fs) if fs else "none"
+        elif label == "closest pair":
+            pair = summary[key]
+            value = "-" if pair is None else f"drones {pair['drones'][0]} and {pair['drones'][1]} at t={pair['t']:.1f}s"
         elif label.startswith("neighbour"):
             value = f"{_fmt(summary.get('packet_age_p50_ms'))} / {_fmt(summary.get('packet_age_p95_ms'))}"
         else:
@@ -67,10 +75,10 @@ def print_summary(summary: dict, stream) -> None:
         stream.write(f"  drop-out t={d['t']:.1f}s drone {d['drone']} ({d['reason']}) -> {d['alive_after']} drones, "
                      f"re-formed after {_fmt(d['recovery_s'])} s\n")
     rejected = summary.get("link_rejected") or {}
-    for where in ("relay", "drones"):
+    for where in ("relay", "drones", "observer"):
         counts = rejected.get(where) or {}
         if any(counts.values()):
-            stream.write(f"  link packets rejected by the {where:<6}  "
+            stream.write(f"  link packets rejected by the {where:<8}  "
                          + ", ".join(f"{k} {v}" for k, v in counts.items() if v) + "\n")
     stream.flush()
 

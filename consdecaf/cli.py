@@ -20,6 +20,7 @@ COMMANDS = {
     "fly": ("fly", "fly the learned formation with simulated (or real) MAVLink drones"),
     "view": ("view", "replay a recorded flight (runs/fly-<stamp>/) in the browser"),
     "agent": ("agent", "run one drone's controller as its own process"),
+    "observe": ("observe", "record a swarm's mission without controlling any drone"),
     "link-relay": ("link_relay", "forward MQTT link packets only to drones within range"),
     "sim": ("sim", "PyBullet quadcopters that speak MAVLink like PX4 SITL"),
     "train": ("train", "train a ConsMAC / baseline policy with MAPPO"),
@@ -106,4 +107,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # ``python -m consdecaf.cli`` (and ``torchrun -m consdecaf.cli``): run the package's module, whose
+    # CliError the commands raise, not this ``__main__`` copy of it
+    from consdecaf.cli import main as package_main
+
+    sys.exit(package_main())

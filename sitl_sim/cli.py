@@ -159,7 +159,9 @@ def run(args) -> int:
                 link = f"TCP {v}" if c is None else f"UDP {v} -> {args.client_host}:{c}"
                 print(f"drone {i}: sysid {i + 1}, {link} (connect {url}), home enu ({hx:.2f},{hy:.2f})", flush=True)
             pace = f"lockstep, at most {sim.speedup:g}x" if sim.lockstep is not None else f"speedup {sim.speedup:g}"
-            print(f"ready: {sim.n} drones, autopilot {args.autopilot}, {pace}", flush=True)
+            o = sim.origin   # what every controller of the swarm takes as --origin
+            print(f"ready: {sim.n} drones, autopilot {args.autopilot}, {pace}, origin {o.lat:.7f},{o.lon:.7f},{o.alt:g}",
+                  flush=True)
         period = args.status_period
         sim.run_forever(on_status=(lambda s: _status(s, args.json)) if period > 0 else None,
                         status_period=period if period > 0 else 1.0)

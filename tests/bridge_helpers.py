@@ -35,14 +35,18 @@ def free_udp_block(n: int) -> int:
 
 class Broker:
     """A mosquitto on a free port with a temporary config (optionally with a password; or with
-    ``users`` {name: password} in a password file made by ``mosquitto_passwd`` and an ACL file)."""
+    ``users`` {name: password} in a password file made by ``mosquitto_passwd`` and an ACL file).
+    ``log``: write the broker's debug log (every PUBLISH it receives, by client id) to
+    ``self.log``; ``extra``: more lines of mosquitto.conf."""
 
     def __init__(self, tmp: Path, user: str | None = None, password: str | None = None,
-                 users: dict | None = None, acl: Path | None = None):
+                 users: dict | None = None, acl: Path | None = None, log: bool = False, extra=()):
         if MOSQUITTO is None:
             pytest.skip("mosquitto is not installed (apt-get install mosquitto; CI installs it)")
         self.port = free_port()
-        lines = [f"listener {self.port} 127.0.0.1", "persistence false", "log_dest none",
+        self.log = tmp / "mosquitto.log" if log else None
+        logging = [f"log_dest file {self.log}", "log_type all"] if log else ["log_dest none"]
+        lines = [f"listener {self.port} 127.0.0.1", "persistence false", *logging,
                  "set_tcp_nodelay true"]   # as examples/mosquitto.conf
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             lines.append("user root")   # else mosquitto drops to 'mosquitto' and cannot read tmp files
@@ -59,6 +63,7 @@ class Broker:
             lines += ["allow_anonymous true"]
         if acl is not None:
             lines.append(f"acl_file {acl}")
+        lines += list(extra)   # e.g. a bridge to another broker
         self.conf = tmp / "mosquitto.conf"
         self.conf.write_text("\n".join(lines) + "\n")
         self.proc = None
@@ -204,6 +209,7 @@ class UdpProxy:
         self.mode = "forward"
         self.rng = random.Random(seed)
         self.injected = self.forwarded = 0
+        self.returned = 0   #: datagrams the bridge side sent towards the drone
         self.outside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.outside.bind(("127.0.0.1", listen_port))
         self.inside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -252,8 +258,10 @@ class UdpProxy:
                             self.inside.sendto(d, self.bridge)
                         self.injected += len(out) - (mode != "garbage")
                         self.forwarded += mode != "garbage"
-                    elif self.drone is not None:      # bridge → drone
-                        self.outside.sendto(data, self.drone)
+                    else:                             # bridge → drone
+                        self.returned += 1
+                        if self.drone is not None:
+                            self.outside.sendto(data, self.drone)
                 except OSError:
                     pass
         sel.close()

@@ -6,6 +6,8 @@ import socket
 
 from bridge_helpers import Broker, consdecaf, free_port, free_udp_block, tiny_policy
 
+ORIGIN = "47.397742,8.545594,488"   # sitl_sim's (PX4 SITL's) default origin
+
 
 def _one_line_error(r, *words):
     assert r.returncode == 2, r.stdout + r.stderr
@@ -82,11 +84,23 @@ def test_agent_broker_refuses_password(tmp_path):
     broker = Broker(tmp_path, user="drone", password="right").start()
     try:
         r = consdecaf("agent", "--id", 0, "--connect", f"udpin:0.0.0.0:{free_udp_block(1)}",
-                      "--policy", tiny_policy(tmp_path / "p.pt"), "--link", broker.url,
+                      "--policy", tiny_policy(tmp_path / "p.pt"), "--link", broker.url, "--origin", ORIGIN,
                       "--mqtt-username", "drone", "--mqtt-password", "wrong")
     finally:
         broker.stop()
     _one_line_error(r, "refused", "password")
+
+
+def test_agent_on_the_mqtt_link_needs_the_swarm_origin_and_a_link_for_its_roll_call(tmp_path):
+    """Without --origin each agent would put the swarm's frame at its own home (every drone at
+    0, 0); --swarm waits for drones that only the MQTT link can announce."""
+    policy = tiny_policy(tmp_path / "p.pt")
+    r = consdecaf("agent", "--id", 0, "--connect", "udpin:0.0.0.0:1", "--policy", policy, "--link", "mqtt://127.0.0.1:1")
+    _one_line_error(r, "needs --origin", "the same for every drone")
+    r = consdecaf("agent", "--id", 0, "--connect", "udpin:0.0.0.0:1", "--policy", policy, "--swarm", 8)
+    _one_line_error(r, "--swarm 8 waits for the other drones", "mqtt://")
+    r = consdecaf("agent", "--id", 0, "--connect", "udpin:0.0.0.0:1", "--policy", policy, "--drop-at", 90)
+    _one_line_error(r, "--drop-at must lie between 0 and --duration (60)")
 
 
 def test_link_relay_no_broker():

@@ -140,6 +140,7 @@ def test_child_process_ready_line_and_clean_stop():
         if line.startswith("ready:"):
             break
     assert sum(l.startswith("drone ") for l in lines) == 3
+    assert lines[-1].rstrip().endswith("origin 47.3977420,8.5455940,488")   # what every agent takes as --origin
     assert f"UDP {vb + 2} -> 127.0.0.1:{cb + 2}" in "".join(lines)
     # The port is taken now: a second simulator fails with one line naming it.
     r = subprocess.run([sys.executable, "-m", "sitl_sim", "--base-port", str(vb)],

@@ -4,7 +4,9 @@
 
 It connects to its own vehicle only, takes off, flies the policy with what the link delivers
 for ``--duration`` vehicle seconds (or until Ctrl-C), then lands. Several agents on different
-machines form one swarm through the broker and a ``consdecaf link-relay``.
+machines form one swarm through the broker and a ``consdecaf link-relay``: give each the same
+``--origin`` and ``--swarm N``, so that all hold after take-off until every drone is up, then
+hand over together (docs/fleet.md).
 """
 
 from __future__ import annotations
@@ -23,6 +25,13 @@ def register(sub) -> None:
     add_link_arguments(p)
     p.add_argument("--relay", action="store_true", help="also run the MQTT range relay in this process")
     p.add_argument("--duration", type=float, default=60.0, help="formation flight, vehicle s (default 60)")
+    p.add_argument("--swarm", type=int, default=1, metavar="N",
+                   help="the swarm has N drones, one per agent: hold after take-off until all N have announced "
+                        "themselves on the MQTT link (roll call), then hand over together (default 1: at once)")
+    p.add_argument("--swarm-timeout", type=float, default=120.0, metavar="S",
+                   help="wall seconds to wait for the roll call before landing (default 120)")
+    p.add_argument("--drop-at", type=float, default=None, metavar="S",
+                   help="drop out S vehicle seconds after the hand-over: stop publishing and land (default: never)")
     p.add_argument("--out", default=None, help="folder for this drone's JSONL log and .tlog (default none)")
     p.add_argument("--seed", type=int, default=0, help="link loss/jitter draws")
     p.set_defaults(func=run)
@@ -47,11 +56,23 @@ def run(args) -> int:
         raise CliError("--speedup must be > 0")
     if args.lockstep_timeout <= 0:
         raise CliError(f"--lockstep-timeout must be > 0 wall seconds, got {args.lockstep_timeout:g}")
+    mqtt = args.link.startswith(("mqtt://", "mqtts://"))
+    if mqtt and args.origin is None:
+        # each agent would place the swarm around its own home: every drone at (0, 0)
+        raise CliError("an agent on the MQTT link needs --origin LAT,LON,ALT, the same for every drone of the "
+                       "swarm (consdecaf sim prints its origin), so that all share one frame")
+    if args.swarm < 1 or args.swarm_timeout <= 0:
+        raise CliError("--swarm must be >= 1 and --swarm-timeout > 0")
+    if args.swarm > 1 and not mqtt:
+        raise CliError(f"--swarm {args.swarm} waits for the other drones on the link: use --link mqtt://...")
+    if args.drop_at is not None and not 0 < args.drop_at < args.duration:
+        raise CliError(f"--drop-at must lie between 0 and --duration ({args.duration:g}) vehicle s")
     factory, path = load(args)
     policy = factory()
     lkey = link_key(args)
     mission = MissionConfig(drop_every=0, max_time_s=args.duration, hold_s=float("inf"),
                             connect_timeout=args.connect_timeout,
+                            drops=((args.id, args.drop_at),) if args.drop_at is not None else (),
                             takeoff_timeout=30.0 / args.speedup + 15.0, land_timeout=30.0 / args.speedup + 15.0)
     print(f"agent {args.id}: {args.connect}, policy {path}, link {args.link} ({link_words(lkey)})", flush=True)
     try:
@@ -61,7 +82,7 @@ def run(args) -> int:
             relay=args.relay, mission=mission, backend=args.backend, origin=origin(args),
             signing_key=signing_key(args), altitude=args.altitude, ids=[args.id], lockstep=args.lockstep,
             fence=fence_from_args(args), notice=lambda text: print(f"agent {args.id}: {text}", flush=True),
-            link_key=lkey))
+            link_key=lkey, swarm=args.swarm, roll_call_timeout_s=args.swarm_timeout))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     a = fleet.agents[0]

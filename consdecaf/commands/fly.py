@@ -18,19 +18,24 @@ def add_link_arguments(p) -> None:
     g = p.add_argument_group("link")
     g.add_argument("--link", default="local", metavar="URL",
                    help="'local' (in-process, default) or mqtt://[USER:PASS@]HOST[:PORT][/PREFIX] (mqtts:// for TLS)")
-    g.add_argument("--mqtt-username", default=None,
-                   help="broker username (overrides the URL's); {id} in it becomes each drone's id, 'relay' for the relay")
-    g.add_argument("--mqtt-password", default=None, help="broker password (overrides the URL's)")
-    g.add_argument("--mqtt-tls-ca", default=None, metavar="FILE", help="CA certificate file (enables TLS)")
-    g.add_argument("--mqtt-tls-cert", default=None, metavar="FILE", help="client certificate for TLS")
-    g.add_argument("--mqtt-tls-key", default=None, metavar="FILE", help="client key for TLS")
-    g.add_argument("--mqtt-tls-insecure", action="store_true", help="do not verify the broker's certificate")
+    add_broker_arguments(g)
     g.add_argument("--link-range", type=float, default=None, metavar="M",
                    help="radio range (default: the policy's delta_obs)")
     g.add_argument("--link-loss", type=float, default=0.0, metavar="P", help="packet loss probability (default 0)")
     g.add_argument("--link-latency", type=float, default=0.0, metavar="S", help="one-way latency, vehicle s (default 0)")
     g.add_argument("--link-jitter", type=float, default=0.0, metavar="S", help="latency std-dev, vehicle s (default 0)")
     add_link_key_arguments(g)
+
+
+def add_broker_arguments(g) -> None:
+    g.add_argument("--mqtt-username", default=None,
+                   help="broker username (overrides the URL's); {id} in it becomes each drone's id, 'relay' for "
+                        "the relay, 'observer' for consdecaf observe")
+    g.add_argument("--mqtt-password", default=None, help="broker password (overrides the URL's)")
+    g.add_argument("--mqtt-tls-ca", default=None, metavar="FILE", help="CA certificate file (enables TLS)")
+    g.add_argument("--mqtt-tls-cert", default=None, metavar="FILE", help="client certificate for TLS")
+    g.add_argument("--mqtt-tls-key", default=None, metavar="FILE", help="client key for TLS")
+    g.add_argument("--mqtt-tls-insecure", action="store_true", help="do not verify the broker's certificate")
 
 
 def add_link_key_arguments(g) -> None:
