@@ -66,9 +66,13 @@ class ValueNorm(nn.Module):
         self.register_buffer("debias", torch.zeros(()))
 
     def update(self, x: torch.Tensor) -> None:
+        self.update_moments(x.mean(), x.square().mean())
+
+    def update_moments(self, mean: torch.Tensor, mean_sq: torch.Tensor) -> None:
+        """One step of the running statistics with a batch's mean and mean square."""
         b = self.beta
-        self.mean.mul_(b).add_(x.mean() * (1 - b))
-        self.mean_sq.mul_(b).add_(x.square().mean() * (1 - b))
+        self.mean.mul_(b).add_(mean * (1 - b))
+        self.mean_sq.mul_(b).add_(mean_sq * (1 - b))
         self.debias.mul_(b).add_(1 - b)
 
     def stats(self):
@@ -91,8 +95,10 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: ValueNorm | None,
-           generator: torch.Generator | None = None) -> dict:
-    """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms."""
+           generator: torch.Generator | None = None, sync_gradients=None) -> dict:
+    """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms.
+    ``sync_gradients(params)``: called after every backward pass, before the gradient clip (data-
+    parallel training averages the ranks' gradients there, ``training.distributed``)."""
     # --- advantages and returns (real units), then flatten (T, B) → N env-steps
     values = steps["values"]
     real_values = value_norm.denormalize(values) if value_norm is not None else values
@@ -157,6 +163,8 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
 
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if sync_gradients is not None:
+                sync_gradients(params)
             nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
             with torch.no_grad():
