@@ -142,9 +142,7 @@ class GcsStream:
         self.frames = 0
         self.other_systems: set[int] = set()   #: system ids heard that are no drone 0..n-1
         self._new = False
-        if tlog_dir is not None:
-            for d in self.drones:
-                d.tlog = open(Path(tlog_dir) / f"drone{d.index}.tlog", "ab")
+        self.tlog_dir = None if tlog_dir is None else Path(tlog_dir)   #: drone<K>.tlog from its first frame on
 
     async def open(self) -> None:
         for r in self.readers:
@@ -157,6 +155,7 @@ class GcsStream:
     def close(self) -> None:
         for r in self.readers:
             r.transport.close()
+        self.tlog_dir = None   # closed: nothing more is written
         for d in self.drones:
             if d.tlog is not None:
                 d.tlog.close()
@@ -176,7 +175,9 @@ class GcsStream:
         d, kind = self.drones[k], m.get_type()
         tel = d.telemetry
         self.frames += 1
-        if d.tlog is not None:   # the format MAVProxy writes: 8-byte big-endian µs, the frame
+        if self.tlog_dir is not None:   # the format MAVProxy writes: 8-byte big-endian µs, the frame
+            if d.tlog is None:
+                d.tlog = open(self.tlog_dir / f"drone{k}.tlog", "ab")
             d.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(m.get_msgbuf()))
         if kind == "HEARTBEAT":
             if m.get_srcComponent() != 1 or m.type in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
@@ -276,7 +277,7 @@ class Observer:
         deadline = time.perf_counter() + wait_s
         while not ready():
             if time.perf_counter() > deadline:
-                raise VehicleError(f"observe: {why()} within {wait_s:g} s")
+                raise VehicleError(f"{why()} within {wait_s:g} s (--wait)")
             await asyncio.sleep(0.02)
 
     def _handed_over(self) -> bool:

@@ -103,6 +103,15 @@ def test_agent_on_the_mqtt_link_needs_the_swarm_origin_and_a_link_for_its_roll_c
     _one_line_error(r, "--drop-at must lie between 0 and --duration (60)")
 
 
+def test_observe_needs_the_swarm_origin_and_says_which_drones_it_never_heard(tmp_path):
+    r = consdecaf("observe", "--drones", 3, "--out", tmp_path / "o")
+    _one_line_error(r, "--origin LAT,LON,ALT is required", "the agents")
+    port = free_udp_block(1)
+    r = consdecaf("observe", "--drones", 3, "--mavlink", f"udpin:127.0.0.1:{port}", "--origin", ORIGIN, "--wait", 1,
+                  "--out", tmp_path / "o", "--quiet")
+    _one_line_error(r, "no heartbeat and position from drone(s) 0, 1, 2", f"udpin:127.0.0.1:{port}", "within 1 s")
+
+
 def test_link_relay_no_broker():
     _one_line_error(consdecaf("link-relay", "--link", f"mqtt://127.0.0.1:{free_port()}"), "refused the connection")
 

@@ -93,11 +93,11 @@ def run(args) -> int:
     except LinkError as exc:
         raise CliError(str(exc)) from None
     out = Path(args.out or f"runs/observe-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
     try:
-        stream = GcsStream(urls, args.drones, home, key, tlog_dir=out)
+        stream = GcsStream(urls, args.drones, home, key, tlog_dir=out)   # each .tlog from its first frame
     except VehicleError as exc:
         raise CliError(str(exc)) from None
+    out.mkdir(parents=True, exist_ok=True)
     progress = None if args.quiet else progress_printer(sys.stdout)
     observer = Observer(stream, mission, destination, dt, watch, progress)
     print(f"observe: {args.drones} drones on {', '.join(urls)} (read-only), "
