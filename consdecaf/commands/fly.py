@@ -315,6 +315,11 @@ def run(args) -> int:
     fence = fence_from_args(args)
     key = signing_key(args)
     lkey = link_key(args)
+    # a fleet the policy cannot fly is bad input, whatever this machine's speed (checked next)
+    if args.connect:
+        check_fleet_size(len(connect_urls(args.connect)), policy, "--connect names")
+    else:
+        check_fleet_size(args.drones, policy, "--drones asks for")
     n_drones = len([u for u in args.connect.split(",") if u.strip()]) if args.connect else args.drones
     dt = float(policy.env_config.get("dt", 0.1))
     cost = decision_cost_s(factory(), max(n_drones, 2))
@@ -329,9 +334,7 @@ def run(args) -> int:
     home = origin(args)
     if args.connect:
         urls = connect_urls(args.connect)
-        check_fleet_size(len(urls), policy, "--connect names")
     else:
-        check_fleet_size(args.drones, policy, "--drones asks for")
         kills = []
         for k in args.kill:
             try:
