@@ -65,12 +65,14 @@ def latest(m, kind, timeout=2.0, fresh=True):
     return msg
 
 
-def stream(m, seconds, type_mask, **fields):
-    """Stream SET_POSITION_TARGET_LOCAL_NED at ~50 Hz wall (5 Hz of sim time at speedup 10)."""
+def stream(m, seconds, type_mask, sim=None, **fields):
+    """Stream SET_POSITION_TARGET_LOCAL_NED at ~50 Hz wall for ``seconds`` of wall time, or, with
+    ``sim``, of simulated time (a loaded machine steps the simulator slower than its speed-up)."""
     v = dict(x=0, y=0, z=0, vx=0, vy=0, vz=0, afx=0, afy=0, afz=0, yaw=0)
     v.update(fields)
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    clock = (lambda: sim.time) if sim is not None else time.monotonic
+    end, wall_end = clock() + seconds, time.monotonic() + 60
+    while clock() < end and time.monotonic() < wall_end:
         m.mav.set_position_target_local_ned_send(0, m.target_system, 1, mav.MAV_FRAME_LOCAL_NED, type_mask,
                                                  v["x"], v["y"], v["z"], v["vx"], v["vy"], v["vz"],
                                                  v["afx"], v["afy"], v["afz"], v["yaw"], 0)
@@ -89,21 +91,25 @@ def test_offboard_flow_velocity_acceleration_loss_land(sim_factory):
     assert wait_until(lambda: sim.state()["pos"][0, 2] > 2.3)
     # OFFBOARD is refused before setpoints stream, accepted while they do (pymavlink set_mode).
     assert command(m, mav.MAV_CMD_DO_SET_MODE, 29, 6, 0) == mav.MAV_RESULT_DENIED
-    stream(m, 0.3, 3527, vx=1.0)
+    stream(m, 3.0, 3527, sim=sim, vx=1.0)             # simulated seconds from here on
     m.set_mode("OFFBOARD")
-    stream(m, 0.1, 3527, vx=1.0)
+    stream(m, 1.0, 3527, sim=sim, vx=1.0)
     assert sim.state()["mode"][0] == "OFFBOARD"
     p0 = sim.state()["pos"][0].copy()
-    stream(m, 0.5, 3527, vx=1.0)                    # NED north → ENU +y
+    stream(m, 5.0, 3527, sim=sim, vx=1.0)            # NED north → ENU +y
     p1 = sim.state()["pos"][0].copy()
     assert p1[1] - p0[1] > 1.0 and abs(p1[0] - p0[0]) < 0.3
-    stream(m, 0.8, 3135, afy=1.0, afx=-1.0)          # east accel, braking north
+    stream(m, 8.0, 3135, sim=sim, afy=1.0, afx=-1.0)  # east accel, braking north
+    silent = sim.time                                # the last setpoint went out
     p2 = sim.state()["pos"][0].copy()
     assert p2[0] - p1[0] > 0.5                       # moved east (ENU +x)
     lpn = latest(m, "LOCAL_POSITION_NED")
     assert lpn.y > 0.3 and lpn.z < -1.0              # own NED frame, origin at home
-    # Stop streaming: Hold within COM_OF_LOSS_T (1 s sim = 0.1 s wall) plus one supervision tick.
-    assert wait_until(lambda: sim.state()["mode"][0] == "AUTO.LOITER", timeout=1.0)
+    # Streaming stopped: Hold after COM_OF_LOSS_T (1 s) plus a supervision tick, in simulated time
+    # (seen here at most one wall poll late: 0.2 s of simulated time at speed-up 10, more under load)
+    switched = []
+    assert wait_until(lambda: sim.state()["mode"][0] == "AUTO.LOITER" and not switched.append(sim.time), timeout=30)
+    assert 0.5 < switched[0] - silent < 2.5
     assert command(m, mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     assert wait_until(lambda: sim.state()["landed"][0], timeout=10)
     assert wait_until(lambda: not sim.state()["armed"][0], timeout=5)   # COM_DISARM_LAND
