@@ -28,7 +28,7 @@ from training.rollout import collect
 def main(path: str) -> None:
     torch.set_num_threads(1)
     ranks, device = distributed.setup("cpu")
-    cfg = TrainConfig(num_envs=8, epochs=2, minibatches=1, norm_advantages=False,
+    cfg = TrainConfig(num_envs=8, epochs=2, minibatches=1,
                       env=EnvConfig(n_max=5, agents=(5, 5), episode_length=12),
                       model=ModelConfig(hidden=32, message_size=16, distance_code=8))
     torch.manual_seed(0)
@@ -36,9 +36,9 @@ def main(path: str) -> None:
     model = build_model(cfg.algo, env.n_max, cfg.model)
     critic = Critic(env.state_size, cfg.model.hidden)
     sigma = torch.tensor(cfg.sigma_start)
-    steps, _ = collect(env, model, critic, sigma, cfg.action_scale, cfg.reward_scale, mappo.ValueNorm())
+    steps, _ = collect(env, model, critic, sigma, cfg.action_scale, cfg.reward_scale)
 
-    def run(norm, data, sync):
+    def run(norm, data, sync, stats=mappo.mean_std):
         m, c = copy.deepcopy(model), copy.deepcopy(critic)
         opt = torch.optim.Adam([*m.parameters(), *c.parameters()], lr=cfg.lr, eps=1e-5)
         grads = []
@@ -48,14 +48,15 @@ def main(path: str) -> None:
                 sync(params)
             grads.append(torch.cat([p.grad.reshape(-1) for p in params if p.grad is not None]).clone())
 
-        mappo.update(m, c, opt, data, cfg, lambda: sigma, norm, sync_gradients=hook)
+        mappo.update(m, c, opt, data, cfg, lambda: sigma, norm, sync_gradients=hook, advantage_stats=stats)
         return m, c, norm, grads
 
     one = run(mappo.ValueNorm(), steps, None)
     half = cfg.num_envs // ranks.world
     mine = slice(ranks.rank * half, (ranks.rank + 1) * half)
     shard = {k: (v[mine] if k == "last_value" else v[:, mine]) for k, v in steps.items()}
-    dp = run(distributed.DistributedValueNorm(), shard, lambda ps: distributed.average_gradients(ps, ranks.world))
+    dp = run(distributed.DistributedValueNorm(), shard, lambda ps: distributed.average_gradients(ps, ranks.world),
+             distributed.global_mean_std)
     distributed.check_in_sync([dp[0], dp[1]], device)   # raises unless every rank holds the same weights
     alone = run(mappo.ValueNorm(), shard, None)           # the control: a rank's half, not averaged
 

@@ -10,9 +10,10 @@ one-process run under torchrun draws what a plain one does). Every rank starts f
 weights (rank 0's, broadcast) and takes the same optimiser steps: after each minibatch's backward
 pass the gradients are summed across ranks and divided by the world size (:func:`average_gradients`,
 before the joint gradient clip, which therefore sees the averaged gradient), and the value
-normaliser's statistics are those of every rank's returns together (:class:`DistributedValueNorm`).
-What stays per rank, as in every data-parallel PPO: advantage normalisation over the rank's own
-minibatch and the minibatch order. Only rank 0 writes (config, metrics, TensorBoard, checkpoints,
+normaliser's statistics are those of every rank's returns together (:class:`DistributedValueNorm`),
+and so are those each minibatch's advantages are normalised with (:func:`global_mean_std`). What
+stays per rank: the minibatch order (with one minibatch per epoch, a data-parallel update is the
+one-process update of the whole batch, within float rounding: tests/dp_check.py). Only rank 0 writes (config, metrics, TensorBoard, checkpoints,
 evaluations, policies); the metrics are averaged over the ranks.
 
 Outside torchrun (no ``RANK`` / ``WORLD_SIZE`` in the environment) nothing here runs: one process,
@@ -113,6 +114,17 @@ def average_gradients(params, world: int) -> None:
     for g in grads:
         g.copy_(flat[offset:offset + g.numel()].view_as(g))
         offset += g.numel()
+
+
+def global_mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and unbiased standard deviation of every rank's ``x`` together (one all-reduce of the
+    sums), as ``training.mappo.mean_std`` gives them for the whole batch in one process."""
+    moments = torch.stack([x.sum(), x.square().sum(), x.new_tensor(float(x.numel()))]).double()
+    dist.all_reduce(moments)
+    n = moments[2]
+    mean = moments[0] / n.clamp_min(1.0)
+    var = (moments[1] - n * mean * mean) / (n - 1.0).clamp_min(1.0)
+    return mean.to(x.dtype), var.clamp_min(0.0).sqrt().to(x.dtype)
 
 
 class DistributedValueNorm(ValueNorm):

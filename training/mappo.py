@@ -94,12 +94,19 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
+def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and (unbiased) standard deviation: how a minibatch's advantages are normalised."""
+    return x.mean(), x.std()
+
+
 def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: ValueNorm,
-           generator: torch.Generator | None = None, sync_gradients=None) -> dict:
+           generator: torch.Generator | None = None, sync_gradients=None, advantage_stats=mean_std) -> dict:
     """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms.
     The critic predicts value targets normalised by ``value_norm``, which the update advances.
     ``sync_gradients(params)``: called after every backward pass, before the gradient clip (data-
-    parallel training averages the ranks' gradients there, ``training.distributed``)."""
+    parallel training averages the ranks' gradients there, ``training.distributed``);
+    ``advantage_stats(x)``: the ``(mean, std)`` a minibatch's advantages are normalised with (data-
+    parallel: those of every rank's minibatch together)."""
     # --- advantages and returns (real units), then flatten (T, B) → N env-steps
     real_values = value_norm.denormalize(steps["values"])
     real_last = value_norm.denormalize(steps["last_value"])
@@ -139,11 +146,11 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
             log_ratio = logprob - old_logprobs[idx]
             ratio = log_ratio.exp()
             mb_adv = advantages[idx]
-            if per_agent:  # advantages normalised per minibatch, over its active agent slots
-                live = mb_adv[active]
-                mb_adv = (mb_adv - live.mean()) / (live.std() + 1e-8)
-            else:  # over its env steps; shared reward: one advantage per agent
-                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            # advantages normalised per minibatch: over its active agent slots, or (shared reward: one
+            # advantage per agent) over its env steps
+            adv_mean, adv_std = advantage_stats(mb_adv[active] if per_agent else mb_adv)
+            mb_adv = (mb_adv - adv_mean) / (adv_std + 1e-8)
+            if not per_agent:
                 mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)
             policy_loss = masked_mean(clipped_surrogate(ratio, mb_adv, cfg.clip), active)
             entropy_loss = masked_mean(entropy, active)

@@ -237,7 +237,8 @@ def _train(cfg: TrainConfig, resume: bool, progress_bar: bool, command: str, ext
             progress = distributed.from_main(progress, device)
         sigma_fn = _sigma(cfg, log_std, progress, device)
         steps, stats = collect(env, model, critic, sigma_fn().detach(), cfg.action_scale, cfg.reward_scale)
-        losses = mappo.update(model, critic, optimizer, steps, cfg, sigma_fn, value_norm, sync_gradients=sync)
+        losses = mappo.update(model, critic, optimizer, steps, cfg, sigma_fn, value_norm, sync_gradients=sync,
+                              advantage_stats=distributed.global_mean_std if parallel else mappo.mean_std)
         if parallel:
             stats, losses = distributed.mean_over_ranks(stats, device), distributed.mean_over_ranks(losses, device)
         row = {"update": update + 1, "agent_steps": int((update + 1) * cfg.env.episode_length * agents_per_step),
