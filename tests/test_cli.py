@@ -63,11 +63,23 @@ def test_bench_train_with_a_config_file(tmp_path, capsys):
     cfg.write_text('num_envs = 2\nepochs = 1\nminibatches = 1\n[env]\nn_max = 4\nagents = [3, 3]\n'
                    'episode_length = 5\nlocal_reward = 5.0\n[model]\nhidden = 8\nmessage_size = 8\n'
                    'distance_code = 4\nheads = 2\nrelay_rank = true\n')
-    assert main(["bench", "train", "--algo", "consmac,mappo_relay", "--config", str(cfg), "--updates", "1", "--json"]) == 0
+    assert main(["bench", "train", "--algo", "consmac,mappo_relay", "--config", str(cfg), "--updates", "1",
+                 "--repeats", "2", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert [r["algo"] for r in rows] == ["mappo", "consmac", "mappo_relay"]
     assert all(r["num_envs"] == 2 and r["hidden"] == 8 and r["agent_samples_per_s"] > 0 for r in rows)
-    assert rows[0]["ratio_vs_mappo"] == 1.0
+    assert rows[0]["ratio_vs_mappo"] == 1.0 and rows[0]["update_cost_vs_mappo"] == 1.0
+    # every algorithm measured once per round, each ratio against the MAPPO of its own round
+    assert all(len(r["rounds"]) == 2 for r in rows)
+    for i in range(2):
+        mappo, consmac = rows[0]["rounds"][i], rows[1]["rounds"][i]
+        assert consmac["ratio_vs_mappo"] == consmac["agent_samples_per_s"] / mappo["agent_samples_per_s"]
+    assert main(["bench", "train", "--config", str(cfg), "--updates", "1", "--repeats", "2"]) == 0
+    table = capsys.readouterr().out
+    assert "medians of 2 rounds" in table and "consmac" in table
+    assert main(["bench", "train", "--config", str(cfg), "--repeats", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--repeats >= 1" in err[0]
     cfg.write_text("num_envs = 0\n")
     assert main(["bench", "train", "--config", str(cfg), "--updates", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -3,12 +3,16 @@
 One "agent-sample" is one agent at one step passing once through the network: a rollout step is
 one, each PPO epoch over it one more, so an update of ``E`` epochs processes ``(1 + E) x`` the
 agent-steps it collected. Every algorithm is printed as a ratio against plain MAPPO measured in
-the same run, at the same sizes.
+the same run, at the same sizes: with ``--repeats R`` the algorithms take turns R times (MAPPO
+first in each round, every measurement on a fresh model), each round gives each its ratio to that
+round's MAPPO, and the table shows medians, so a load that changes during the run moves both
+sides of a ratio alike.
 """
 
 from __future__ import annotations
 
 import json
+import statistics
 import time
 
 import torch
@@ -70,11 +74,14 @@ def bench_train(args) -> int:
         from training.config import load_toml
 
         config = load_toml(args.config)
-    results = [measure(a, args.agents, args.num_envs, args.hidden, args.message_size, args.updates, args.threads,
-                       episode_length=args.episode_length, config=config) for a in algos]
-    base = results[0]["agent_samples_per_s"]
-    for r in results:
-        r["ratio_vs_mappo"] = r["agent_samples_per_s"] / base
+    repeats = args.repeats
+    rounds = [[measure(a, args.agents, args.num_envs, args.hidden, args.message_size, args.updates, args.threads,
+                       episode_length=args.episode_length, config=config) for a in algos] for _ in range(repeats)]
+    for run in rounds:
+        for r in run:
+            r["ratio_vs_mappo"] = r["agent_samples_per_s"] / run[0]["agent_samples_per_s"]
+            r["update_cost_vs_mappo"] = r["update_s_per_update"] / run[0]["update_s_per_update"]
+    results = [summarise([run[i] for run in rounds]) for i in range(len(algos))]
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
@@ -83,8 +90,26 @@ def bench_train(args) -> int:
     else:
         print(f"training throughput: {args.agents} agents, {args.num_envs} envs x {args.episode_length} steps, "
               f"hidden {args.hidden}, message {args.message_size}, {args.threads} thread(s), 5 epochs x 4 minibatches")
-    print(f"{'algo':<14}{'params':>9}{'rollout s':>11}{'update s':>10}{'agent-samples/s':>17}{'vs mappo':>10}")
+    if repeats > 1:
+        print(f"medians of {repeats} rounds; ratios against the MAPPO of the same round (min-max in brackets)")
+    print(f"{'algo':<14}{'params':>9}{'rollout s':>11}{'update s':>10}{'agent-samples/s':>17}{'vs mappo':>10}"
+          f"{'update cost':>13}")
     for r in results:
+        spread = ""
+        if repeats > 1:
+            ratios = [x["ratio_vs_mappo"] for x in r["rounds"]]
+            spread = f"  [{min(ratios):.2f}-{max(ratios):.2f}]"
         print(f"{r['algo']:<14}{r['parameters']:>9}{r['rollout_s_per_update']:>11.2f}{r['update_s_per_update']:>10.2f}"
-              f"{r['agent_samples_per_s']:>17,.0f}{r['ratio_vs_mappo']:>9.2f}x")
+              f"{r['agent_samples_per_s']:>17,.0f}{r['ratio_vs_mappo']:>9.2f}x{r['update_cost_vs_mappo']:>12.2f}x"
+              f"{spread}")
     return 0
+
+
+def summarise(rounds: list[dict]) -> dict:
+    """One algorithm over the rounds: its fields, the timings and ratios as medians, and every
+    round as measured under ``rounds``."""
+    timed = ("rollout_s_per_update", "update_s_per_update", "agent_steps_per_s", "agent_samples_per_s",
+             "ratio_vs_mappo", "update_cost_vs_mappo")
+    out = {**rounds[0], **{k: statistics.median(r[k] for r in rounds) for k in timed}}
+    out["rounds"] = [{k: r[k] for k in timed} for r in rounds]
+    return out

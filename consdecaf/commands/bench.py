@@ -67,6 +67,8 @@ def register(sub) -> None:
     train.add_argument("--message-size", type=int, default=64, help="message size (default 64, the CPU preset)")
     train.add_argument("--updates", type=int, default=2, help="timed updates after one warm-up (default 2)")
     train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    train.add_argument("--repeats", type=int, default=3,
+                       help="rounds in which every algorithm is measured in turn; medians are printed (default 3)")
     train.add_argument("--config", default=None, metavar="FILE.toml",
                        help="measure with this training config (e.g. a preset: sizes, relay, per-agent "
                             "critic); overrides --agents, --num-envs, --episode-length, --hidden, --message-size")
@@ -85,6 +87,8 @@ def _run_train(args) -> int:
     from training.bench_train import bench_train
     from training.config import ConfigError
 
+    if args.updates < 1 or args.repeats < 1 or args.threads < 1:
+        raise CliError("bench train needs --updates >= 1, --repeats >= 1 and --threads >= 1")
     try:
         return bench_train(args)
     except ConfigError as exc:
