@@ -191,3 +191,30 @@ def test_config_rejects_ce_epochs_outside_the_epochs():
     with pytest.raises(ConfigError, match="ce_epochs must be an integer from 0"):
         TrainConfig(ce_epochs=-1)
 
+
+
+@pytest.mark.parametrize("extra", [{}, {"relay_map": True, "match_hint": True}], ids=["plain", "relay_map_match_hint"])
+@pytest.mark.parametrize("name", ["mappo", "mappo_relay", "consmac", "tarmac", "masia"])
+def test_the_rollout_keeps_the_inputs_the_update_would_compute(name, extra):
+    """``collect`` keeps what the model derived from each observation alone; the update's batch
+    built from it (``stored_observation``, no gathered message copies) must give the same inputs
+    as the batch rebuilt from the stored fields and precomputed afresh, and the same outputs."""
+    from consdecaf.models import Critic, ModelConfig, build_model
+    from training.env import FormationEnv
+    from training.rollout import OBS_FIELDS, collect, observation_from, stored_observation
+
+    torch.manual_seed(0)
+    model = build_model(name, 5, ModelConfig(hidden=8, message_size=8, distance_code=4, heads=2, **extra))
+    env = FormationEnv(num_envs=3, seed=0, n_max=5, agents=(4, 4), episode_length=4, delta_obs=1.5)
+    steps, _ = collect(env, model, Critic(env.state_size, 8), torch.tensor(0.5), 1.0, 0.02)
+    assert "derived.features" in steps
+    kept = model.precompute(stored_observation(steps, model.message_size))
+    fresh = model.precompute(observation_from({k: steps[k].flatten(0, 1) for k in (*OBS_FIELDS, "own_point")
+                                               if k in steps}, model.message_size))
+    assert kept.messages is None and set(kept.derived) == set(fresh.derived)
+    for key in fresh.derived:
+        torch.testing.assert_close(kept.derived[key], fresh.derived[key], atol=0, rtol=0)
+    with torch.no_grad():
+        for a, b in zip(model(kept), model(fresh)):
+            if a is not None:
+                torch.testing.assert_close(a, b, atol=0, rtol=0)

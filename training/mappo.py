@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from training.rollout import OBS_FIELDS, observation_from
+from training.rollout import stored_observation
 
 
 def gae(rewards, values, dones, last_value, gamma: float, lam: float):
@@ -111,9 +111,8 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
     else:
         old_values, targets = values, returns
     flat = lambda x: x.flatten(0, 1)  # noqa: E731
-    # the whole batch's messages gathered and its weight-free inputs computed once, not per minibatch
-    obs = model.precompute(observation_from({k: flat(steps[k]) for k in (*OBS_FIELDS, "own_point") if k in steps},
-                                            model.message_size))
+    # the whole batch's weight-free inputs computed once, not per minibatch (most by the rollout)
+    obs = model.precompute(stored_observation(steps, model.message_size))
     state, actions, old_logprobs = flat(steps["state"]), flat(steps["actions"]), flat(steps["logprobs"])
     advantages, targets, old_values = flat(advantages), flat(targets), flat(old_values)
 

@@ -121,7 +121,7 @@ class FormationModel(nn.Module):
         received: the models read them off their senders' ``own_message`` rows, and what else
         needs them (the relay) is in ``derived``, so a minibatch need not slice them."""
         with torch.no_grad():
-            derived = {}
+            derived = dict(obs.derived or {})  # what is there already (a rollout's) is kept
             if self.relay:
                 rank, size, channels = self._relayed(obs)
                 self._relay_cache = None
