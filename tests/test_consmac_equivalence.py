@@ -176,9 +176,10 @@ def test_forward_and_gradients_equal_the_reference(name, config, n_max, agents):
     pre = model.precompute(obs)
     rows = torch.tensor([4, 0, 2])
     cases = {"raw": obs, "precomputed": pre, "minibatch": pre.rows(rows),
-             "frozen": model.freeze_auxiliary(pre).rows(rows)}
+             "frozen": model.freeze_auxiliary(pre).rows(rows),
+             "frozen in chunks": model.freeze_auxiliary(pre, chunk=2).rows(rows)}
     for what, o in cases.items():
-        ref_o = reference.freeze_auxiliary(reference.precompute(obs)).rows(rows) if what == "frozen" else o
+        ref_o = reference.freeze_auxiliary(reference.precompute(obs)).rows(rows) if "frozen" in what else o
         new, old = model(o), reference(ref_o)
         for i, (a, b) in enumerate(zip(new, old)):
             _close(a, b, f"{what} output {i}")

@@ -66,24 +66,39 @@ class ConsMAC(FormationModel):
 
     def _consensus(self, obs: Observation, o: torch.Tensor):
         """The CE module, eqs. (7)-(11): ``(h (B, A, M), global estimate or None)``."""
-        B, A = obs.active.shape
-        own_msg, _ = self.received_messages(obs)
-        mem = self.memory_updater(torch.cat([own_msg, o], dim=-1))  # eq. (7)
-        h = self._attend(obs, mem).view(B, A, self.learned_size)
+        h = self._aggregate(obs, o)
         estimate = None
         if self.global_estimator is not None:
             estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
         return h, estimate
 
-    def freeze_auxiliary(self, obs: Observation) -> Observation:
+    def _aggregate(self, obs: Observation, o: torch.Tensor) -> torch.Tensor:
+        """``h (B, A, M)``, eqs. (7)-(10): the memory updater, then the attention."""
+        B, A = obs.active.shape
+        mem = self.memory_updater(torch.cat([self._own_message(obs), o], dim=-1))  # eq. (7)
+        return self._attend(obs, mem).view(B, A, self.learned_size)
+
+    def _own_message(self, obs: Observation) -> torch.Tensor:
+        """``m_i0 (B, A, M)``: the learned part of the own previous message, zero in inactive slots;
+        ``received_messages`` without the neighbours' copies, which ``_attend`` reads itself."""
+        if obs.own_message is None:  # the first step, or a caller that sends none: silence
+            return obs.own.new_zeros(*obs.active.shape, self.learned_size)
+        return obs.own_message[..., :self.learned_size] * obs.active.unsqueeze(-1).to(obs.own.dtype)
+
+    def freeze_auxiliary(self, obs: Observation, chunk: int = 512) -> Observation:
         """``obs`` with the CE module's ``h`` computed once (no grad) into ``derived``, for the
         epochs of an update after the CE loss stops (``TrainConfig.ce_epochs``): the PE sees ``h``
         detached anyway, so with the CE parameters fixed its inputs are the same numbers, and each
-        later minibatch runs only the PE. ``consmac_no_ce`` trains the CE end to end: unchanged."""
+        later minibatch runs only the PE. ``consmac_no_ce`` trains the CE end to end: unchanged.
+        It runs ``chunk`` env-steps (whole swarms) at a time, whose activations stay in the cache
+        where a whole batch's would not, and without the global estimator, which only the CE loss
+        reads."""
         if not self.with_ce:
             return obs
+        B = obs.active.shape[0]
         with torch.no_grad():
-            h, _ = self._consensus(obs, self.encode_observation(obs))
+            h = torch.cat([self._aggregate(part, self.encode_observation(part))
+                           for part in (obs.rows(torch.arange(s, min(s + chunk, B))) for s in range(0, B, chunk))])
         return replace(obs, derived={**(obs.derived or {}), "h": h})
 
     def _attend(self, obs: Observation, mem: torch.Tensor) -> torch.Tensor:
