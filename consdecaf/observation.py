@@ -65,15 +65,18 @@ class Observation:
         return self._index(index, per_swarm=True)
 
     def _index(self, index, per_swarm: bool) -> "Observation":
+        # a minibatch's rows: ``index_select`` copies them several times faster than ``v[index]``
+        rows = isinstance(index, torch.Tensor) and index.dim() == 1 and index.dtype != torch.bool
+        take = (lambda v: v.index_select(0, index)) if rows else (lambda v: v[index])  # noqa: E731
         out = {}
         for f in fields(self):
             value = getattr(self, f.name)
             if value is None or (f.name == "global_obs" and not per_swarm):
                 out[f.name] = None
             elif isinstance(value, dict):
-                out[f.name] = {k: v[index] for k, v in value.items()}
+                out[f.name] = {k: take(v) for k, v in value.items()}
             else:
-                out[f.name] = value[index]
+                out[f.name] = take(value)
         return Observation(**out)
 
 
