@@ -1,7 +1,7 @@
 """ConsMAC's faster forward and update against the computation they replaced.
 
-``reference_*`` below is ConsMAC's forward as it was before the update was made cheaper (commit
-0d5d832, ``consdecaf/models/consmac.py``), kept here and not in the package: the per-receiver and
+``reference_*`` below is ConsMAC's forward as it was before the update was made cheaper (main at
+4928287, ``consdecaf/models/consmac.py``), kept here and not in the package: the per-receiver and
 whole-swarm attention, the CE module and the frozen ``h`` of ``ce_epochs``. Every test compares
 the package's ConsMAC with it on random inputs with fixed seeds, outputs and gradients, and a whole
 PPO update; ``tests/data/shipped_policy_outputs.json`` holds what the shipped policies computed on
