@@ -298,7 +298,7 @@ def run(args) -> int:
     from bridge.gcs import GcsForward, GcsForwardError
     from bridge.link import LinkError
     from bridge.mission import fly
-    from bridge.report import print_summary, progress_printer, write_plot
+    from bridge.report import print_summary, progress_printer
     from bridge.sim_process import SimProcess, SimProcessError
     from bridge.vehicle import VehicleError
 
@@ -398,18 +398,7 @@ def run(args) -> int:
     summary["policy"] = str(path)
     summary["link"] = args.link
     summary["guard_m"] = args.guard
-    arrays = fleet.record.arrays()
-    summary["sim2sim"], arrays["env_hd"] = sim_to_sim(policy, fleet.record)
-    _write_atomic(out / "summary.json", (__import__("json").dumps(summary, indent=2) + "\n").encode())
-    import io
-
-    import numpy as np
-
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    _write_atomic(out / "trajectory.npz", buffer.getvalue())
-    if not args.no_plot:
-        write_plot(fleet.record, out / "trajectories.png")
+    write_outputs(out, summary, policy, fleet.record, plot=not args.no_plot)
     print_summary(summary, sys.stdout)
     if fleet.outcome == "failsafe":
         print(f"fly: every drone ended in a failsafe ({', '.join(sorted({f['reason'] for f in summary['failsafes']}))})"
@@ -417,6 +406,26 @@ def run(args) -> int:
               flush=True)
         return 1
     return 0
+
+
+def write_outputs(out: Path, summary: dict, policy, record, plot: bool = True) -> None:
+    """``summary.json`` (with the sim-to-sim gap of ``policy`` from the same start), ``trajectory.npz``
+    and, with ``plot``, ``trajectories.png`` of a recorded mission, each written whole or not at all."""
+    import io
+    import json
+
+    import numpy as np
+
+    from bridge.report import write_plot
+
+    arrays = record.arrays()
+    summary["sim2sim"], arrays["env_hd"] = sim_to_sim(policy, record)
+    _write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    _write_atomic(out / "trajectory.npz", buffer.getvalue())
+    if plot:
+        write_plot(record, out / "trajectories.png")
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

@@ -50,11 +50,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     import asyncio
-    import io
-    import json
     import sys
 
-    import numpy as np
     import torch
 
     from consdecaf.cli import CliError
@@ -65,9 +62,9 @@ def run(args) -> int:
     from bridge.link.watch import LinkWatch
     from bridge.mission import policy_mission
     from bridge.observer import GcsStream, Observer
-    from bridge.report import print_summary, progress_printer, write_plot
+    from bridge.report import print_summary, progress_printer
     from bridge.vehicle import VehicleError
-    from .fly import _write_atomic, connect_urls, link_key, link_words, mqtt_options, origin, signing_key, sim_to_sim
+    from .fly import connect_urls, link_key, link_words, mqtt_options, origin, signing_key, write_outputs
 
     torch.set_num_threads(1)
     if args.drones < 2:
@@ -132,14 +129,7 @@ def run(args) -> int:
                    mission={"destination": [float(x) for x in destination], "spacing_m": mission.spacing,
                             "formed_tol_m": mission.formed_tol, "arrive_tol_m": mission.arrive_tol,
                             "link_range_m": policy.delta_obs, "dt": dt})
-    arrays = observer.record.arrays()
-    summary["sim2sim"], arrays["env_hd"] = sim_to_sim(policy, observer.record)
-    _write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    _write_atomic(out / "trajectory.npz", buffer.getvalue())
-    if not args.no_plot:
-        write_plot(observer.record, out / "trajectories.png")
+    write_outputs(out, summary, policy, observer.record, plot=not args.no_plot)
     print_summary(summary, sys.stdout)
     print(f"observe: hand-over by {summary['handover']}, outcome {summary['outcome']}"
           + (f", link packets heard {sum(summary['link_heard'].values())}" if watch else ""), flush=True)
