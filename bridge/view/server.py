@@ -20,7 +20,7 @@ from __future__ import annotations
 import asyncio
 import errno
 import json
-import sys
+import logging
 import time
 from importlib import resources
 
@@ -30,6 +30,8 @@ from .snapshot import live_snapshot, record_history
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 HISTORY_BATCH = 5   #: snapshots built between yields to the loop (each well under 1 ms for 8 drones)
+
+LOGGER = logging.getLogger(__name__)
 
 
 class ViewError(Exception):
@@ -176,8 +178,8 @@ class ViewServer:
             text = json.dumps({"type": "frame", "frame": live_snapshot(fleet, status)})
         except Exception as exc:   # the view must never take the flight down
             self.failed = f"{type(exc).__name__}: {exc}"
-            print(f"view: cannot build a snapshot ({self.failed}); the page stops updating, the flight goes on",
-                  file=sys.stderr, flush=True)
+            LOGGER.warning("view: cannot build a snapshot (%s); the page stops updating, the flight goes on",
+                           self.failed)
             return
         self._broadcast(text)
         self.frames_sent += 1
