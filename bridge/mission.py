@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import itertools
 import json
 from pathlib import Path
 
@@ -15,8 +17,11 @@ from .agent import Agent, AgentConfig
 from .fleet import Fleet, MissionConfig
 from .flightlog import FlightLog
 from .frames import GeodeticOrigin
-from .link import ChannelModel, LinkError, make_link
+from .gcs import GcsForward
+from .link import ChannelModel, LinkError, make_link, rollcall
 from .link.auth import merge_counts
+from .link.mqtt import MqttLink
+from .link.packet import Packet
 from .link.relay import start_relay, stop_relay
 
 
@@ -41,13 +46,26 @@ def agent_config_from_policy(policy, speedup: float, altitude: float = 2.0, dest
                        speed_limit=float(env.get("speed_limit", 2.0)), lockstep=lockstep)
 
 
+def policy_mission(env: dict, mission: MissionConfig | None = None) -> MissionConfig:
+    """``mission`` (default: a fresh one) with the tolerances, collision distance, formation
+    spacing and shape the policy flies (its ``env_config``): what formed and collided mean."""
+    mission = mission or MissionConfig()
+    mission.formed_tol = float(env.get("formed_tol", mission.formed_tol))
+    mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
+    mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
+    mission.spacing = float(env.get("spacing", mission.spacing))
+    mission.shape = str(env.get("shape", mission.shape))
+    return mission
+
+
 async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, link_url: str | None = None,
               channel: ChannelModel | None = None, mqtt_options: dict | None = None, relay: bool = True,
               mission: MissionConfig | None = None, backend: str = "pymavlink", origin=None,
               signing_key: bytes | None = None, altitude: float = 2.0, progress=None,
               ids: list[int] | None = None, lockstep: bool = False, fence=None,
               notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
-              observers=()) -> tuple[dict, "Fleet"]:
+              observers=(), gcs: str | None = None, swarm: int = 0,
+              roll_call_timeout_s: float = 60.0) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
@@ -57,23 +75,24 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     ``fence``: see :class:`bridge.fleet.Fleet`; ``notice(text)``: failsafe lines.
     ``link_key``: the swarm's link key (every packet signed and checked), None for an
     unauthenticated link. ``observers``: ``fn(fleet, status)`` after every recorded sample
-    (:attr:`bridge.fleet.Fleet.observers`; the live view). The summary counts the packets the relay (or local hub) and the drones
-    rejected, per reason (``link_rejected``; the relay's lines also go to ``relay.log``)."""
+    (:attr:`bridge.fleet.Fleet.observers`; the live view). ``gcs``: a ``udpout:HOST:PORT`` that
+    gets every vehicle's frames, read-only (:mod:`bridge.gcs`). The summary counts the packets the
+    relay (or local hub) and the drones rejected, per reason (``link_rejected``; the relay's lines
+    also go to ``relay.log``).
+    ``swarm``: the swarm has this many drones, some flown by other processes over the MQTT link:
+    after take-off every drone here holds until all have announced themselves
+    (:mod:`bridge.link.rollcall`, at most ``roll_call_timeout_s`` wall s), then hands over."""
     out = Path(out) if out is not None else None
     policies = [policy_factory() for _ in urls]
     cfg = agent_config_from_policy(policies[0], speedup, altitude, lockstep=lockstep)
     cfg.decision_delay_s = decision_delay_s
     env = policies[0].env_config
     channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
-    mission = mission or MissionConfig()
-    mission.formed_tol = float(env.get("formed_tol", mission.formed_tol))
-    mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
-    mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
-    mission.spacing = float(env.get("spacing", mission.spacing))
-    mission.shape = str(env.get("shape", mission.shape))
+    mission = policy_mission(env, mission)
     link = make_link(link_url, channel, key=link_key, **(mqtt_options or {}))
     ids = ids or list(range(len(urls)))
     range_relay = None
+    forward = await GcsForward(gcs, notice).open() if gcs else None
     if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
         range_relay = await start_relay(link.config, channel, key=link_key, log=_relay_log(out))
     agents, endpoints = [], []
@@ -85,16 +104,32 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
             log = FlightLog(out / f"drone{i}.jsonl") if out else None
             vehicle = make_vehicle(backend, url, origin, signing_key, out / f"drone{i}.tlog" if out else None,
                                    link_id=k, position_rate_hz=max(10.0, 3.0 / cfg.dt))
+            if forward is not None:
+                vehicle.frame_taps.append(forward.tap(k))
             agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
         if origin is None:
             origin = await first_home(agents, mission.connect_timeout)
-        fleet = Fleet(agents, mission, progress, notice=notice, fence=fence)
+        roll_call = None
+        if swarm > len(agents):
+            if not isinstance(link, MqttLink):
+                raise LinkError(f"a swarm of {swarm} drones across processes needs the MQTT link, not {link_url!r}")
+
+            async def roll_call():
+                if notice is not None:
+                    notice(f"holding until all {swarm} drones are up (roll call on {rollcall.ready_topic(link.config)})")
+                await asyncio.gather(*(rollcall.roll_call(link.config, a.id, swarm, _announcement(a), link_key,
+                                                          roll_call_timeout_s) for a in agents))
+                if notice is not None:
+                    notice(f"all {swarm} drones are up: handing over to the policy")
+        fleet = Fleet(agents, mission, progress, notice=notice, fence=fence, roll_call=roll_call)
         fleet.observers.extend(observers)
         summary = await fleet.run()
     finally:
         for ep in endpoints:
             await ep.close()
         await stop_relay(range_relay)
+        if forward is not None:
+            forward.close()
     lat = sorted(x for a in agents for x in a.latencies)
     ages = sorted(x for a in agents for x in a.packet_ages)
     summary["decisions"] = len(lat)
@@ -111,6 +146,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["flavour"] = getattr(fleet, "flavour", None)
     summary["origin"] = [origin.lat, origin.lon, origin.alt]
     summary["link_auth"] = link_key is not None
+    summary["gcs"] = None if forward is None else forward.as_dict()
     hub = range_relay.gate if range_relay is not None else getattr(link, "gate", None)
     summary["mission"] = {"destination": [float(x) for x in cfg.destination], "spacing_m": mission.spacing,
                           "shape": mission.shape,
@@ -121,6 +157,17 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     if out:
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary, fleet
+
+
+def _announcement(agent):
+    """What drone ``agent`` says in the roll call: a packet of its state now, no message."""
+    seq = itertools.count()
+
+    def packet() -> Packet:
+        tel = agent.vehicle.telemetry
+        return Packet(agent.id, next(seq), tel.time_s, tel.position.copy(), tel.velocity.copy(), None)
+
+    return packet
 
 
 def _relay_log(out: Path | None):

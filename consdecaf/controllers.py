@@ -118,7 +118,7 @@ class ClassicalController(FormationModel):
             own = agent_index.long()[..., None, None].expand(*agent_index.shape, 1, 3)
             mine = torch.gather(sent, -2, own)
             table = torch.where(mine[..., 2:] > 0, table.scatter(-2, own, mine), table)
-        return map_point(table, agent_index, self.match_targets[size], self.match_valid[size])
+        return map_point(table, agent_index, self.hint.targets[size], self.hint.valid[size])
 
     def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
         point = self.own_point(obs, agent_index)          # relative to the destination, as obs.own

@@ -65,12 +65,14 @@ def latest(m, kind, timeout=2.0, fresh=True):
     return msg
 
 
-def stream(m, seconds, type_mask, **fields):
-    """Stream SET_POSITION_TARGET_LOCAL_NED at ~50 Hz wall (5 Hz of sim time at speedup 10)."""
+def stream(m, seconds, type_mask, sim=None, **fields):
+    """Stream SET_POSITION_TARGET_LOCAL_NED at ~50 Hz wall for ``seconds`` of wall time, or, with
+    ``sim``, of simulated time (a loaded machine steps the simulator slower than its speed-up)."""
     v = dict(x=0, y=0, z=0, vx=0, vy=0, vz=0, afx=0, afy=0, afz=0, yaw=0)
     v.update(fields)
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    clock = (lambda: sim.time) if sim is not None else time.monotonic
+    end, wall_end = clock() + seconds, time.monotonic() + 60
+    while clock() < end and time.monotonic() < wall_end:
         m.mav.set_position_target_local_ned_send(0, m.target_system, 1, mav.MAV_FRAME_LOCAL_NED, type_mask,
                                                  v["x"], v["y"], v["z"], v["vx"], v["vy"], v["vz"],
                                                  v["afx"], v["afy"], v["afz"], v["yaw"], 0)
@@ -89,21 +91,25 @@ def test_offboard_flow_velocity_acceleration_loss_land(sim_factory):
     assert wait_until(lambda: sim.state()["pos"][0, 2] > 2.3)
     # OFFBOARD is refused before setpoints stream, accepted while they do (pymavlink set_mode).
     assert command(m, mav.MAV_CMD_DO_SET_MODE, 29, 6, 0) == mav.MAV_RESULT_DENIED
-    stream(m, 0.3, 3527, vx=1.0)
+    stream(m, 3.0, 3527, sim=sim, vx=1.0)             # simulated seconds from here on
     m.set_mode("OFFBOARD")
-    stream(m, 0.1, 3527, vx=1.0)
+    stream(m, 1.0, 3527, sim=sim, vx=1.0)
     assert sim.state()["mode"][0] == "OFFBOARD"
     p0 = sim.state()["pos"][0].copy()
-    stream(m, 0.5, 3527, vx=1.0)                    # NED north → ENU +y
+    stream(m, 5.0, 3527, sim=sim, vx=1.0)            # NED north → ENU +y
     p1 = sim.state()["pos"][0].copy()
     assert p1[1] - p0[1] > 1.0 and abs(p1[0] - p0[0]) < 0.3
-    stream(m, 0.8, 3135, afy=1.0, afx=-1.0)          # east accel, braking north
+    stream(m, 8.0, 3135, sim=sim, afy=1.0, afx=-1.0)  # east accel, braking north
+    silent = sim.time                                # the last setpoint went out
     p2 = sim.state()["pos"][0].copy()
     assert p2[0] - p1[0] > 0.5                       # moved east (ENU +x)
     lpn = latest(m, "LOCAL_POSITION_NED")
     assert lpn.y > 0.3 and lpn.z < -1.0              # own NED frame, origin at home
-    # Stop streaming: Hold within COM_OF_LOSS_T (1 s sim = 0.1 s wall) plus one supervision tick.
-    assert wait_until(lambda: sim.state()["mode"][0] == "AUTO.LOITER", timeout=1.0)
+    # Streaming stopped: Hold after COM_OF_LOSS_T (1 s) plus a supervision tick, in simulated time
+    # (seen here at most one wall poll late: 0.2 s of simulated time at speed-up 10, more under load)
+    switched = []
+    assert wait_until(lambda: sim.state()["mode"][0] == "AUTO.LOITER" and not switched.append(sim.time), timeout=30)
+    assert 0.5 < switched[0] - silent < 2.5
     assert command(m, mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     assert wait_until(lambda: sim.state()["landed"][0], timeout=10)
     assert wait_until(lambda: not sim.state()["armed"][0], timeout=5)   # COM_DISARM_LAND
@@ -173,3 +179,50 @@ def test_tcp_like_ardupilot_sitl_pymavlink_and_a_second_client():
         assert sim.endpoints[1].connections == 2 and sim.endpoints[1].bad_frames == 0
     finally:
         sim.stop()
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 177.0, 180.0])
+def test_velocity_reversal_with_a_yaw_flip_reverses_at_once(yaw_deg):
+    """Flying north at 2 m/s, one setpoint asks for 2 m/s south and a heading turned by
+    ``yaw_deg`` (MAVSDK's velocity+yaw type_mask): the velocity reverses within the same vehicle
+    time whatever the yaw, without overshoot, and the heading ends where it was asked. The
+    simulator is stepped here (vehicle time, not wall time). Drones start facing north."""
+    vb, cb = free_port_bases(1)
+    sim = Simulator(num_drones=1, speedup=0, vehicle_base=vb, client_base=cb, bind_host="127.0.0.1")
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{cb}", source_system=255)
+    try:
+        sim.run_for(0.5)
+        assert m.wait_heartbeat(timeout=5) is not None
+        att = latest(m, "ATTITUDE", fresh=False)
+        assert abs(att.yaw) < 1e-3                     # facing north at rest
+        ap, pos = sim.autopilot, sim.physics.pos
+        ap.arm(0, pos)
+        ap.takeoff(0, 2.0, pos)
+        sim.run_for(5.0)
+
+        def send(vn, yaw):
+            m.mav.set_position_target_local_ned_send(int(sim.time * 1000), 1, 1, mav.MAV_FRAME_LOCAL_NED, 2503,
+                                                     0, 0, 0, vn, 0, 0, 0, 0, 0, yaw, 0)
+        send(2.0, 0.0)
+        sim.run_for(0.05)
+        m.set_mode("OFFBOARD")
+        for _ in range(60):
+            send(2.0, 0.0)
+            sim.run_for(0.05)
+        assert sim.state()["mode"][0] == "OFFBOARD" and sim.physics.vel[0, 1] > 1.8
+        t0, reversed_at, slowest = sim.time, None, 0.0
+        for _ in range(60):
+            send(-2.0, math.radians(yaw_deg))
+            sim.run_for(0.05)
+            vn = sim.physics.vel[0, 1]                  # ENU y = north
+            slowest = min(slowest, vn)
+            if reversed_at is None and vn < 0:
+                reversed_at = sim.time - t0
+        yaw = math.atan2(sim.physics.rot[0, 1, 0], sim.physics.rot[0, 0, 0])   # ENU heading
+        assert reversed_at is not None and reversed_at < 0.8, reversed_at   # 0.5 s without a yaw change
+        assert slowest > -2.5                                               # no overshoot past 2 m/s
+        heading_ned = math.degrees(math.pi / 2 - yaw) % 360
+        assert abs((heading_ned - yaw_deg + 180) % 360 - 180) < 2
+    finally:
+        m.close()
+        sim.close()

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from training.rollout import OBS_FIELDS, observation_from
+from training.rollout import stored_observation
 
 
 def gae(rewards, values, dones, last_value, gamma: float, lam: float):
@@ -66,9 +66,13 @@ class ValueNorm(nn.Module):
         self.register_buffer("debias", torch.zeros(()))
 
     def update(self, x: torch.Tensor) -> None:
+        self.update_moments(x.mean(), x.square().mean())
+
+    def update_moments(self, mean: torch.Tensor, mean_sq: torch.Tensor) -> None:
+        """One step of the running statistics with a batch's mean and mean square."""
         b = self.beta
-        self.mean.mul_(b).add_(x.mean() * (1 - b))
-        self.mean_sq.mul_(b).add_(x.square().mean() * (1 - b))
+        self.mean.mul_(b).add_(mean * (1 - b))
+        self.mean_sq.mul_(b).add_(mean_sq * (1 - b))
         self.debias.mul_(b).add_(1 - b)
 
     def stats(self):
@@ -90,13 +94,22 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
-def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: ValueNorm | None,
-           generator: torch.Generator | None = None) -> dict:
-    """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms."""
+def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and (unbiased) standard deviation: how a minibatch's advantages are normalised."""
+    return x.mean(), x.std()
+
+
+def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: ValueNorm,
+           generator: torch.Generator | None = None, sync_gradients=None, advantage_stats=mean_std) -> dict:
+    """One MAPPO update on a rollout from ``training.rollout.collect``. Returns mean loss terms.
+    The critic predicts value targets normalised by ``value_norm``, which the update advances.
+    ``sync_gradients(params)``: called after every backward pass, before the gradient clip (data-
+    parallel training averages the ranks' gradients there, ``training.distributed``);
+    ``advantage_stats(x)``: the ``(mean, std)`` a minibatch's advantages are normalised with (data-
+    parallel: those of every rank's minibatch together)."""
     # --- advantages and returns (real units), then flatten (T, B) → N env-steps
-    values = steps["values"]
-    real_values = value_norm.denormalize(values) if value_norm is not None else values
-    real_last = value_norm.denormalize(steps["last_value"]) if value_norm is not None else steps["last_value"]
+    real_values = value_norm.denormalize(steps["values"])
+    real_last = value_norm.denormalize(steps["last_value"])
     dones = steps["dones"]
     per_agent = steps["rewards"].dim() == 3  # (T, B, A): per-agent rewards and values
     if per_agent:  # a slot that drops out ends its own episode there (no bootstrap from a dead slot)
@@ -104,16 +117,11 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
         gone[:-1] = (~steps["active"][1:]).to(gone.dtype)
         dones = torch.maximum(dones.unsqueeze(-1), gone)
     advantages, returns = gae(steps["rewards"], real_values, dones, real_last, cfg.gamma, cfg.gae_lambda)
-    if value_norm is not None:
-        value_norm.update(returns[steps["active"]] if per_agent else returns)
-        old_values = value_norm.normalize(real_values)
-        targets = value_norm.normalize(returns)
-    else:
-        old_values, targets = values, returns
+    value_norm.update(returns[steps["active"]] if per_agent else returns)
+    old_values, targets = value_norm.normalize(real_values), value_norm.normalize(returns)
     flat = lambda x: x.flatten(0, 1)  # noqa: E731
-    # the whole batch's messages gathered and its weight-free inputs computed once, not per minibatch
-    obs = model.precompute(observation_from({k: flat(steps[k]) for k in (*OBS_FIELDS, "own_point") if k in steps},
-                                            model.message_size))
+    # the whole batch's weight-free inputs computed once, not per minibatch (most by the rollout)
+    obs = model.precompute(stored_observation(steps, model.message_size))
     state, actions, old_logprobs = flat(steps["state"]), flat(steps["actions"]), flat(steps["logprobs"])
     advantages, targets, old_values = flat(advantages), flat(targets), flat(old_values)
 
@@ -137,14 +145,12 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
             log_ratio = logprob - old_logprobs[idx]
             ratio = log_ratio.exp()
             mb_adv = advantages[idx]
-            if per_agent:
-                if cfg.norm_advantages:
-                    live = mb_adv[active]
-                    mb_adv = (mb_adv - live.mean()) / (live.std() + 1e-8)
-            else:
-                if cfg.norm_advantages:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)  # shared reward: one advantage per agent
+            # advantages normalised per minibatch: over its active agent slots, or (shared reward: one
+            # advantage per agent) over its env steps
+            adv_mean, adv_std = advantage_stats(mb_adv[active] if per_agent else mb_adv)
+            mb_adv = (mb_adv - adv_mean) / (adv_std + 1e-8)
+            if not per_agent:
+                mb_adv = mb_adv.unsqueeze(-1).expand_as(ratio)
             policy_loss = masked_mean(clipped_surrogate(ratio, mb_adv, cfg.clip), active)
             entropy_loss = masked_mean(entropy, active)
             value = critic(state[idx])
@@ -157,6 +163,8 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
 
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if sync_gradients is not None:
+                sync_gradients(params)
             nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
             with torch.no_grad():

@@ -18,19 +18,24 @@ def add_link_arguments(p) -> None:
     g = p.add_argument_group("link")
     g.add_argument("--link", default="local", metavar="URL",
                    help="'local' (in-process, default) or mqtt://[USER:PASS@]HOST[:PORT][/PREFIX] (mqtts:// for TLS)")
-    g.add_argument("--mqtt-username", default=None,
-                   help="broker username (overrides the URL's); {id} in it becomes each drone's id, 'relay' for the relay")
-    g.add_argument("--mqtt-password", default=None, help="broker password (overrides the URL's)")
-    g.add_argument("--mqtt-tls-ca", default=None, metavar="FILE", help="CA certificate file (enables TLS)")
-    g.add_argument("--mqtt-tls-cert", default=None, metavar="FILE", help="client certificate for TLS")
-    g.add_argument("--mqtt-tls-key", default=None, metavar="FILE", help="client key for TLS")
-    g.add_argument("--mqtt-tls-insecure", action="store_true", help="do not verify the broker's certificate")
+    add_broker_arguments(g)
     g.add_argument("--link-range", type=float, default=None, metavar="M",
                    help="radio range (default: the policy's delta_obs)")
     g.add_argument("--link-loss", type=float, default=0.0, metavar="P", help="packet loss probability (default 0)")
     g.add_argument("--link-latency", type=float, default=0.0, metavar="S", help="one-way latency, vehicle s (default 0)")
     g.add_argument("--link-jitter", type=float, default=0.0, metavar="S", help="latency std-dev, vehicle s (default 0)")
     add_link_key_arguments(g)
+
+
+def add_broker_arguments(g) -> None:
+    g.add_argument("--mqtt-username", default=None,
+                   help="broker username (overrides the URL's); {id} in it becomes each drone's id, 'relay' for "
+                        "the relay, 'observer' for consdecaf observe")
+    g.add_argument("--mqtt-password", default=None, help="broker password (overrides the URL's)")
+    g.add_argument("--mqtt-tls-ca", default=None, metavar="FILE", help="CA certificate file (enables TLS)")
+    g.add_argument("--mqtt-tls-cert", default=None, metavar="FILE", help="client certificate for TLS")
+    g.add_argument("--mqtt-tls-key", default=None, metavar="FILE", help="client key for TLS")
+    g.add_argument("--mqtt-tls-insecure", action="store_true", help="do not verify the broker's certificate")
 
 
 def add_link_key_arguments(g) -> None:
@@ -49,6 +54,9 @@ def add_vehicle_arguments(p) -> None:
                         "only its match or slot hint, and the classical controller, follow the shape")
     p.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink",
                    help="MAVLink client library (default pymavlink)")
+    p.add_argument("--gcs", default=None, metavar="udpout:HOST:PORT",
+                   help="also send every vehicle's telemetry, read-only, to a ground station "
+                        "(QGroundControl: udpout:127.0.0.1:14550); nothing it sends reaches a vehicle")
     p.add_argument("--speedup", type=float, default=1.0,
                    help="vehicle seconds per wall second (the simulator's speedup; default 1)")
     p.add_argument("--altitude", type=float, default=2.0, help="formation altitude above home, m (default 2)")
@@ -313,9 +321,10 @@ def run(args) -> int:
 
     from consdecaf.cli import CliError
     from bridge.fleet import MissionConfig
+    from bridge.gcs import GcsForward, GcsForwardError
     from bridge.link import LinkError
     from bridge.mission import fly
-    from bridge.report import print_summary, progress_printer, write_plot
+    from bridge.report import print_summary, progress_printer
     from bridge.sim_process import SimProcess, SimProcessError
     from bridge.vehicle import VehicleError
 
@@ -333,6 +342,13 @@ def run(args) -> int:
     if lockstep and args.backend == "mavsdk":
         raise CliError("--backend mavsdk cannot fly in lockstep (MAVSDK stamps setpoints with its own clock "
                        "and resends them itself); add --realtime")
+    if args.gcs and args.backend == "mavsdk":
+        raise CliError("--gcs needs --backend pymavlink (MAVSDK does not hand over the vehicle's frames)")
+    if args.gcs:
+        try:
+            GcsForward(args.gcs)
+        except GcsForwardError as exc:
+            raise CliError(str(exc)) from None
     factory, path = load(args)
     view = view_server(args)
     policy = factory()
@@ -340,9 +356,13 @@ def run(args) -> int:
     fence = fence_from_args(args, reach=lambda n: formation_radius(n, scenario.spacing, scenario.shape))
     key = signing_key(args)
     lkey = link_key(args)
-    n_drones = len(connect_urls(args.connect)) if args.connect else args.drones
-    # the fleet size first: whether this machine keeps up with it is the next question
-    check_fleet_size(n_drones, policy, "--connect names" if args.connect else "--drones asks for")
+    home = origin(args)
+    if args.connect:
+        urls = connect_urls(args.connect)
+        check_fleet_size(len(urls), policy, "--connect names")
+    else:
+        check_fleet_size(args.drones, policy, "--drones asks for")
+    n_drones = len(urls) if args.connect else args.drones
     dt = float(policy.env_config.get("dt", 0.1))
     cost = decision_cost_s(factory(), max(n_drones, 2))
     keeps = sustainable_speedup(cost, n_drones, dt)
@@ -353,10 +373,7 @@ def run(args) -> int:
     out = Path(args.out or f"runs/fly-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     sim = None
-    home = origin(args)
-    if args.connect:
-        urls = connect_urls(args.connect)
-    else:
+    if not args.connect:
         if abs(args.base_port - args.client_port) < args.drones:
             raise CliError(f"{args.drones} drones need {args.drones} ports from --base-port {args.base_port} and "
                            f"from --client-port {args.client_port}, and these ranges overlap: move one, e.g. "
@@ -403,9 +420,9 @@ def run(args) -> int:
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             mission=mission, backend=args.backend, origin=home, signing_key=key,
             altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
-            decision_delay_s=args.inject_decision_delay, link_key=lkey,
+            decision_delay_s=args.inject_decision_delay, link_key=lkey, gcs=args.gcs,
             observers=[view.observe] if view is not None else ())))
-    except (VehicleError, LinkError) as exc:
+    except (VehicleError, LinkError, GcsForwardError) as exc:
         raise CliError(str(exc)) from None
     finally:
         if progress is not None:
@@ -417,18 +434,7 @@ def run(args) -> int:
     summary["policy"] = str(path)
     summary["link"] = args.link
     summary["guard_m"] = args.guard
-    arrays = fleet.record.arrays()
-    summary["sim2sim"], arrays["env_hd"] = sim_to_sim(policy, fleet.record)
-    _write_atomic(out / "summary.json", (__import__("json").dumps(summary, indent=2) + "\n").encode())
-    import io
-
-    import numpy as np
-
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    _write_atomic(out / "trajectory.npz", buffer.getvalue())
-    if not args.no_plot:
-        write_plot(fleet.record, out / "trajectories.png")
+    write_outputs(out, summary, policy, fleet.record, plot=not args.no_plot)
     print_summary(summary, sys.stdout)
     if fleet.outcome == "failsafe":
         print(f"fly: every drone ended in a failsafe ({', '.join(sorted({f['reason'] for f in summary['failsafes']}))})"
@@ -436,6 +442,26 @@ def run(args) -> int:
               flush=True)
         return 1
     return 0
+
+
+def write_outputs(out: Path, summary: dict, policy, record, plot: bool = True) -> None:
+    """``summary.json`` (with the sim-to-sim gap of ``policy`` from the same start), ``trajectory.npz``
+    and, with ``plot``, ``trajectories.png`` of a recorded mission, each written whole or not at all."""
+    import io
+    import json
+
+    import numpy as np
+
+    from bridge.report import write_plot
+
+    arrays = record.arrays()
+    summary["sim2sim"], arrays["env_hd"] = sim_to_sim(policy, record)
+    _write_atomic(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    _write_atomic(out / "trajectory.npz", buffer.getvalue())
+    if plot:
+        write_plot(record, out / "trajectories.png")
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
