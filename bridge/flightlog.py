@@ -21,7 +21,7 @@ class FlightLog:
     def __init__(self, path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "w")
+        self._f = open(self.path, "w", buffering=1)   # line by line: a reader follows the flight live
 
     def _write(self, obj: dict) -> None:
         if self._f is not None:
