@@ -47,6 +47,9 @@ class Flavour:
     guided_before_arm: bool      #: ArduPilot: GUIDED first, then arm and take off
     takeoff_amsl: bool           #: PX4: NAV_TAKEOFF param7 is AMSL; ArduPilot: relative
     setpoint_timeout_s: float    #: vehicle seconds without a setpoint before the failsafe
+    #: PX4: the acceleration of a velocity setpoint is a feed-forward held as sent; ArduCopter
+    #: integrates it into its velocity target, so it gets velocity only (``send_velocity``)
+    velocity_feedforward: bool
 
     def custom_mode(self, pair: tuple) -> int:
         main, sub = pair
@@ -67,10 +70,11 @@ class Flavour:
 
 
 PX4 = Flavour("px4", mav.MAV_AUTOPILOT_PX4, "OFFBOARD", offboard=_px4("OFFBOARD"), hold=_px4("LOITER"),
-              land_mode=_px4("LAND"), guided_before_arm=False, takeoff_amsl=True, setpoint_timeout_s=1.0)
+              land_mode=_px4("LAND"), guided_before_arm=False, takeoff_amsl=True, setpoint_timeout_s=1.0,
+             velocity_feedforward=True)
 ARDUPILOT = Flavour("ardupilot", mav.MAV_AUTOPILOT_ARDUPILOTMEGA, "GUIDED", offboard=_acm("GUIDED"),
                     hold=_acm("LOITER"), land_mode=_acm("LAND"), guided_before_arm=True, takeoff_amsl=False,
-                    setpoint_timeout_s=3.0)
+                    setpoint_timeout_s=3.0, velocity_feedforward=False)
 FLAVOURS = {f.autopilot: f for f in (PX4, ARDUPILOT)}
 
 

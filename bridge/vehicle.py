@@ -45,6 +45,10 @@ VELOCITY_ONLY = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TA
                  | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
 VELOCITY_XY_POSITION_Z = (VELOCITY_ONLY & ~mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
                           | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+# Velocity setpoint: x/y velocity with the x/y acceleration as feed-forward and the altitude as a
+# z position (PX4) = 3363; elsewhere velocity only (3527, see send_velocity).
+VELOCITY_ACCELERATION_XY_POSITION_Z = (VELOCITY_XY_POSITION_Z & ~mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                                       & ~mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE)
 GCS_SYSTEM, GCS_COMPONENT = 255, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 
 
@@ -358,6 +362,20 @@ class MavlinkVehicle:
         if altitude is not None and self._px4():
             mask, z = ACCELERATION_XY_POSITION_Z, -float(altitude)  # local NED: origin at home
         self._setpoint(mask, z=z, acc=a)
+
+    def send_velocity(self, velocity_enu, accel_enu, altitude: float | None = None) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, ENU → NED, a velocity target: a stale one holds speed.
+        On PX4 with ``altitude``: x/y velocity, x/y acceleration as feed-forward, z position (3363;
+        PX4's position controller adds the feed-forward to its velocity loop, held, not integrated).
+        Elsewhere velocity only on all three axes (3527): ArduCopter GUIDED takes velocity with
+        acceleration too, but integrates that acceleration into its velocity target every loop
+        (``AC_PosControl::input_vel_accel_NE_m``), so a stale one would keep adding speed."""
+        v = enu_to_ned(velocity_enu)
+        if altitude is not None and self.flavour is not None and self.flavour.velocity_feedforward:
+            self._setpoint(VELOCITY_ACCELERATION_XY_POSITION_Z, z=-float(altitude), vel=(v[0], v[1], 0.0),
+                           acc=enu_to_ned(accel_enu))
+        else:
+            self._setpoint(VELOCITY_ONLY, vel=v)
 
     def send_brake(self, altitude: float | None = None) -> None:
         """Stop: x/y velocity zero (the autopilot's own velocity loop brakes), with the altitude as

@@ -45,12 +45,16 @@ def test_lockstep_owes_only_gated_vehicles_their_newest_sample():
         Lockstep(1, timeout_s=0)
 
 
-async def _fly_one(sim, client_port, hold_s, delay_s=0.0, silent_after_s=None, run_on_s=0.0):
-    """Take off, stream setpoints answering every sample (sleeping ``delay_s`` in each answer),
-    enter OFFBOARD, fly ``hold_s`` wall seconds; ``silent_after_s``: then stop answering for that
-    long, and on until simulated time ran ``run_on_s`` past the silence (a loaded machine steps
-    the simulator slowly; at most 30 wall seconds more). Returns [(wall, sim time)] samples taken
-    while answering and while silent."""
+SENDS = {"accel": lambda v: v.send_acceleration((0.0, 0.0, 0.0), altitude=2.0),
+         "velocity": lambda v: v.send_velocity((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), altitude=2.0)}
+
+
+async def _fly_one(sim, client_port, hold_s, delay_s=0.0, silent_after_s=None, run_on_s=0.0, setpoint="accel"):
+    """Take off, stream setpoints (``SENDS[setpoint]``) answering every sample (sleeping
+    ``delay_s`` in each answer), enter OFFBOARD, fly ``hold_s`` wall seconds; ``silent_after_s``:
+    then stop answering for that long, and on until simulated time ran ``run_on_s`` past the
+    silence (a loaded machine steps the simulator slowly; at most 30 wall seconds more). Returns
+    [(wall, sim time)] samples taken while answering and while silent."""
     origin = GeodeticOrigin(sim.origin.lat, sim.origin.lon, sim.origin.alt)
     vehicle = MavlinkVehicle(f"udpin:127.0.0.1:{client_port}", origin)
     answering = {"on": False}
@@ -59,7 +63,7 @@ async def _fly_one(sim, client_port, hold_s, delay_s=0.0, silent_after_s=None, r
         if answering["on"]:
             if delay_s:
                 time.sleep(delay_s)
-            vehicle.send_acceleration((0.0, 0.0, 0.0), altitude=2.0)
+            SENDS[setpoint](vehicle)
 
     vehicle.position_listeners.append(answer)
     await vehicle.open()
@@ -112,11 +116,13 @@ def test_lockstep_slows_down_with_a_slow_controller_and_never_times_out():
     assert sim.lockstep.timeouts[0] == 0 and sim.lockstep.waits > 10
 
 
-def test_lockstep_waits_for_a_silent_controller_then_holds_the_vehicle():
+@pytest.mark.parametrize("setpoint", ["accel", "velocity"])
+def test_lockstep_waits_for_a_silent_controller_then_holds_the_vehicle(setpoint):
     sim, client = _sim(lockstep_timeout=0.6)
     sim.start()
     try:
-        trace = asyncio.run(_fly_one(sim, client, hold_s=0.5, silent_after_s=1.5, run_on_s=1.5))
+        trace = asyncio.run(_fly_one(sim, client, hold_s=0.5, silent_after_s=1.5, run_on_s=1.5,
+                                     setpoint=setpoint))
     finally:
         sim.stop()
     silent = [(w, t) for kind, w, t in trace if kind == "silent"]
