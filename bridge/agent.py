@@ -10,10 +10,14 @@ inside the telemetry callback — telemetry in → setpoint out without a schedu
    held it beyond that sender's fastest delivery, ``Endpoint.neighbours``; no shared clock needed);
 3. the policy's ``step`` — which builds the local state with ``consdecaf.observation``
    (CPU, batch of one, no gradients) — gives the horizontal acceleration and the next message;
-4. SET_POSITION_TARGET_LOCAL_NED: x/y acceleration from the policy; on PX4 with a z position
-   setpoint at the formation altitude (type_mask 3387: the autopilot holds the height, robust to
-   late decisions), elsewhere acceleration only (3135, what ArduCopter GUIDED follows) with z from
-   a small altitude PD;
+4. SET_POSITION_TARGET_LOCAL_NED (``setpoint``): x/y acceleration from the policy; on PX4 with a
+   z position setpoint at the formation altitude (type_mask 3387: the autopilot holds the height,
+   robust to late decisions), elsewhere acceleration only (3135, what ArduCopter GUIDED follows)
+   with z from a small altitude PD. Or, ``setpoint="velocity"``, the velocity that acceleration
+   reaches: ``v + a·lead`` (PX4: lead ``dt``, the acceleration as feed-forward, z position, 3363;
+   ArduPilot: velocity only, 3527, lead ``velocity_lead_s``). A setpoint that goes stale because
+   the controller stalled then holds the drone's speed instead of adding to it, and the drone
+   flies where its neighbours extrapolate it (``p + v·age``);
 5. publish ``(id, position, velocity, message)`` on the link.
 
 Before the policy takes over (and whenever the link is down) the same callback streams a
@@ -49,6 +53,7 @@ from .link.packet import Packet
 from .vehicle import Refused, VehicleError
 
 HOLD, POLICY, STOPPED = "hold", "policy", "stopped"
+SETPOINTS = ("accel", "velocity")   #: what a decision is sent to the autopilot as
 
 
 @dataclass
@@ -76,6 +81,13 @@ class AgentConfig:
     failsafe_window: int = 10           #: ... this many decisions
     fence: object = None                #: bridge.fence.Fence, or None (off)
     decision_delay_s: float = 0.0       #: test hook: block this long (wall) in every policy decision
+    setpoint: str = "accel"             #: "accel" or "velocity" (v + a·lead; docs/safety.md)
+    velocity_lead_s: float = 0.5        #: lead of a velocity setpoint without feed-forward (ArduPilot:
+    #: 1 / PSC_VELXY_P, so its velocity loop asks for about the policy's acceleration)
+
+    def __post_init__(self):
+        if self.setpoint not in SETPOINTS:
+            raise ValueError(f"setpoint must be one of {', '.join(SETPOINTS)}, got {self.setpoint!r}")
 
 
 class Agent:
@@ -201,7 +213,6 @@ class Agent:
 
     def _stop_failsafe(self, tel, reason: str, command_hold: bool = True, **fields) -> None:
         """Brake, ask the autopilot to hold (unless it already left OFFBOARD itself), stop."""
-        self.vehicle.send_brake(self.config.altitude)
         self.failsafe = {"t": round(tel.time_s, 3), "reason": reason,
                          "position": [round(float(x), 2) for x in tel.position], **fields}
         self.event("failsafe", reason=reason, **fields)
@@ -255,8 +266,7 @@ class Agent:
                 self.hold_xy = p[:2].copy()
             axy = np.clip(cfg.hold_kp * (self.hold_xy - p[:2]) - cfg.hold_kd * v[:2],
                           -cfg.accel_limit, cfg.accel_limit)
-        command = (float(axy[0]), float(axy[1]), az)
-        send = lambda: self.vehicle.send_acceleration(command, altitude=cfg.altitude)   # noqa: E731
+        send = self._sender(v, (float(axy[0]), float(axy[1]), az))
         send()
         self._repeat = send
         latency = time.perf_counter() - tel.rx_wall
@@ -271,6 +281,17 @@ class Agent:
         if self.log is not None:
             self.log.decision(tel.time_s, self.state if flying or self.state != POLICY else HOLD,
                               p, v, axy, az, len(heard), latency, max(ages, default=None))
+
+    def _sender(self, v, accel):
+        """The function that sends this decision's command, now and repeated until the next: the
+        acceleration, or (``setpoint="velocity"``) the velocity it reaches after the lead."""
+        cfg, vehicle = self.config, self.vehicle
+        if cfg.setpoint == "accel":
+            return lambda: vehicle.send_acceleration(accel, altitude=cfg.altitude)
+        fl = vehicle.flavour
+        lead = cfg.dt if fl is not None and fl.velocity_feedforward else cfg.velocity_lead_s
+        target = tuple(float(x) for x in np.asarray(v, float) + lead * np.asarray(accel))
+        return lambda: vehicle.send_velocity(target, accel, altitude=cfg.altitude)
 
     def _publish(self, tel, message) -> None:
         self.link.publish(Packet(self.id, self.seq, tel.time_s, tel.position.copy(), tel.velocity.copy(), message))
@@ -338,8 +359,13 @@ class Agent:
         self.release_at = (at, reason)
 
     def release(self, reason: str) -> None:
-        """Stop deciding (drop-out, lost, end of mission)."""
+        """Stop deciding (drop-out, lost, a failsafe, end of mission). A controller that was
+        streaming setpoints ends with a brake: whatever comes next (a landing, the autopilot's
+        offboard-loss failsafe for a drone whose telemetry was lost), the vehicle must not fly
+        on the last decision meanwhile."""
         if self.state != STOPPED:
+            if self.streaming:
+                self.vehicle.send_brake(self.config.altitude)
             self.state = STOPPED
             self.stop_reason = reason
             self.event("stopped", reason=reason)

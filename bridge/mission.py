@@ -64,7 +64,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               ids: list[int] | None = None, lockstep: bool = False, fence=None,
               notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
               observers=(), gcs: str | None = None, swarm: int = 0,
-              roll_call_timeout_s: float = 60.0) -> tuple[dict, "Fleet"]:
+              roll_call_timeout_s: float = 60.0, setpoint: str = "accel",
+              neighbour_timeout_s: float = 0.5) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
@@ -80,11 +81,18 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     also go to ``relay.log``).
     ``swarm``: the swarm has this many drones, some flown by other processes over the MQTT link:
     after take-off every drone here holds until all have announced themselves
-    (:mod:`bridge.link.rollcall`, at most ``roll_call_timeout_s`` wall s), then hands over."""
+    (:mod:`bridge.link.rollcall`, at most ``roll_call_timeout_s`` wall s), then hands over.
+    ``setpoint``: ``"accel"`` or ``"velocity"`` (:class:`bridge.agent.AgentConfig`; velocity needs
+    the pymavlink backend); ``neighbour_timeout_s``: a neighbour not heard for this long (vehicle s)
+    is forgotten."""
+    if setpoint == "velocity" and backend != "pymavlink":
+        raise ValueError(f"velocity setpoints need the pymavlink backend, not {backend!r}")
     out = Path(out) if out is not None else None
     policies = [policy_factory() for _ in urls]
     cfg = agent_config_from_policy(policies[0], speedup, altitude, lockstep=lockstep)
     cfg.decision_delay_s = decision_delay_s
+    cfg.setpoint = setpoint
+    cfg.neighbour_timeout_s = neighbour_timeout_s
     env = policies[0].env_config
     channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
     mission = policy_mission(env, mission)
@@ -140,6 +148,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["late_decisions_braked"] = sum(a.late for a in agents)
     summary["failsafes"] = [{"drone": a.id, **a.failsafe} for a in agents if a.failsafe]
     summary["lockstep"] = lockstep
+    summary["setpoint"] = setpoint
+    summary["neighbour_timeout_s"] = neighbour_timeout_s
     summary["outcome"] = fleet.outcome
     summary["fence"] = None if fleet.fence is None else fleet.fence.as_dict()
     summary["flavour"] = getattr(fleet, "flavour", None)
@@ -149,7 +159,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     hub = range_relay.gate if range_relay is not None else getattr(link, "gate", None)
     summary["mission"] = {"destination": [float(x) for x in cfg.destination], "spacing_m": mission.spacing,
                           "formed_tol_m": mission.formed_tol, "arrive_tol_m": mission.arrive_tol,
-                          "link_range_m": channel.range_m, "dt": cfg.dt}   # what a replay draws with
+                          "link_range_m": channel.range_m, "dt": cfg.dt,   # what a replay draws with
+                          "delta_safe_m": mission.delta_safe}              # closer counts as a collision
     summary["link_rejected"] = {"relay": None if hub is None else dict(hub.rejected),
                                 "drones": merge_counts(ep.gate for ep in endpoints)}
     if out:

@@ -52,6 +52,18 @@ def test_fly_tcp_nobody_listening(tmp_path):
     _one_line_error(r, "no MAVLink heartbeat", str(port), "cannot connect")
 
 
+def test_velocity_setpoints_need_the_pymavlink_backend(tmp_path):
+    for command in (("fly", "--realtime"), ("agent", "--id", 0)):
+        r = consdecaf(*command, "--policy", tiny_policy(tmp_path / "p.pt"), "--connect", "udpin:0.0.0.0:1",
+                      "--backend", "mavsdk", "--setpoint", "velocity")
+        _one_line_error(r, "--setpoint velocity needs --backend pymavlink")
+
+
+def test_neighbour_timeout_must_be_positive(tmp_path):
+    for command in (("fly",), ("agent", "--id", 0, "--connect", "udpin:0.0.0.0:1")):
+        _one_line_error(consdecaf(*command, "--neighbour-timeout", 0), "--neighbour-timeout must be > 0")
+
+
 def test_fly_negative_origin_parses(tmp_path):
     """``--origin -35.36,...`` (ArduPilot SITL's Canberra home) is a value, not an unknown option:
     the run gets as far as waiting for the vehicle."""

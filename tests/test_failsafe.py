@@ -36,6 +36,9 @@ class Recorder:
     def send_acceleration(self, accel, altitude=None):
         self.sent.append(("accel", self.telemetry.time_s, tuple(accel)))
 
+    def send_velocity(self, velocity, accel, altitude=None):
+        self.sent.append(("velocity", self.telemetry.time_s, tuple(velocity), tuple(accel)))
+
     def send_brake(self, altitude=None):
         self.sent.append(("brake", self.telemetry.time_s))
 
@@ -90,6 +93,27 @@ def test_every_sample_is_answered_and_decisions_come_once_a_period():
     assert len(v.sent) == 30                      # one setpoint per sample, each stamped with it
     assert [s[1] for s in v.sent] == [round(k / 30, 3) for k in range(30, 60)]
     assert agent.state == POLICY and agent.decisions == 10 and agent.late == 0
+
+
+@pytest.mark.parametrize("flavour, lead", [(flavours.PX4, 0.1), (flavours.ARDUPILOT, 0.5)])
+def test_velocity_setpoints_lead_the_acceleration_and_repeat_unchanged(flavour, lead):
+    """The velocity the decision's acceleration reaches after the lead (PX4: one period, with the
+    acceleration as feed-forward; ArduPilot: velocity_lead_s), repeated as it was between decisions:
+    what the vehicle holds if the next decision never comes."""
+    def go():
+        agent, v = _agent(AgentConfig(setpoint="velocity"), flavour)
+        agent.engage(1.0)
+        for k in range(30, 36):                  # 30 Hz, drifting east at 1 m/s
+            v.sample(round(k / 30, 3), v=(1.0, 0.0, 0.0))
+        return agent, v
+    agent, v = _run(go)
+    assert [s[0] for s in v.sent] == ["velocity"] * 6 and agent.decisions == 2
+    first, *repeats = v.sent[:3]
+    assert first[2][:2] == pytest.approx((1.0 + 0.5 * lead, 0.0))    # StraightOut: 0.5 m/s² east
+    assert first[3][:2] == pytest.approx((0.5, 0.0))
+    assert all(r[2:] == first[2:] for r in repeats)                 # repeated, not recomputed
+    with pytest.raises(ValueError, match="setpoint must be one of"):
+        AgentConfig(setpoint="position")
 
 
 def test_late_decisions_brake_and_a_run_of_them_holds_the_vehicle():
@@ -158,6 +182,22 @@ def test_the_autopilot_leaving_offboard_stops_the_controller():
     assert v.holds == 0                           # it is already holding: no command needed
 
 
+def test_a_released_controller_brakes_instead_of_leaving_its_last_decision():
+    """A drone declared lost (its telemetry fell behind) or dropped stops deciding: its vehicle
+    gets a brake, not the last acceleration until the autopilot's own timeout."""
+    def go():
+        agent, v = _agent()
+        agent.engage(1.0)
+        for k in range(30, 36):
+            v.sample(round(k / 30, 3))
+        agent.release("lost")
+        agent.release("end")                      # once only
+        return agent, v
+    agent, v = _run(go)
+    assert v.sent[-2][0] == "accel" and v.sent[-1][0] == "brake"
+    assert [s[0] for s in v.sent].count("brake") == 1 and agent.stop_reason == "lost"
+
+
 def test_scheduled_release_happens_at_its_vehicle_time():
     def go():
         agent, v = _agent()
@@ -168,7 +208,8 @@ def test_scheduled_release_happens_at_its_vehicle_time():
         return agent, v
     agent, v = _run(go)
     assert agent.stop_reason == "dropped"
-    assert max(s[1] for s in v.sent) < 2.0
+    assert max(s[1] for s in v.sent if s[0] == "accel") < 2.0   # no decision at or after it ...
+    assert v.sent[-1][0] == "brake"                              # ... but a brake
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])

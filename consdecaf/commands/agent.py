@@ -47,7 +47,8 @@ def run(args) -> int:
     from bridge.link import LinkError
     from bridge.mission import fly
     from bridge.vehicle import VehicleError
-    from .fly import channel_from_args, fence_from_args, link_key, link_words, load, mqtt_options, origin, signing_key
+    from .fly import (channel_from_args, check_setpoint, fence_from_args, link_key, link_words, load, mqtt_options,
+                      neighbour_timeout, origin, signing_key)
 
     torch.set_num_threads(1)
     if args.id < 0:
@@ -67,6 +68,8 @@ def run(args) -> int:
         raise CliError(f"--swarm {args.swarm} waits for the other drones on the link: use --link mqtt://...")
     if args.drop_at is not None and not 0 < args.drop_at < args.duration:
         raise CliError(f"--drop-at must lie between 0 and --duration ({args.duration:g}) vehicle s")
+    check_setpoint(args)
+    timeout = neighbour_timeout(args)
     factory, path = load(args)
     policy = factory()
     lkey = link_key(args)
@@ -82,7 +85,8 @@ def run(args) -> int:
             relay=args.relay, mission=mission, backend=args.backend, origin=origin(args),
             signing_key=signing_key(args), altitude=args.altitude, ids=[args.id], lockstep=args.lockstep,
             fence=fence_from_args(args), notice=lambda text: print(f"agent {args.id}: {text}", flush=True),
-            link_key=lkey, swarm=args.swarm, roll_call_timeout_s=args.swarm_timeout))
+            link_key=lkey, swarm=args.swarm, roll_call_timeout_s=args.swarm_timeout, setpoint=args.setpoint,
+            neighbour_timeout_s=timeout))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     a = fleet.agents[0]

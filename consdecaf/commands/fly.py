@@ -24,6 +24,9 @@ def add_link_arguments(p) -> None:
     g.add_argument("--link-loss", type=float, default=0.0, metavar="P", help="packet loss probability (default 0)")
     g.add_argument("--link-latency", type=float, default=0.0, metavar="S", help="one-way latency, vehicle s (default 0)")
     g.add_argument("--link-jitter", type=float, default=0.0, metavar="S", help="latency std-dev, vehicle s (default 0)")
+    g.add_argument("--neighbour-timeout", type=float, default=0.5, metavar="S",
+                   help="forget a neighbour not heard for this long, vehicle s; until then it is seen where its "
+                        "last packet puts it, moved on by its velocity (default 0.5)")
     add_link_key_arguments(g)
 
 
@@ -74,6 +77,9 @@ def add_vehicle_arguments(p) -> None:
     p.add_argument("--fence-margin", type=float, default=5.0, metavar="M", help="margin of the auto fence (default 5)")
     p.add_argument("--fence-ceiling", type=float, default=None, metavar="M",
                    help="fence ceiling above home (default: formation altitude + 3 m)")
+    p.add_argument("--setpoint", choices=["accel", "velocity"], default="accel",
+                   help="what each decision is sent as: the acceleration (default), or the velocity it reaches, "
+                        "which a stalled controller's vehicle holds instead of speeding up (docs/safety.md)")
     p.add_argument("--guard", type=float, default=0.4, metavar="M",
                    help="separation guard between policy and autopilot (consdecaf.safety): keep M metres to "
                         "every neighbour heard on the link; 0 flies the raw policy (default 0.4)")
@@ -184,6 +190,22 @@ def origin(args):
         return GeodeticOrigin.parse(args.origin)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+
+
+def neighbour_timeout(args) -> float:
+    from consdecaf.cli import CliError
+
+    if not args.neighbour_timeout > 0:
+        raise CliError(f"--neighbour-timeout must be > 0 vehicle seconds, got {args.neighbour_timeout:g}")
+    return args.neighbour_timeout
+
+
+def check_setpoint(args) -> None:
+    """CliError for a --setpoint the --backend cannot send."""
+    from consdecaf.cli import CliError
+
+    if args.setpoint == "velocity" and args.backend != "pymavlink":
+        raise CliError("--setpoint velocity needs --backend pymavlink (MAVSDK's velocity setpoint needs a yaw)")
 
 
 def check_fleet_size(n: int, policy, what: str) -> None:
@@ -310,6 +332,8 @@ def run(args) -> int:
     if args.realtime and args.lockstep:
         raise CliError("--realtime and --lockstep exclude each other")
     lockstep = args.lockstep or not (args.connect or args.realtime)
+    check_setpoint(args)
+    timeout = neighbour_timeout(args)
     if lockstep and args.backend == "mavsdk":
         raise CliError("--backend mavsdk cannot fly in lockstep (MAVSDK stamps setpoints with its own clock "
                        "and resends them itself); add --realtime")
@@ -384,7 +408,8 @@ def run(args) -> int:
             channel=channel_from_args(args, policy, args.speedup), mqtt_options=mqtt_options(args),
             mission=mission, backend=args.backend, origin=home, signing_key=key,
             altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
-            decision_delay_s=args.inject_decision_delay, link_key=lkey, gcs=args.gcs,
+            decision_delay_s=args.inject_decision_delay, link_key=lkey, gcs=args.gcs, setpoint=args.setpoint,
+            neighbour_timeout_s=timeout,
             observers=[view.observe] if view is not None else ())))
     except (VehicleError, LinkError, GcsForwardError) as exc:
         raise CliError(str(exc)) from None
