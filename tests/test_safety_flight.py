@@ -4,18 +4,17 @@ controller process, a policy that flies straight out.
 * lockstep: the default mission flown on a quiet and on a loaded machine gives the same flight;
 * free-running on a machine that cannot keep up: every drone whose decisions come late brakes and
   holds, and no drone ever leaves the fence (read back from the MAVLink logs; close approaches
-  are not ruled out there, see docs/safety.md);
+  are not ruled out there, see docs/safety.md, "What is left");
 * a runaway policy is stopped at the bridge's fence (PX4 and ArduPilot flavours), and at the
   simulator's own fence (set over MAVLink PARAM_SET) when the bridge's is off;
-* a controller process stopped with SIGSTOP for 2 s ends in hold, not in a fly-away.
+* a controller process stopped with SIGSTOP for 3 s ends in hold, not in a fly-away, with
+  acceleration and with velocity setpoints.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -27,9 +26,10 @@ import pytest
 from pymavlink import mavutil
 
 from bridge.fence import Fence
-from bridge.frames import PX4_DEFAULT_ORIGIN, GeodeticOrigin, global_position_int_to_enu
+from bridge.frames import PX4_DEFAULT_ORIGIN, GeodeticOrigin
+from bridge.tracks import beyond_fence, closest_pair, longest_silence, track, tracks
 
-from bridge_helpers import consdecaf, free_udp_block
+from bridge_helpers import MOSQUITTO, consdecaf, free_udp_block
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSION = ("--drones", 6, "--drop-every", 60, "--drop-floor", 5, "--max-time", 15, "--seed", 1)
@@ -56,43 +56,14 @@ def _fly(tmp_path, name, *extra, timeout=420):
     return r, summary, out
 
 
-def _track(tlog: Path) -> np.ndarray:
-    """Every position a drone reported (ENU, shared frame), from its MAVLink log."""
-    origin = GeodeticOrigin(*PX4_DEFAULT_ORIGIN)
-    log = mavutil.mavlink_connection(str(tlog))
-    points = []
-    while (m := log.recv_match(type="GLOBAL_POSITION_INT")) is not None:
-        points.append(global_position_int_to_enu(m, origin)[0])
-    return np.array(points)
-
-
-def _closest_pair(out: Path) -> float:
-    """The smallest distance (m) between two drones at the same vehicle time, over every
-    GLOBAL_POSITION_INT they reported (one simulator clock, one 30 Hz grid for all)."""
-    origin = GeodeticOrigin(*PX4_DEFAULT_ORIGIN)
-    tracks = []
-    for tlog in sorted(out.glob("drone*.tlog")):
-        log = mavutil.mavlink_connection(str(tlog))
-        track = {}
-        while (m := log.recv_match(type="GLOBAL_POSITION_INT")) is not None:
-            track[m.time_boot_ms] = global_position_int_to_enu(m, origin)[0]
-        tracks.append(track)
-    closest = np.inf
-    for i in range(len(tracks)):
-        for j in range(i + 1, len(tracks)):
-            for t in tracks[i].keys() & tracks[j].keys():
-                closest = min(closest, float(np.linalg.norm(tracks[i][t] - tracks[j][t])))
-    return closest
+def _tracks(out: Path) -> list[dict]:
+    """Every position each drone reported (ENU, shared frame), from its MAVLink log."""
+    return tracks(out, GeodeticOrigin(*PX4_DEFAULT_ORIGIN))
 
 
 def _outside(out: Path, fence: dict) -> float:
     """How far (m) the farthest drone ever got beyond the fence's circle (negative: inside)."""
-    c, r = np.array(fence["centre"]), fence["radius_m"]
-    worst = -np.inf
-    for tlog in out.glob("drone*.tlog"):
-        xy = _track(tlog)[:, :2]
-        worst = max(worst, float(np.hypot(*(xy - c).T).max() - r))
-    return worst
+    return beyond_fence(_tracks(out), fence)
 
 
 @pytest.mark.slow
@@ -122,11 +93,14 @@ def test_free_running_on_an_overloaded_machine_holds_late_drones_inside_the_fenc
     # late that PX4's COM_OF_LOSS_T ran out first): either way the drone is held, then landed
     assert {f["reason"] for f in s["failsafes"]} <= {"deadline", "mode"}
     assert all(d["alive_after"] >= 5 for d in s["dropouts"] if d["reason"] == "dropped")   # the floor holds
-    # Not asserted: no close approach. A controller process that stalls for longer than a period
-    # cannot brake, and its last acceleration setpoint goes on until the autopilot's COM_OF_LOSS_T;
-    # one such run came to 0.12 m (docs/safety.md, "What is left"). The closest pair is printed.
-    print("closest pair (m):", round(_closest_pair(out), 3))
-    assert _outside(out, s["fence"]) < 0.0
+    # Not asserted: no close approach. A controller loop that stalls for longer than a period
+    # cannot brake; its vehicle flies on the last setpoint until COM_OF_LOSS_T, and the others stop
+    # seeing it after 0.5 s. On PX4 neither acceleration nor velocity setpoints kept the closest
+    # pair above delta_safe in every run (docs/results/safety/setpoint_type). It is printed.
+    all_tracks = _tracks(out)
+    print("closest pair in the air (m):", round(closest_pair(all_tracks, above=0.5)[0], 3),
+          "longest vehicle s without a setpoint:", max(longest_silence(t)[1] for t in out.glob("drone*.tlog")))
+    assert beyond_fence(all_tracks, s["fence"]) < 0.0
 
 
 @pytest.mark.slow
@@ -191,44 +165,28 @@ def test_the_simulator_fence_acts_when_the_bridge_fence_is_off(tmp_path):
     # the autopilot switched to Hold on its own; the controllers saw it and stopped
     assert [f["reason"] for f in summary["failsafes"]] == ["mode", "mode"]
     for i, home in enumerate(((0.0, 0.0), (0.0, 2.0))):
-        xy = _track(out / f"drone{i}.tlog")[:, :2]
+        xy = np.array(list(track(out / f"drone{i}.tlog", GeodeticOrigin(*PX4_DEFAULT_ORIGIN)).values()))[:, :2]
         assert np.hypot(*(xy - home).T).max() < 5.0 + 1.5    # its hold stops it near the fence
 
 
 @pytest.mark.slow
-def test_a_stalled_controller_process_ends_in_hold(tmp_path):
-    """SIGSTOP the controller of one drone for 2 s, as a stuck companion computer."""
-    base, client = free_udp_block(1), free_udp_block(1)
-    sim = subprocess.Popen([sys.executable, "-m", "sitl_sim", "--drones", "1", "--base-port", str(base),
-                            "--client-port", str(client), "--status-period", "0", "--json", "--gcs-port", "off"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    agent = None
-    try:
-        assert "ready" in sim.stdout.readline()
-        agent = subprocess.Popen([sys.executable, "-c", "import sys; from consdecaf.cli import main; sys.exit(main())",
-                                  "agent", "--id", "0", "--connect", f"udpin:0.0.0.0:{client}", "--duration", "20",
-                                  "--out", str(tmp_path / "agent")],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        log = tmp_path / "agent" / "drone0.jsonl"
-        deadline = time.monotonic() + 90
-        while not (log.exists() and '"policy"' in log.read_text()):
-            assert time.monotonic() < deadline and agent.poll() is None, agent.stderr.read() if agent.poll() else ""
-            time.sleep(0.2)
-        time.sleep(2.0)
-        agent.send_signal(signal.SIGSTOP)
-        time.sleep(2.0)
-        agent.send_signal(signal.SIGCONT)
-        out, err = agent.communicate(timeout=120)
-    finally:
-        if agent is not None and agent.poll() is None:
-            agent.kill()
-        sim.terminate()
-        sim.wait(10)
-    assert agent.returncode == 0, err
-    assert "failsafe" in out, out
-    events = [json.loads(line) for line in log.read_text().splitlines()]
-    failsafe = [e for e in events if e.get("event") == "failsafe"]
-    assert failsafe and failsafe[0]["reason"] in ("mode", "deadline")
-    summary = json.loads((tmp_path / "agent" / "summary.json").read_text())
-    assert _outside(tmp_path / "agent", summary["fence"]) < 0.0   # the mission area, not a fly-away
+@pytest.mark.parametrize("setpoint", ["accel", "velocity"])
+def test_a_stalled_controller_process_ends_in_hold(tmp_path, setpoint):
+    """SIGSTOP the controller process of one of two drones for 3 s, as a stuck companion computer
+    (scripts/stall_one_controller.py: one ``consdecaf agent`` process per drone, a real mosquitto
+    and ``consdecaf link-relay``). Its vehicle holds after COM_OF_LOSS_T; on SIGCONT the controller
+    sees it and stops, and its drone is landed; the other drone flies on."""
+    if MOSQUITTO is None:
+        pytest.skip("mosquitto is not installed (apt-get install mosquitto; CI installs it)")
+    r = subprocess.run([sys.executable, "scripts/stall_one_controller.py", "--drones", "2", "--at", "1", "--stall", "3",
+                        "--duration", "8", "--setpoint", setpoint, "--out", str(tmp_path / "stall")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    result = json.loads(r.stdout.strip().splitlines()[-1])
+    assert result["exit_codes"] == [0, 0]
+    assert result["victim_silent_s"] > 1.0                        # the vehicle went on alone ...
+    victim = [f["reason"] for f in result["failsafes"] if f["drone"] == 0]
+    assert victim in (["mode"], ["deadline"])                     # ... until its hold
+    assert result["beyond_fence_m"] < 0.0                         # the mission area, not a fly-away
+    events = [json.loads(line) for line in (tmp_path / "stall" / "agent0" / "drone0.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in events if e.get("event") in ("failsafe", "landed")] == ["failsafe", "landed"]
