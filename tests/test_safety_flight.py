@@ -99,7 +99,7 @@ def test_free_running_on_an_overloaded_machine_holds_late_drones_inside_the_fenc
     # pair above delta_safe in every run (docs/results/safety/setpoint_type). It is printed.
     all_tracks = _tracks(out)
     print("closest pair in the air (m):", round(closest_pair(all_tracks, above=0.5)[0], 3),
-          "longest vehicle s without a setpoint:", max(longest_silence(t)[1] for t in out.glob("drone*.tlog")))
+          "longest vehicle s without a setpoint:", round(max(longest_silence(t)[1] for t in out.glob("drone*.tlog")), 3))
     assert beyond_fence(all_tracks, s["fence"]) < 0.0
 
 
