@@ -3,8 +3,10 @@ instances with default parameters (ARMING_CHECK 0 aside) over TCP 5760 + 10·I, 
 
 ArduCopter streams nothing until asked (the bridge sends SET_MESSAGE_INTERVAL), reports lat/lon 0
 before its EKF has a position, and every instance is system id 1 on its own link. This checks the
-machinery — connect, GUIDED, arm, take off, the policy's acceleration setpoints, the fence, land —
-not the formation: ArduCopter shapes acceleration targets much more slowly than the training model."""
+machinery — connect, GUIDED, arm, take off, the policy's setpoints, the fence, land — for
+acceleration and velocity setpoints (type_mask 3135 and 3527), not the formation: ArduCopter shapes
+acceleration targets much more slowly than the training model (docs/autopilots.md has what each
+formed)."""
 
 from __future__ import annotations
 
@@ -17,12 +19,14 @@ from bridge_helpers import ARDUPILOT_HOME, ArduCopterSitl, consdecaf
 
 
 @pytest.mark.slow
-def test_fly_real_arducopter_sitl_over_tcp(tmp_path):
+@pytest.mark.parametrize("setpoint", ["accel", "velocity"])
+def test_fly_real_arducopter_sitl_over_tcp(tmp_path, setpoint):
     sitl = ArduCopterSitl(tmp_path, 5).start()
     out = tmp_path / "run"
     try:   # straight after boot: the bridge waits for a position fix and retries GUIDED/arming
         r = consdecaf("fly", "--connect", ",".join(sitl.urls), "--drop-every", 0, "--max-time", 20,
-                      "--connect-timeout", 60, "--out", out, "--quiet", "--no-plot", timeout=400)
+                      "--connect-timeout", 60, "--out", out, "--quiet", "--no-plot", "--setpoint", setpoint,
+                      timeout=400)
     finally:
         sitl.stop()
     assert r.returncode == 0, r.stderr + r.stdout
@@ -30,7 +34,7 @@ def test_fly_real_arducopter_sitl_over_tcp(tmp_path):
     print(json.dumps({k: summary.get(k) for k in ("formed", "final_hd_m", "min_separation_m", "collisions",
                                                    "distance_to_destination_m", "decisions", "latency_p50_ms",
                                                    "missed_deadlines")}))
-    assert summary["flavour"] == "ardupilot"
+    assert summary["flavour"] == "ardupilot" and summary["setpoint"] == setpoint
     # ArduCopter follows the policy's accelerations late and overshoots the destination: a drone whose
     # stopping point would leave the mission fence is held there; free-running on a loaded machine,
     # a controller whose decisions keep coming late is held too (docs/safety.md). Nothing else may
