@@ -35,6 +35,9 @@ Failsafes (docs/safety.md), checked on every sample:
   hold mode and stop the controller, and the swarm re-forms without it;
 * geofence (``bridge.fence``): a stopping point outside the fence brakes, holds and stops;
 * the autopilot left OFFBOARD/GUIDED by itself (its own failsafe, a pilot): the controller stops.
+
+Whatever stops a controller (these, a drop-out, the fleet declaring its drone lost), its last
+setpoint is a brake.
 """
 
 from __future__ import annotations
