@@ -4,7 +4,7 @@
 # decision, two CPU hogs, speed-up 5; the case of test_free_running_on_an_overloaded_machine_...),
 # and one controller process stopped with SIGSTOP for 2 s (scripts/stall_one_controller.py).
 # Usage: bash docs/results/safety/setpoint_type/run.sh   (from the repository root; about 1.5 hours
-# on 2 cores shared with other jobs). It ends by writing runs/*.json, results.json and tables.md here.
+# on 2 cores shared with other jobs). It ends by writing summaries/*.json, results.json and tables.md here.
 set -euo pipefail
 runs=runs/setpoint_type
 mkdir -p $runs
@@ -48,9 +48,9 @@ for at in 1 4 7; do
   done
 done
 out=docs/results/safety/setpoint_type
-mkdir -p $out/runs
+mkdir -p $out/summaries
 for d in $runs/*/; do   # each flight's summary.json (or the stall script's result.json); not the logs
   n=$(basename $d)
-  if [ -f $d/summary.json ]; then cp $d/summary.json $out/runs/$n.json; else cp $d/result.json $out/runs/$n.json; fi
+  if [ -f $d/summary.json ]; then cp $d/summary.json $out/summaries/$n.json; else cp $d/result.json $out/summaries/$n.json; fi
 done
 python scripts/setpoint_table.py $runs $out > $out/tables.md
