@@ -47,13 +47,14 @@ def agent_config_from_policy(policy, speedup: float, altitude: float = 2.0, dest
 
 
 def policy_mission(env: dict, mission: MissionConfig | None = None) -> MissionConfig:
-    """``mission`` (default: a fresh one) with the tolerances, collision distance and formation
-    spacing the policy was trained with (its ``env_config``): what formed and collided mean."""
+    """``mission`` (default: a fresh one) with the tolerances, collision distance, formation
+    spacing and shape the policy flies (its ``env_config``): what formed and collided mean."""
     mission = mission or MissionConfig()
     mission.formed_tol = float(env.get("formed_tol", mission.formed_tol))
     mission.arrive_tol = float(env.get("arrive_tol", mission.arrive_tol))
     mission.delta_safe = float(env.get("delta_safe", mission.delta_safe))
     mission.spacing = float(env.get("spacing", mission.spacing))
+    mission.shape = str(env.get("shape", mission.shape))
     return mission
 
 
@@ -158,6 +159,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["gcs"] = None if forward is None else forward.as_dict()
     hub = range_relay.gate if range_relay is not None else getattr(link, "gate", None)
     summary["mission"] = {"destination": [float(x) for x in cfg.destination], "spacing_m": mission.spacing,
+                          "shape": mission.shape,
                           "formed_tol_m": mission.formed_tol, "arrive_tol_m": mission.arrive_tol,
                           "link_range_m": channel.range_m, "dt": cfg.dt,   # what a replay draws with
                           "delta_safe_m": mission.delta_safe}              # closer counts as a collision

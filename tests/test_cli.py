@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from consdecaf.cli import _glue_negative_lists, build_parser, main
 
 
@@ -44,6 +46,27 @@ def test_formations_plot(tmp_path, capsys):
     assert "wedge" in capsys.readouterr().out
 
 
+def test_formations_shapes_and_sizes_up_to_64(tmp_path, capsys):
+    path = tmp_path / "grid.png"
+    assert main(["formations", "--shape", "grid,wedge", "--sizes", "9,64", "--plot", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "n=64 64-grid" in out and "n=9 9-wedge" in out and path.stat().st_size > 1000
+    assert main(["formations", "--shape", "star"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown formation shape 'star'" in err[0]
+
+
+def test_eval_classical_beyond_eight_drones_scales_the_scenario_and_takes_a_shape(capsys):
+    assert main(["eval", "classical", "--agents", "9", "--shape", "wedge", "--episodes", "1",
+                 "--episode-length", "5", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["shape"] == "wedge" and result["agents"] == 9
+    assert result["spawn_half_width_m"] == pytest.approx(2.0 * (9 / 8) ** 0.5) and result["episode_length"] == 5
+    assert main(["eval", "classical", "--agents", "9", "--episodes", "1", "--episode-length", "3",
+                 "--spawn-half-width", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["spawn_half_width_m"] == 2.0
+
+
 def test_formations_bad_size_is_one_line(capsys):
     assert main(["formations", "--sizes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -55,6 +78,17 @@ def test_bench_env_json(capsys):
                  "--no-compile", "--no-vmas", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
     assert [r["num_envs"] for r in rows] == [1, 8] and all(r["eager_env_steps_s"] > 0 for r in rows)
+
+
+def test_bench_sim_json_and_port_ranges_that_do_not_overlap(capsys):
+    from sitl_sim.bench import _free_bases
+
+    for n in (8, 64):  # 64 drones from 14540 and 14580 would overlap
+        vehicle, client = _free_bases(n)
+        assert vehicle >= client + n or client >= vehicle + n
+    assert main(["bench", "sim", "--drones", "2", "--seconds", "0.2", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert row["drones"] == 2 and row["rtf_mavlink"] > 0 and row["drones_flying"] == 2
 
 
 def test_bench_train_with_a_config_file(tmp_path, capsys):

@@ -65,6 +65,9 @@ class ModelConfig:
     relayed size overcounts a moving swarm); a deviation from the paper, see docs/training.md"""
     slot_spacing: float = 1.0
     """formation spacing the slot or match hint assumes (must equal the env's spacing)"""
+    slot_shape: str = "default"
+    """formation shape the slot or match hint assumes (``consdecaf.formations.SHAPES``; must equal
+    the env's shape)"""
 
     def __post_init__(self):
         if self.slot_hint and self.match_hint:
@@ -120,8 +123,8 @@ class FormationModel(nn.Module):
         #: the local-rank one-hot is an input: asked for, or the fallback of a relay or slot hint without messages
         self.local_rank_input = bool(c.rank_feature) or ((relayed or bool(c.slot_hint)) and self.relay is None)
         self.encoding = ObservationEncoding(n_max, c.agent_id, self.local_rank_input)
-        self.hint = (SlotHint(n_max, c.slot_spacing) if c.slot_hint
-                     else MatchHint(n_max, c.slot_spacing) if c.match_hint else None)
+        self.hint = (SlotHint(n_max, c.slot_spacing, c.slot_shape) if c.slot_hint
+                     else MatchHint(n_max, c.slot_spacing, c.slot_shape) if c.match_hint else None)
         self.obs_size = (self.encoding.size + (2 * n_max if self.relay is not None else 0)
                          + (SLOT_HINT_FEATURES if self.hint is not None else 0))
         #: inputs switched off at inference, for ablations (``consdecaf.ablation``): "hint" (the slot or

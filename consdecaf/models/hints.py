@@ -22,12 +22,12 @@ from .relay import RANK_KEY_Y
 SLOT_HINT_FEATURES = 4  # slot error scaled by 0.2 (coarse, the whole range) and clipped to 1 m (fine)
 
 
-def slot_offsets(n_max: int, spacing: float = 1.0) -> torch.Tensor:
+def slot_offsets(n_max: int, spacing: float = 1.0, shape: str = "default") -> torch.Tensor:
     """``(n_max + 1, n_max, 2)``: for a swarm of ``n`` drones, its formation's points (centroid at
     the origin) in the order x + 0.3 y of ``local_rank``, so the drone of rank ``k`` owns row
     ``[n, k]``; rows past ``n`` repeat the last point (a rank estimate can never exceed ``n - 1``,
     see ``relay_consensus``, but the local fallback of a drone that sees more than it should can)."""
-    targets, valid = formation_table(n_max, spacing)
+    targets, valid = formation_table(n_max, spacing, shape=shape)
     table = torch.zeros(n_max + 1, n_max, 2)  # a lone drone (n = 1) owns the origin
     for n in range(2, n_max + 1):
         points = targets[n][valid[n]]
@@ -82,9 +82,9 @@ class Hint(nn.Module):
 class SlotHint(Hint):
     """``slot_hint``: the rank-th point of the formation of the estimated size (``slot_offsets``)."""
 
-    def __init__(self, n_max: int, spacing: float = 1.0):
+    def __init__(self, n_max: int, spacing: float = 1.0, shape: str = "default"):
         super().__init__()
-        self.register_buffer("table", slot_offsets(n_max, spacing), persistent=False)
+        self.register_buffer("table", slot_offsets(n_max, spacing, shape), persistent=False)
 
     def point(self, obs, rank, size):
         return self.table[size, rank]
@@ -95,9 +95,9 @@ class MatchHint(Hint):
     of the estimated size (``matched_point``); ``obs.own_point`` when already solved (a rollout
     stores it, so the update does not solve the same matchings again)."""
 
-    def __init__(self, n_max: int, spacing: float = 1.0):
+    def __init__(self, n_max: int, spacing: float = 1.0, shape: str = "default"):
         super().__init__()
-        targets, valid = formation_table(n_max, spacing)
+        targets, valid = formation_table(n_max, spacing, shape=shape)
         self.register_buffer("targets", targets, persistent=False)
         self.register_buffer("valid", valid, persistent=False)
 
