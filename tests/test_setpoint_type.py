@@ -98,8 +98,10 @@ def test_a_stale_velocity_setpoint_holds_the_speed_a_stale_acceleration_adds_to(
         assert list(given) == [False, False, False, True, True, True, False, False, False]
     assert sp[4] == pytest.approx(1.0)
     assert v1[1] == pytest.approx(1.0, abs=0.35) and abs(v1[0]) < 0.2
-    # stale: the speed stays (PX4's feed-forward adds at most a / MPC_XY_VEL_P_ACC ~ 0.3 m/s), the height too
-    assert t2 - t1 >= 0.7 and abs(v2[1] - v1[1]) < 0.4 and abs(v2[0]) < 0.2
+    # stale: the speed stays at the setpoint's (PX4's feed-forward adds at most a / MPC_XY_VEL_P_ACC
+    # ~ 0.3 m/s), the height too. Against the setpoint, not v1: on a loaded machine the vehicle may
+    # still be converging on it when the setpoints stop.
+    assert t2 - t1 >= 0.7 and 0.6 < v2[1] < 1.0 + 0.4 and abs(v2[0]) < 0.2
     assert pos[2] == pytest.approx(2.0, abs=0.3)
     # a stale acceleration goes on adding speed until COM_OF_LOSS_T / GUID_TIMEOUT
     (t1, v1, sp), (t2, v2, _) = accel
