@@ -10,7 +10,8 @@ inside the telemetry callback — telemetry in → setpoint out without a schedu
    held it beyond that sender's fastest delivery, ``Endpoint.neighbours``; no shared clock needed);
 3. the policy's ``step`` — which builds the local state with ``consdecaf.observation``
    (CPU, batch of one, no gradients) — gives the horizontal acceleration and the next message;
-4. SET_POSITION_TARGET_LOCAL_NED (``setpoint``): x/y acceleration from the policy; on PX4 with a
+4. SET_POSITION_TARGET_LOCAL_NED (``setpoint``; "auto", the default, is velocity on ArduPilot and
+   acceleration on PX4): x/y acceleration from the policy; on PX4 with a
    z position setpoint at the formation altitude (type_mask 3387: the autopilot holds the height,
    robust to late decisions), elsewhere acceleration only (3135, what ArduCopter GUIDED follows)
    with z from a small altitude PD. Or, ``setpoint="velocity"``, the velocity that acceleration
@@ -56,7 +57,7 @@ from .link.packet import Packet
 from .vehicle import Refused, VehicleError
 
 HOLD, POLICY, STOPPED = "hold", "policy", "stopped"
-SETPOINTS = ("accel", "velocity")   #: what a decision is sent to the autopilot as
+SETPOINTS = ("auto", "accel", "velocity")   #: what a decision is sent to the autopilot as
 
 
 @dataclass
@@ -84,9 +85,12 @@ class AgentConfig:
     failsafe_window: int = 10           #: ... this many decisions
     fence: object = None                #: bridge.fence.Fence, or None (off)
     decision_delay_s: float = 0.0       #: test hook: block this long (wall) in every policy decision
-    setpoint: str = "accel"             #: "accel" or "velocity" (v + a·lead; docs/safety.md)
+    #: "accel", "velocity" (v + a·lead) or "auto": the flavour's (``Flavour.auto_setpoint``:
+    #: velocity on ArduPilot, acceleration on PX4; docs/safety.md)
+    setpoint: str = "auto"
     velocity_lead_s: float = 0.5        #: lead of a velocity setpoint without feed-forward (ArduPilot:
-    #: 1 / PSC_VELXY_P, so its velocity loop asks for about the policy's acceleration)
+    #: WPNAV_ACCEL / PSC_JERK_XY = 1 / PSC_VELXY_P at its defaults, so its shaping and its velocity
+    #: loop ask for about the policy's acceleration)
 
     def __post_init__(self):
         if self.setpoint not in SETPOINTS:
@@ -285,11 +289,23 @@ class Agent:
             self.log.decision(tel.time_s, self.state if flying or self.state != POLICY else HOLD,
                               p, v, axy, az, len(heard), latency, max(ages, default=None))
 
+    @property
+    def setpoint(self) -> str:
+        """What decisions are sent as: ``config.setpoint``, or for "auto" the vehicle flavour's
+        choice (acceleration where the backend cannot send velocity setpoints, MAVSDK's)."""
+        kind = self.config.setpoint
+        if kind == "auto":
+            fl = self.vehicle.flavour
+            kind = fl.auto_setpoint if fl is not None else "accel"
+            if not hasattr(self.vehicle, "send_velocity"):
+                kind = "accel"
+        return kind
+
     def _sender(self, v, accel):
         """The function that sends this decision's command, now and repeated until the next: the
-        acceleration, or (``setpoint="velocity"``) the velocity it reaches after the lead."""
+        acceleration, or (``setpoint`` "velocity") the velocity it reaches after the lead."""
         cfg, vehicle = self.config, self.vehicle
-        if cfg.setpoint == "accel":
+        if self.setpoint == "accel":
             return lambda: vehicle.send_acceleration(accel, altitude=cfg.altitude)
         fl = vehicle.flavour
         lead = cfg.dt if fl is not None and fl.velocity_feedforward else cfg.velocity_lead_s

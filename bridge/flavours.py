@@ -50,6 +50,10 @@ class Flavour:
     #: PX4: the acceleration of a velocity setpoint is a feed-forward held as sent; ArduCopter
     #: integrates it into its velocity target, so it gets velocity only (``send_velocity``)
     velocity_feedforward: bool
+    #: what ``--setpoint auto`` sends: ArduCopter shapes acceleration targets through its jerk limit
+    #: (``PSC_JERK_XY``) and formed only on velocity setpoints; PX4 follows accelerations at once
+    #: (docs/autopilots.md, docs/safety.md)
+    auto_setpoint: str
 
     def custom_mode(self, pair: tuple) -> int:
         main, sub = pair
@@ -71,10 +75,11 @@ class Flavour:
 
 PX4 = Flavour("px4", mav.MAV_AUTOPILOT_PX4, "OFFBOARD", offboard=_px4("OFFBOARD"), hold=_px4("LOITER"),
               land_mode=_px4("LAND"), guided_before_arm=False, takeoff_amsl=True, setpoint_timeout_s=1.0,
-             velocity_feedforward=True)
+              velocity_feedforward=True, auto_setpoint="accel")
 ARDUPILOT = Flavour("ardupilot", mav.MAV_AUTOPILOT_ARDUPILOTMEGA, "GUIDED", offboard=_acm("GUIDED"),
                     hold=_acm("LOITER"), land_mode=_acm("LAND"), guided_before_arm=True, takeoff_amsl=False,
-                    setpoint_timeout_s=3.0, velocity_feedforward=False)
+                    setpoint_timeout_s=3.0, velocity_feedforward=False,
+                    auto_setpoint="velocity")
 FLAVOURS = {f.autopilot: f for f in (PX4, ARDUPILOT)}
 
 

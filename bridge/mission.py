@@ -65,8 +65,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               ids: list[int] | None = None, lockstep: bool = False, fence=None,
               notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
               observers=(), gcs: str | None = None, swarm: int = 0,
-              roll_call_timeout_s: float = 60.0, setpoint: str = "accel",
-              neighbour_timeout_s: float = 0.5) -> tuple[dict, "Fleet"]:
+              roll_call_timeout_s: float = 60.0, setpoint: str = "auto",
+              neighbour_timeout_s: float = 0.5, velocity_lead_s: float = 0.5) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
@@ -83,9 +83,10 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     ``swarm``: the swarm has this many drones, some flown by other processes over the MQTT link:
     after take-off every drone here holds until all have announced themselves
     (:mod:`bridge.link.rollcall`, at most ``roll_call_timeout_s`` wall s), then hands over.
-    ``setpoint``: ``"accel"`` or ``"velocity"`` (:class:`bridge.agent.AgentConfig`; velocity needs
-    the pymavlink backend); ``neighbour_timeout_s``: a neighbour not heard for this long (vehicle s)
-    is forgotten."""
+    ``setpoint``: ``"auto"``, ``"accel"`` or ``"velocity"`` (:class:`bridge.agent.AgentConfig`; velocity
+    needs the pymavlink backend; the summary's ``setpoint`` is what was flown, ``setpoint_option``
+    what was asked); ``neighbour_timeout_s``: a neighbour not heard for this long (vehicle s)
+    is forgotten; ``velocity_lead_s``: :attr:`bridge.agent.AgentConfig.velocity_lead_s`."""
     if setpoint == "velocity" and backend != "pymavlink":
         raise ValueError(f"velocity setpoints need the pymavlink backend, not {backend!r}")
     out = Path(out) if out is not None else None
@@ -94,6 +95,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     cfg.decision_delay_s = decision_delay_s
     cfg.setpoint = setpoint
     cfg.neighbour_timeout_s = neighbour_timeout_s
+    cfg.velocity_lead_s = velocity_lead_s
     env = policies[0].env_config
     channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
     mission = policy_mission(env, mission)
@@ -149,7 +151,9 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["late_decisions_braked"] = sum(a.late for a in agents)
     summary["failsafes"] = [{"drone": a.id, **a.failsafe} for a in agents if a.failsafe]
     summary["lockstep"] = lockstep
-    summary["setpoint"] = setpoint
+    summary["setpoint"] = agents[0].setpoint if agents else setpoint
+    summary["setpoint_option"] = setpoint
+    summary["velocity_lead_s"] = velocity_lead_s
     summary["neighbour_timeout_s"] = neighbour_timeout_s
     summary["outcome"] = fleet.outcome
     summary["fence"] = None if fleet.fence is None else fleet.fence.as_dict()

@@ -24,6 +24,7 @@ from .control import Cascade
 from .navigator import Navigator
 from .params import QuadParams
 from .physics import START_YAW
+from .shaping import GuidedShaping
 
 R = mavutil.mavlink
 NAN3 = (np.nan, np.nan, np.nan)
@@ -73,6 +74,9 @@ class Autopilot:
         self.zones = [fence.Zones([]) for _ in range(n)]   # each drone's uploaded fence plan
         self.events: list[tuple[int, str, int]] = []   # (drone, STATUSTEXT, severity) for the MAVLink layer
         self.nav = Navigator(self)
+        #: ArduCopter shapes GUIDED velocity/acceleration targets (PSC_JERK_XY; sitl_sim.shaping)
+        self.shaping = GuidedShaping(n, params) if self.ardupilot else None
+        self.vel_now = np.zeros((n, 3))   # velocity at the last control tick (a shaped path starts there)
 
     # -- events (per drone, from MAVLink commands or the Python API) -------------------------------
     def enter(self, i: int, mode: int, pos: np.ndarray, custom: int | None = None) -> None:
@@ -227,6 +231,8 @@ class Autopilot:
         self.pos_sp[i], self.vel_sp[i] = sp[0:3], sp[3:6]
         self.acc_sp[i] = np.clip(sp[6:9], -20.0, 20.0)
         self.sp_timed[i] = bool(np.isnan(sp[0:3]).all())
+        if self.shaping is not None and self.sp_timed[i]:
+            self.shaping.target(i, sp[3:5], sp[6:8], self.vel_now[i])
         if np.isfinite(self.off_yaw[i]):
             self.yaw_sp[i] = self.off_yaw[i]
 
@@ -333,8 +339,16 @@ class Autopilot:
     # -- control (vectorized, every control tick) --------------------------------------------------
     def control(self, dt: float, pos, vel, rot, omega_body) -> np.ndarray:
         """Motor RPM commands (N, 4) for this control tick."""
-        rpm = self.cascade.update(dt, pos, vel, rot, omega_body, self.pos_sp, self.vel_sp,
-                                  self.acc_sp, self.yaw_sp)
+        vel_sp, acc_sp = self.vel_sp, self.acc_sp
+        if self.shaping is not None:
+            shaped = self.shaping.active & (self.mode == M.OFFBOARD) & self.sp_timed
+            self.shaping.active = shaped
+            if self.shaping.on and shaped.any():
+                v_s, a_s = self.shaping.update(dt)
+                vel_sp, acc_sp = vel_sp.copy(), acc_sp.copy()
+                vel_sp[shaped, :2], acc_sp[shaped, :2] = v_s[shaped], a_s[shaped]
+        self.vel_now = vel
+        rpm = self.cascade.update(dt, pos, vel, rot, omega_body, self.pos_sp, vel_sp, acc_sp, self.yaw_sp)
         flying_mode = ((self.mode == M.TAKEOFF) | (self.mode == M.OFFBOARD) & ~(self.ardupilot & self.landed)
                        | M.navigated(self.mode) & ~self.landing)
         idle = self.armed & self.landed & ~flying_mode

@@ -120,6 +120,9 @@ def ardupilot_defaults() -> dict:
         "RTL_CONE_SLOPE": 3.0,     # return altitude at most slope × distance (≥ 2.5 m; < 0.5 = no cone)
         "RTL_CLIMB_MIN": 0.0,      # cm climbed at least before returning
         "RTL_LOIT_TIME": 5000.0,   # ms hovering above home before landing
+        # GUIDED velocity/acceleration targets are shaped (sitl_sim.shaping); 0 = sent as they come
+        "PSC_JERK_XY": 5.0,        # m/s³, jerk limit of the shaped horizontal path
+        "WPNAV_ACCEL": 250.0,      # cm/s², acceleration limit of the shaped horizontal path
     })
     for name in ("GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "GF_ACTION", "NAV_ACC_RAD", "RTL_RETURN_ALT",
                  "RTL_CONE_ANG", "RTL_MIN_DIST", "RTL_LAND_DELAY"):

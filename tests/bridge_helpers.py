@@ -396,14 +396,15 @@ class ArduCopterSitl:
     """``n`` real ArduCopter SITL instances (``$ARDUPILOT_SITL``, default ../shared/ardupilot-sitl/
     arducopter), with default parameters but ARMING_CHECK 0, each serving MAVLink on TCP
     5760 + 10·I. Instance numbers I start at a free offset, so runs beside other SITLs do not clash;
-    homes are ArduPilot's default site shifted east by ``spacing`` metres per instance."""
+    homes are ArduPilot's default site shifted east by ``spacing`` metres per instance. ``speedup``:
+    SITL's own (vehicle seconds per wall second; below 1 a loaded machine keeps up more easily)."""
 
-    def __init__(self, tmp: Path, n: int, spacing: float = 1.5):
+    def __init__(self, tmp: Path, n: int, spacing: float = 1.5, speedup: float = 1.0):
         import math
 
         if not os.access(ARDUPILOT_SITL, os.X_OK):
             pytest.skip(f"no ArduCopter SITL binary at {ARDUPILOT_SITL} (set ARDUPILOT_SITL to 'arducopter')")
-        self.n, self.tmp = n, tmp
+        self.n, self.tmp, self.speedup = n, tmp, speedup
         self.offset = next(k for k in range(40, 400, n) if all(
             _tcp_free(5760 + 10 * (k + i) + d) for i in range(n) for d in (0, 2, 3)))
         lat, lon, alt = ARDUPILOT_HOME
@@ -423,7 +424,7 @@ class ArduCopterSitl:
             d = self.tmp / f"sitl{i}"
             d.mkdir(exist_ok=True)
             self.procs.append(subprocess.Popen(
-                [ARDUPILOT_SITL, "--model", "quad", "--speedup", "1", "-I", str(self.offset + i),
+                [ARDUPILOT_SITL, "--model", "quad", "--speedup", f"{self.speedup:g}", "-I", str(self.offset + i),
                  "--home", f"{lat:.8f},{lon:.8f},{alt},0", "--defaults", self.defaults, "--serial0", "tcp:0"],
                 cwd=d, stdout=(d / "out.log").open("w"), stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
         return self

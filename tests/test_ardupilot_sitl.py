@@ -51,3 +51,35 @@ def test_fly_real_arducopter_sitl_over_tcp(tmp_path, setpoint):
         assert events[:5] == ["connected", "armed", "takeoff", "offboard", "policy"] and events[-1] == "landed"
         alt = [e["pos"][2] for e in log if e["kind"] == "decision" and e["state"] == "policy"]
         assert alt and min(alt) > 1.0   # held near the 2 m formation altitude in GUIDED
+
+
+@pytest.mark.slow
+def test_arducopter_sitl_swarm_forms_and_reforms_after_a_drop_out(tmp_path):
+    """Five real ArduCopter SITL copters with default parameters (ARMING_CHECK 0 aside) form, lose
+    one drone at 20 s, re-form with four, and no two come closer than ``delta_safe``. What flies
+    them is the classical controller (map flooding, min-sum matching, PD, the guard; no learning)
+    on velocity setpoints, which ``--setpoint auto`` picks for ArduPilot; the bundled student
+    covers 5 to 8 drones, so it could not fly the four left. SITL runs at half speed (its own
+    ``--speedup 0.5``, the bridge told so): the controllers' deadline failsafe holds drones whose
+    telemetry comes whole periods late, which on a loaded 2-core machine ended a full-speed flight
+    (docs/results/ardupilot_sitl)."""
+    sitl = ArduCopterSitl(tmp_path, 5, speedup=0.5).start()
+    out = tmp_path / "run"
+    try:
+        r = consdecaf("fly", "--connect", ",".join(sitl.urls), "--policy", "classical", "--drop-every", 200,
+                      "--drop-floor", 4, "--speedup", 0.5, "--connect-timeout", 120, "--out", out, "--quiet",
+                      "--no-plot", timeout=900)
+    finally:
+        sitl.stop()
+    assert r.returncode == 0, r.stderr + r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    print(json.dumps({k: summary.get(k) for k in ("formed", "time_to_form_s", "final_hd_m", "collisions",
+                                                   "min_separation_m", "dropouts", "failsafes", "missed_deadlines")}))
+    assert summary["flavour"] == "ardupilot" and summary["setpoint"] == "velocity"
+    assert summary["failsafes"] == []
+    assert summary["time_to_form_s"] is not None                      # formed before the drop-out
+    assert [(d["reason"], d["alive_after"]) for d in summary["dropouts"]] == [("dropped", 4)]
+    assert summary["dropouts"][0]["recovery_s"] is not None           # re-formed with the four left
+    assert summary["formed"] and summary["final_hd_m"] < summary["mission"]["formed_tol_m"]
+    assert summary["collisions"] == 0
+    assert summary["min_separation_m"] >= summary["mission"]["delta_safe_m"]

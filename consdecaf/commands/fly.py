@@ -81,9 +81,13 @@ def add_vehicle_arguments(p) -> None:
     p.add_argument("--fence-margin", type=float, default=5.0, metavar="M", help="margin of the auto fence (default 5)")
     p.add_argument("--fence-ceiling", type=float, default=None, metavar="M",
                    help="fence ceiling above home (default: formation altitude + 3 m)")
-    p.add_argument("--setpoint", choices=["accel", "velocity"], default="accel",
-                   help="what each decision is sent as: the acceleration (default), or the velocity it reaches, "
-                        "which a stalled controller's vehicle holds instead of speeding up (docs/safety.md)")
+    p.add_argument("--setpoint", choices=["auto", "accel", "velocity"], default="auto",
+                   help="what each decision is sent as: the acceleration, or the velocity it reaches, which a "
+                        "stalled controller's vehicle holds instead of speeding up; auto (default): velocity on "
+                        "ArduPilot, acceleration on PX4 (docs/safety.md)")
+    p.add_argument("--velocity-lead", type=float, default=0.5, metavar="S",
+                   help="ArduPilot velocity setpoints send v + a·S (default 0.5 = WPNAV_ACCEL / PSC_JERK_XY at "
+                        "ArduCopter's defaults, so its shaping asks for about the acceleration a)")
     p.add_argument("--guard", type=float, default=0.4, metavar="M",
                    help="separation guard between policy and autopilot (consdecaf.safety): keep M metres to "
                         "every neighbour heard on the link; 0 flies the raw policy (default 0.4)")
@@ -207,9 +211,11 @@ def neighbour_timeout(args) -> float:
 
 
 def check_setpoint(args) -> None:
-    """CliError for a --setpoint the --backend cannot send."""
+    """CliError for a --setpoint the --backend cannot send, or a --velocity-lead that is no time."""
     from consdecaf.cli import CliError
 
+    if not args.velocity_lead > 0:
+        raise CliError(f"--velocity-lead must be > 0 vehicle seconds, got {args.velocity_lead:g}")
     if args.setpoint == "velocity" and args.backend != "pymavlink":
         raise CliError("--setpoint velocity needs --backend pymavlink (MAVSDK's velocity setpoint needs a yaw)")
 
@@ -445,7 +451,7 @@ def run(args) -> int:
             mission=mission, backend=args.backend, origin=home, signing_key=key,
             altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
             decision_delay_s=args.inject_decision_delay, link_key=lkey, gcs=args.gcs, setpoint=args.setpoint,
-            neighbour_timeout_s=timeout,
+            neighbour_timeout_s=timeout, velocity_lead_s=args.velocity_lead,
             observers=[view.observe] if view is not None else ())))
     except (VehicleError, LinkError, GcsForwardError) as exc:
         raise CliError(str(exc)) from None
