@@ -88,9 +88,11 @@ class AgentConfig:
     #: "accel", "velocity" (v + a·lead) or "auto": the flavour's (``Flavour.auto_setpoint``:
     #: velocity on ArduPilot, acceleration on PX4; docs/safety.md)
     setpoint: str = "auto"
-    velocity_lead_s: float = 0.5        #: lead of a velocity setpoint without feed-forward (ArduPilot:
-    #: WPNAV_ACCEL / PSC_JERK_XY = 1 / PSC_VELXY_P at its defaults, so its shaping and its velocity
-    #: loop ask for about the policy's acceleration)
+    #: lead of a velocity setpoint without feed-forward (ArduPilot): ArduCopter's shaping asks for
+    #: ``v_err / (WPNAV_ACCEL / PSC_JERK_XY)``, 0.5 s at its defaults, so 0.5 asks for about the
+    #: policy's acceleration and 0.3 for about 0.6 of it, which formed where 0.5 did not
+    #: (docs/autopilots.md)
+    velocity_lead_s: float = 0.3
 
     def __post_init__(self):
         if self.setpoint not in SETPOINTS:
@@ -297,7 +299,7 @@ class Agent:
         if kind == "auto":
             fl = self.vehicle.flavour
             kind = fl.auto_setpoint if fl is not None else "accel"
-            if not hasattr(self.vehicle, "send_velocity"):
+            if getattr(self.vehicle, "send_velocity", None) is None:
                 kind = "accel"
         return kind
 

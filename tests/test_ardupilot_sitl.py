@@ -1,12 +1,11 @@
 """``consdecaf fly`` against real ArduCopter SITL (``$ARDUPILOT_SITL``, skipped where absent): five
-instances with default parameters (ARMING_CHECK 0 aside) over TCP 5760 + 10·I, the bundled policy.
+or six instances with default parameters (ARMING_CHECK 0 aside) over TCP 5760 + 10·I.
 
 ArduCopter streams nothing until asked (the bridge sends SET_MESSAGE_INTERVAL), reports lat/lon 0
-before its EKF has a position, and every instance is system id 1 on its own link. This checks the
-machinery — connect, GUIDED, arm, take off, the policy's setpoints, the fence, land — for
-acceleration and velocity setpoints (type_mask 3135 and 3527), not the formation: ArduCopter shapes
-acceleration targets much more slowly than the training model (docs/autopilots.md has what each
-formed)."""
+before its EKF has a position, and every instance is system id 1 on its own link. The first test
+checks the machinery — connect, GUIDED, arm, take off, the policy's setpoints, the fence, land — for
+acceleration and velocity setpoints (type_mask 3135 and 3527); the second, the formation: formed,
+re-formed after a drop-out, no collision (docs/autopilots.md, docs/results/ardupilot_sitl)."""
 
 from __future__ import annotations
 
@@ -54,21 +53,23 @@ def test_fly_real_arducopter_sitl_over_tcp(tmp_path, setpoint):
 
 
 @pytest.mark.slow
-def test_arducopter_sitl_swarm_forms_and_reforms_after_a_drop_out(tmp_path):
-    """Five real ArduCopter SITL copters with default parameters (ARMING_CHECK 0 aside) form, lose
-    one drone at 20 s, re-form with four, and no two come closer than ``delta_safe``. What flies
-    them is the classical controller (map flooding, min-sum matching, PD, the guard; no learning)
-    on velocity setpoints, which ``--setpoint auto`` picks for ArduPilot; the bundled student
-    covers 5 to 8 drones, so it could not fly the four left. SITL runs at half speed (its own
-    ``--speedup 0.5``, the bridge told so): the controllers' deadline failsafe holds drones whose
-    telemetry comes whole periods late, which on a loaded 2-core machine ended a full-speed flight
-    (docs/results/ardupilot_sitl)."""
-    sitl = ArduCopterSitl(tmp_path, 5, speedup=0.5).start()
+@pytest.mark.parametrize("policy,instances,drop_s", [("classical", 5, 20), ("bundled", 6, 30)])
+def test_arducopter_sitl_swarm_forms_and_reforms_after_a_drop_out(tmp_path, policy, instances, drop_s):
+    """Real ArduCopter SITL copters with default parameters (ARMING_CHECK 0 aside) form, lose one
+    drone, re-form without it, and no two come closer than ``delta_safe``, on the default
+    ``--setpoint auto`` (velocity setpoints with a 0.3 s lead on ArduPilot). Five copters flown by
+    the classical controller (map flooding, min-sum matching, PD, the guard; no learning) go down
+    to four at 20 s; the bundled student covers 5 to 8 drones, so it flies six down to five (the
+    learned network with the relayed rank, and the guard), at 30 s: it took 10-17 s to form. SITL
+    runs at half speed (its own ``--speedup 0.5``, the bridge told so): the controllers' deadline
+    failsafe holds drones whose telemetry comes whole periods late, which on a loaded 2-core
+    machine ended a full-speed flight (docs/results/ardupilot_sitl)."""
+    sitl = ArduCopterSitl(tmp_path, instances, speedup=0.5).start()
     out = tmp_path / "run"
     try:
-        r = consdecaf("fly", "--connect", ",".join(sitl.urls), "--policy", "classical", "--drop-every", 200,
-                      "--drop-floor", 4, "--speedup", 0.5, "--connect-timeout", 120, "--out", out, "--quiet",
-                      "--no-plot", timeout=900)
+        r = consdecaf("fly", "--connect", ",".join(sitl.urls), "--policy", policy, "--drop-every", 10 * drop_s,
+                      "--drop-floor", instances - 1, "--speedup", 0.5, "--connect-timeout", 120, "--out", out,
+                      "--quiet", "--no-plot", timeout=900)
     finally:
         sitl.stop()
     assert r.returncode == 0, r.stderr + r.stdout
@@ -78,8 +79,8 @@ def test_arducopter_sitl_swarm_forms_and_reforms_after_a_drop_out(tmp_path):
     assert summary["flavour"] == "ardupilot" and summary["setpoint"] == "velocity"
     assert summary["failsafes"] == []
     assert summary["time_to_form_s"] is not None                      # formed before the drop-out
-    assert [(d["reason"], d["alive_after"]) for d in summary["dropouts"]] == [("dropped", 4)]
-    assert summary["dropouts"][0]["recovery_s"] is not None           # re-formed with the four left
+    assert [(d["reason"], d["alive_after"]) for d in summary["dropouts"]] == [("dropped", instances - 1)]
+    assert summary["dropouts"][0]["recovery_s"] is not None           # re-formed without it
     assert summary["formed"] and summary["final_hd_m"] < summary["mission"]["formed_tol_m"]
     assert summary["collisions"] == 0
     assert summary["min_separation_m"] >= summary["mission"]["delta_safe_m"]

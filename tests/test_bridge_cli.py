@@ -64,6 +64,11 @@ def test_neighbour_timeout_must_be_positive(tmp_path):
         _one_line_error(consdecaf(*command, "--neighbour-timeout", 0), "--neighbour-timeout must be > 0")
 
 
+def test_velocity_lead_must_be_positive(tmp_path):
+    for command in (("fly",), ("agent", "--id", 0, "--connect", "udpin:0.0.0.0:1")):
+        _one_line_error(consdecaf(*command, "--velocity-lead", 0), "--velocity-lead must be > 0")
+
+
 def test_fly_negative_origin_parses(tmp_path):
     """``--origin -35.36,...`` (ArduPilot SITL's Canberra home) is a value, not an unknown option:
     the run gets as far as waiting for the vehicle."""

@@ -95,7 +95,7 @@ def test_every_sample_is_answered_and_decisions_come_once_a_period():
     assert agent.state == POLICY and agent.decisions == 10 and agent.late == 0
 
 
-@pytest.mark.parametrize("flavour, lead", [(flavours.PX4, 0.1), (flavours.ARDUPILOT, 0.5)])
+@pytest.mark.parametrize("flavour, lead", [(flavours.PX4, 0.1), (flavours.ARDUPILOT, 0.3)])
 def test_velocity_setpoints_lead_the_acceleration_and_repeat_unchanged(flavour, lead):
     """The velocity the decision's acceleration reaches after the lead (PX4: one period, with the
     acceleration as feed-forward; ArduPilot: velocity_lead_s), repeated as it was between decisions:
@@ -114,6 +114,26 @@ def test_velocity_setpoints_lead_the_acceleration_and_repeat_unchanged(flavour, 
     assert all(r[2:] == first[2:] for r in repeats)                 # repeated, not recomputed
     with pytest.raises(ValueError, match="setpoint must be one of"):
         AgentConfig(setpoint="position")
+
+
+@pytest.mark.parametrize("flavour, expected", [(flavours.PX4, "accel"), (flavours.ARDUPILOT, "velocity")])
+def test_auto_setpoints_are_velocities_on_ardupilot_and_accelerations_on_px4(flavour, expected):
+    """The default, ``setpoint="auto"``: ArduCopter shapes acceleration targets through its jerk
+    limit and formed only on velocities (docs/autopilots.md); a backend that cannot send velocity
+    setpoints (MAVSDK's) gets accelerations."""
+    def go(velocity_backend=True):
+        agent, v = _agent(AgentConfig(), flavour)
+        if not velocity_backend:
+            v.send_velocity = None
+        agent.engage(1.0)
+        for k in range(30, 36):
+            v.sample(round(k / 30, 3))
+        return agent, v
+    agent, v = _run(go)
+    assert agent.config.setpoint == "auto" and agent.setpoint == expected
+    assert {s[0] for s in v.sent} == {expected}
+    agent, v = _run(lambda: go(velocity_backend=False))
+    assert agent.setpoint == "accel" and {s[0] for s in v.sent} == {"accel"}
 
 
 def test_late_decisions_brake_and_a_run_of_them_holds_the_vehicle():

@@ -85,9 +85,9 @@ def add_vehicle_arguments(p) -> None:
                    help="what each decision is sent as: the acceleration, or the velocity it reaches, which a "
                         "stalled controller's vehicle holds instead of speeding up; auto (default): velocity on "
                         "ArduPilot, acceleration on PX4 (docs/safety.md)")
-    p.add_argument("--velocity-lead", type=float, default=0.5, metavar="S",
-                   help="ArduPilot velocity setpoints send v + a·S (default 0.5 = WPNAV_ACCEL / PSC_JERK_XY at "
-                        "ArduCopter's defaults, so its shaping asks for about the acceleration a)")
+    p.add_argument("--velocity-lead", type=float, default=0.3, metavar="S",
+                   help="ArduPilot velocity setpoints send v + a·S (default 0.3: ArduCopter's shaping then asks for "
+                        "about 0.6·a, 0.5 for about a; 0.3 formed where 0.5 did not, docs/autopilots.md)")
     p.add_argument("--guard", type=float, default=0.4, metavar="M",
                    help="separation guard between policy and autopilot (consdecaf.safety): keep M metres to "
                         "every neighbour heard on the link; 0 flies the raw policy (default 0.4)")
