@@ -26,11 +26,10 @@ ours student_accel_6to5 6 $S --setpoint accel
 ours student_accel_5 5 --setpoint accel --drop-every 0 --max-time 20
 ours student_velocity_L0.5_5 5 --setpoint velocity --velocity-lead 0.5 --drop-every 0 --max-time 20
 ours student_auto_5 5 --drop-every 0 --max-time 20
-for name in student_accel_5:"5 --setpoint accel --drop-every 0 --max-time 20" \
-            student_velocity_L0.5_6to5:"6 $S --setpoint velocity --velocity-lead 0.5" \
-            student_accel_6to5:"6 $S --setpoint accel"; do
-  PSC_JERK_XY=0 bash $R/fly_ours.sh ${name#*:} $runs/ours_unshaped_${name%%:*} 2>/dev/null || true
-done
+unshaped() { name=$1; shift; PSC_JERK_XY=0 bash $R/fly_ours.sh "$1" $runs/ours_unshaped_$name "${@:2}"; }
+unshaped student_accel_5 5 --setpoint accel --drop-every 0 --max-time 20
+unshaped student_velocity_L0.5_6to5 6 $S --setpoint velocity --velocity-lead 0.5
+unshaped student_accel_6to5 6 $S --setpoint accel
 fly() { python -m consdecaf.cli fly --speedup 5 --no-plot --quiet --base-port 31580 --client-port 31540 "$@" > /dev/null || true; }
 for s in 0 1; do   # the default mission, 8 -> 5
   fly --seed $s --autopilot px4 --out $runs/default_px4_student_auto_s$s
