@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pymavlink.dialects.v20 import common as mavlink
+
 GRAVITY = 9.8  # m/s², as in [GPD]
 
 
@@ -125,3 +127,21 @@ def ardupilot_defaults() -> dict:
                  "RTL_CONE_ANG", "RTL_MIN_DIST", "RTL_LAND_DELAY"):
         params.pop(name)
     return params
+
+
+# Integer parameters and their MAVLink types (every other one is REAL32), as each autopilot
+# reports them: PX4's PARAM_DEFINE_INT32 (GF_ACTION), ArduCopter's AP_Int8/16/32 (read from
+# ArduCopter 4.7-dev SITL's PARAM_VALUE). On the wire PX4 puts an integer's bytes into the float
+# field (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE), ArduPilot casts it to float
+# (PARAM_ENCODE_C_CAST); ``sitl_sim.mavlink.commands`` does each.
+INT8, INT16, INT32 = mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_INT32
+PX4_INT_PARAMS = {"GF_ACTION": INT32}
+ARDUPILOT_INT_PARAMS = {"DISARM_DELAY": INT8, "LAND_SPEED": INT16, "FENCE_ENABLE": INT8, "FENCE_TYPE": INT8,
+                        "FENCE_ACTION": INT8, "RTL_ALT": INT32, "RTL_CLIMB_MIN": INT16, "RTL_LOIT_TIME": INT32}
+INT_RANGE = {INT8: (-2 ** 7, 2 ** 7 - 1), INT16: (-2 ** 15, 2 ** 15 - 1), INT32: (-2 ** 31, 2 ** 31 - 1)}
+
+
+def int_params(autopilot: str) -> dict:
+    """``{name: MAV_PARAM_TYPE}`` of the flavour's integer parameters."""
+    return ARDUPILOT_INT_PARAMS if autopilot == "ardupilot" else PX4_INT_PARAMS
+

@@ -382,3 +382,38 @@ def test_mavproxy_wp_load_list_auto_and_rtl(tmp_path):
     finally:
         console.close()
         sim.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_mavsdk_reads_and_sets_integer_parameters(autopilot):
+    """MAVSDK decodes a parameter by its type and the autopilot's encoding: ArduPilot's RTL
+    altitude is the integer RTL_ALT in cm (MAVSDK's action plugin refused a REAL32 one with
+    PARAMETER_ERROR), PX4's GF_ACTION an INT32 sent bytewise."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
+
+    sim = start_sim(1, speedup=4, autopilot=autopilot)
+    name, default, new = ("FENCE_ACTION", 1, 2) if autopilot == "ardupilot" else ("GF_ACTION", 2, 3)
+
+    async def go():
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(config) as mavsdk:
+            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{sim.client_base}")
+            drone = await mavsdk.first_autopilot(timeout_s=10)
+            param = ParamAsync(drone)
+            assert await param.get_param_int(name) == default
+            await param.set_param_int(name, new)
+            assert sim.params[name] == new
+            if autopilot == "ardupilot":
+                action = ActionAsync(drone)
+                assert await action.get_return_to_launch_altitude() == 15.0
+                await action.set_return_to_launch_altitude(20.0)
+                assert sim.params["RTL_ALT"] == 2000.0
+                assert await param.get_param_float("GUID_TIMEOUT") == 3.0
+
+    try:
+        asyncio.run(asyncio.wait_for(go(), 120))
+    finally:
+        sim.stop()

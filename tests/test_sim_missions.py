@@ -442,6 +442,55 @@ def test_every_parameter_request_is_answered(stepped):
     assert c.recv("PARAM_VALUE", lambda v: v.param_id == "RTL_RETURN_ALT", within=1.0).param_value == 60.0
 
 
+def test_integer_parameters_travel_as_each_autopilot_encodes_them(stepped):
+    """Integer parameters have their own MAVLink type, as on the real autopilots: PX4 puts the
+    integer's bytes into PARAM_VALUE's float field (PARAM_ENCODE_BYTEWISE), ArduPilot the value
+    cast to float (PARAM_ENCODE_C_CAST); AUTOPILOT_VERSION says which. A PARAM_SET with the
+    integer type is read the same way; one with REAL32 (pymavlink scripts, MAVProxy) as the number."""
+    import struct
+
+    def as_int(value):
+        return struct.unpack("<i", struct.pack("<f", value))[0]
+
+    def as_float(number):
+        return struct.unpack("<f", struct.pack("<i", number))[0]
+
+    def value(c, name):
+        c.drain()
+        c.m.mav.param_request_read_send(1, 1, name.encode(), -1)
+        return c.recv("PARAM_VALUE", lambda v: v.param_id == name, within=1.0)
+
+    def capabilities(c):
+        c.drain()
+        c.m.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                  mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+        return c.recv("AUTOPILOT_VERSION", within=1.0).capabilities
+
+    px4 = stepped()
+    gf = value(px4, "GF_ACTION")
+    assert gf.param_type == mavlink.MAV_PARAM_TYPE_INT32 and as_int(gf.param_value) == 2
+    assert value(px4, "MIS_TAKEOFF_ALT").param_type == mavlink.MAV_PARAM_TYPE_REAL32
+    assert capabilities(px4) & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    px4.m.mav.param_set_send(1, 1, b"GF_ACTION", as_float(3), mavlink.MAV_PARAM_TYPE_INT32)
+    echo = px4.recv("PARAM_VALUE", lambda v: v.param_id == "GF_ACTION", within=1.0)
+    assert as_int(echo.param_value) == 3 and px4.sim.params["GF_ACTION"] == 3
+    px4.m.mav.param_set_send(1, 1, b"GF_ACTION", 5.0, mavlink.MAV_PARAM_TYPE_REAL32)
+    assert px4.recv("PARAM_VALUE", lambda v: v.param_id == "GF_ACTION", within=1.0) is not None
+    assert px4.sim.params["GF_ACTION"] == 5
+
+    ap = stepped(autopilot="ardupilot")
+    rtl = value(ap, "RTL_ALT")
+    assert rtl.param_type == mavlink.MAV_PARAM_TYPE_INT32 and rtl.param_value == 1500.0
+    assert value(ap, "FENCE_ACTION").param_type == mavlink.MAV_PARAM_TYPE_INT8
+    assert value(ap, "GUID_TIMEOUT").param_type == mavlink.MAV_PARAM_TYPE_REAL32
+    assert capabilities(ap) & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    ap.m.mav.param_set_send(1, 1, b"RTL_ALT", 2000.0, mavlink.MAV_PARAM_TYPE_INT32)
+    assert ap.recv("PARAM_VALUE", lambda v: v.param_id == "RTL_ALT", within=1.0).param_value == 2000.0
+    ap.m.mav.param_set_send(1, 1, b"FENCE_ACTION", 300.0, mavlink.MAV_PARAM_TYPE_INT8)   # beyond an int8
+    assert ap.recv("PARAM_ERROR", within=1.0).error == mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE
+    assert ap.sim.params["FENCE_ACTION"] == 1.0
+
+
 def test_statustext_on_mode_changes_and_failsafes(stepped):
     c = stepped()
     c.take_off(2.0)

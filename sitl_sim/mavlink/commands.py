@@ -10,12 +10,14 @@ answered: PARAM_VALUE, or PARAM_ERROR for a name or index the vehicle does not h
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from .. import frames
 from .. import modes as M
+from ..params import INT_RANGE, int_params
 from .mission import GLOBAL_FRAMES, MissionProtocol, RELATIVE_FRAMES
 from .telemetry import build, Snapshot
 
@@ -200,11 +202,35 @@ class CommandHandler:
             self.sim.lockstep.on_setpoint(i, msg.time_boot_ms * 1e-3, self.sim.time)
 
     # -- parameters --------------------------------------------------------------------------------
+    def _param_type(self, name: str) -> int:
+        return int_params(self.sim.flavour).get(name, mavlink.MAV_PARAM_TYPE_REAL32)
+
     def _param_value(self, i: int, name: str) -> None:
+        """PARAM_VALUE with the parameter's own type; an integer as the flavour encodes it: PX4
+        its bytes in the float field, ArduPilot the value cast to float (``sitl_sim.params``)."""
         names = list(self.sim.params)
+        kind, value = self._param_type(name), float(self.sim.params[name])
+        if kind != mavlink.MAV_PARAM_TYPE_REAL32 and self.sim.flavour == "px4":
+            value = struct.unpack("<f", struct.pack("<i", int(value)))[0]
         self.sim.endpoints[i].send(mavlink.MAVLink_param_value_message(
-            name.encode(), float(self.sim.params[name]), mavlink.MAV_PARAM_TYPE_REAL32,
-            len(names), names.index(name)))
+            name.encode(), value, kind, len(names), names.index(name)))
+
+    def _decoded(self, name: str, msg) -> float | None:
+        """The value a PARAM_SET carries for ``name``, or None if it is out of the parameter's
+        range. An integer type from a client on PX4 means bytewise encoding; a REAL32 one (what
+        pymavlink scripts and MAVProxy send) is taken as the number it is, rounded for integers."""
+        kind = self._param_type(name)
+        value = msg.param_value
+        if self.sim.flavour == "px4" and msg.param_type in INT_RANGE:
+            value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+        if not (math.isfinite(value) and abs(value) < 1e6):
+            return None
+        if kind in INT_RANGE:
+            lo, hi = INT_RANGE[kind]
+            value = float(round(value))
+            if not lo <= value <= hi:
+                return None
+        return float(value)
 
     def _param_error(self, i: int, msg, name: str, index: int, error: int) -> None:
         self.sim.endpoints[i].send(mavlink.MAVLink_param_error_message(
@@ -232,8 +258,9 @@ class CommandHandler:
         if name not in self.sim.params:
             self._param_error(i, msg, name, -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
             return
-        if math.isfinite(msg.param_value) and abs(msg.param_value) < 1e6:
-            self.sim.set_param(name, float(msg.param_value))
+        value = self._decoded(name, msg)
+        if value is not None:
+            self.sim.set_param(name, value)
         else:   # ArduPilot's answer to NaN/inf; then the value it keeps, as a client waiting for one wants
             self._param_error(i, msg, name, -1, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
         self._param_value(i, name)

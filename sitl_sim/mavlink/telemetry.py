@@ -221,7 +221,7 @@ def _mission_current(sim, s, i):
 
 
 # Only what works (docs/sim.md): mission protocol with MISSION_ITEM_INT and legacy MISSION_ITEM for
-# plans, fences and rally points, COMMAND_INT, float parameters, local-NED setpoints, MAVLink 2.
+# plans, fences and rally points, COMMAND_INT, typed parameters, local-NED setpoints, MAVLink 2.
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
@@ -230,7 +230,9 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_
 
 
 def _autopilot_version(sim, s, i):
-    caps = CAPABILITIES
+    # how integer parameters travel in PARAM_VALUE's float field (sitl_sim.params)
+    caps = CAPABILITIES | (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST if sim.flavour == "ardupilot"
+                           else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
     version = (1 << 24) | (15 << 16) | (0 << 8) | 255   # 1.15.0 release, PX4 style
     return mavlink.MAVLink_autopilot_version_message(
         caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1000 + i, [0] * 18)
