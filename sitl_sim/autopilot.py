@@ -33,7 +33,7 @@ class Autopilot:
     """Autopilots of ``n`` drones whose homes are ``homes`` (N, 3), ENU world metres."""
 
     def __init__(self, homes: np.ndarray, quad: QuadParams, params: dict, flavour: str,
-                 motor_pos, spin, battery_mah: float | None = None):
+                 motor_pos, spin, battery_mah: float | None = None, ekf_delay_s: float = 0.0):
         n = len(homes)
         self.n = n
         self.quad = quad
@@ -67,6 +67,8 @@ class Autopilot:
         self.idle_rpm = 0.35 * quad.hover_rpm
         self.rest_z = quad.collision_height / 2.0
         self.time = 0.0
+        #: vehicle seconds after boot before the position estimate exists (``position_ok``)
+        self.ekf_delay_s = float(ekf_delay_s)
         self.landing = np.zeros(n, bool)          # descending to land (LAND, or a mission's or RTL's landing)
         self.fence_breached = np.zeros(n, bool)   # outside the autopilot's own fence now
         self.fence_breaches = np.zeros(n, int)    # how often it acted
@@ -123,11 +125,18 @@ class Autopilot:
         self.enter(i, mode, pos, custom_mode)
         return R.MAV_RESULT_ACCEPTED
 
+    def position_ok(self) -> bool:
+        """The estimator has a position (ArduCopter: its EKF origin is set and it uses the GPS)."""
+        return self.time >= self.ekf_delay_s
+
     def arm(self, i: int, pos: np.ndarray) -> int:
         if self.armed[i]:
             return R.MAV_RESULT_ACCEPTED
         if self.dead[i] or not self.landed[i]:
             return R.MAV_RESULT_DENIED
+        if not self.position_ok():   # ArduCopter's mandatory check, ARMING_CHECK 0 or not
+            self.events.append((i, "Arm: Need Position Estimate", R.MAV_SEVERITY_CRITICAL))
+            return R.MAV_RESULT_FAILED
         if self.mode[i] == M.OFFBOARD and not self.ardupilot and \
                 self.time - self.last_sp[i] > self.params["COM_OF_LOSS_T"]:
             return R.MAV_RESULT_DENIED

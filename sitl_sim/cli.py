@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 
@@ -82,6 +83,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
                         help="wall seconds a controller may stay silent in lockstep before its vehicle takes the "
                              "offboard-loss failsafe (default 1)")
+    parser.add_argument("--ekf-delay", type=float, default=None, metavar="S",
+                        help="vehicle seconds after boot before a drone has a position estimate: lat/lon 0 "
+                             "and arming refused until then (default: 2 for ardupilot, 0 for px4; real "
+                             "ArduCopter SITL takes about 39)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--status-period", type=float, default=1.0,
                         help="seconds between status lines (0 = none)")
@@ -102,13 +107,15 @@ def make_simulator(args):
             raise UsageError("--signing-key must be hex digits (64 of them, a 32-byte secret)")
         if len(key) != 32:
             raise UsageError(f"--signing-key must be 32 bytes (64 hex digits), got {len(key)} bytes")
+    if args.ekf_delay is not None and not (math.isfinite(args.ekf_delay) and args.ekf_delay >= 0):
+        raise UsageError(f"--ekf-delay must be >= 0 vehicle seconds, got {args.ekf_delay:g}")
     kwargs = dict(num_drones=args.drones, speedup=args.speedup, autopilot=args.autopilot,
                   vehicle_base=args.base_port, client_base=args.client_port,
                   client_host=args.client_host, bind_host=args.bind_host, gcs_port=args.gcs_port,
                   homes=args.homes, home_spacing=args.home_spacing, signing_key=args.signing_key,
                   allow_unsigned=args.allow_unsigned, battery_mah=args.battery_capacity,
                   gps_noise=args.gps_noise, kills=args.kill, seed=args.seed, tcp_base=args.tcp,
-                  lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout)
+                  lockstep=args.lockstep, lockstep_timeout=args.lockstep_timeout, ekf_delay_s=args.ekf_delay)
     if args.tcp is not None and not 0 < args.tcp <= 65535 - 10 * (args.drones - 1):
         raise UsageError(f"--tcp {args.tcp}: the ports BASE+10*i of {args.drones} drones must lie in 1..65535")
     if args.origin is not None:

@@ -34,6 +34,14 @@ from .params import CF2X, QuadParams, ardupilot_defaults, px4_defaults
 from .physics import PhysicsOptions, QuadPhysics
 
 
+#: vehicle seconds after boot before the estimator has a position, per flavour (``ekf_delay_s``).
+#: ArduCopter SITL (the 2025-07 fixture in ../shared/ardupilot-sitl) reports lat/lon 0 for about
+#: 11 s and refuses to arm ("Arm: Need Position Estimate") until its EKF uses the GPS, about 39 s
+#: after boot; 2 s here keeps that behaviour without making every flight wait. PX4's flavour
+#: has its position at once.
+EKF_DELAY_S = {"px4": 0.0, "ardupilot": 2.0}
+
+
 def grid_homes(n: int, spacing: float = 1.0) -> np.ndarray:
     """Homes (n, 3) on a square grid centred at the origin, ``spacing`` metres apart, row by row
     from south-west to north-east (drone i at column i % cols, row i // cols)."""
@@ -84,7 +92,7 @@ class Simulator:
                  control_rate: float = 60.0, io_rate: float = 60.0,
                  physics_options: PhysicsOptions | None = None, quad: QuadParams = CF2X,
                  params: dict | None = None, tcp_base: int | None = None, lockstep: bool = False,
-                 lockstep_timeout: float = 1.0):
+                 lockstep_timeout: float = 1.0, ekf_delay_s: float | None = None):
         if num_drones < 1:
             raise ValueError("num_drones must be at least 1")
         if speedup < 0 or not math.isfinite(speedup):
@@ -113,8 +121,12 @@ class Simulator:
         self.physics = QuadPhysics(homes, quad, physics_rate, physics_options)
         self.substeps = max(1, int(round(physics_rate / control_rate)))
         self.io_every = max(1, int(round(control_rate / io_rate)))
+        if ekf_delay_s is None:
+            ekf_delay_s = EKF_DELAY_S[autopilot]
+        if not (math.isfinite(ekf_delay_s) and ekf_delay_s >= 0):
+            raise ValueError(f"ekf_delay_s must be a finite number >= 0, got {ekf_delay_s}")
         self.autopilot = Autopilot(homes, quad, self.params, autopilot, self.physics.motor_pos,
-                                   self.physics.spin)
+                                   self.physics.spin, ekf_delay_s=ekf_delay_s)
         self.streams = Streams(self, num_drones)
         self.commands = CommandHandler(self)
         self.missions = self.commands.missions       # plans and transfers (sitl_sim.mavlink.mission)

@@ -491,6 +491,26 @@ def test_integer_parameters_travel_as_each_autopilot_encodes_them(stepped):
     assert ap.sim.params["FENCE_ACTION"] == 1.0
 
 
+def test_ardupilot_refuses_to_arm_before_its_ekf_has_a_position(stepped):
+    """As ArduCopter SITL after boot: lat/lon 0 and no 3D fix, GUIDED accepted, arming FAILED
+    with "Arm: Need Position Estimate" (CRITICAL) until the estimator has a position."""
+    c = stepped(autopilot="ardupilot", ekf_delay_s=3.0)
+    gpi = c.recv("GLOBAL_POSITION_INT", within=1.0)
+    assert (gpi.lat, gpi.lon) == (0, 0)
+    assert c.recv("GPS_RAW_INT", within=1.0).fix_type == mavlink.GPS_FIX_TYPE_NO_FIX
+    assert c.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4) == mavlink.MAV_RESULT_ACCEPTED   # GUIDED
+    assert c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_FAILED
+    text = c.recv("STATUSTEXT", within=1.0)
+    assert text.text == "Arm: Need Position Estimate" and text.severity == mavlink.MAV_SEVERITY_CRITICAL
+    c.step(3.0)
+    c.drain()
+    gpi = c.recv("GLOBAL_POSITION_INT", within=1.0)
+    assert gpi.lat != 0 and gpi.lon != 0
+    assert c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+    with pytest.raises(ValueError, match="ekf_delay_s"):
+        Simulator(num_drones=1, speedup=0, ekf_delay_s=-1.0)
+
+
 def test_statustext_on_mode_changes_and_failsafes(stepped):
     c = stepped()
     c.take_off(2.0)

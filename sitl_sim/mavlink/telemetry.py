@@ -168,11 +168,16 @@ def _local_position(sim, s, i):
 
 
 def _global_position(sim, s, i):
+    if not sim.autopilot.position_ok():   # as ArduCopter before its EKF has a position: lat/lon 0
+        return mavlink.MAVLink_global_position_int_message(s.time_boot_ms, 0, 0, *s.gpi[i][2:])
     return mavlink.MAVLink_global_position_int_message(s.time_boot_ms, *s.gpi[i])
 
 
 def _gps_raw(sim, s, i):
     g, (vel, cog) = s.gpi[i], s.gps[i]
+    if not sim.autopilot.position_ok():
+        return mavlink.MAVLink_gps_raw_int_message(s.time_usec, mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
+                                                   9999, 9999, 0, 0, 0)
     return mavlink.MAVLink_gps_raw_int_message(s.time_usec, mavlink.GPS_FIX_TYPE_3D_FIX, g[0], g[1], g[2],
                                                80, 120, vel, cog, 12)
 
