@@ -23,12 +23,13 @@ MISSION, FENCE, RALLY = 0, 1, 2
 class Stepped:
     """A simulator that runs only while the test waits for something, and one pymavlink client."""
 
-    def __init__(self, autopilot="px4", **kw):
+    def __init__(self, autopilot="px4", booted=True, **kw):
         vb, cb = free_port_bases(1)
         self.sim = Simulator(num_drones=1, speedup=0, autopilot=autopilot, vehicle_base=vb, client_base=cb,
                              bind_host="127.0.0.1", **kw)
         self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{cb}", source_system=255)
-        self.sim.run_for(0.2)
+        # booted: past the ArduPilot flavour's estimator start (ekf_delay_s), so it can arm
+        self.sim.run_for(max(0.2, self.sim.autopilot.ekf_delay_s) if booted else 0.2)
         assert self.m.wait_heartbeat(timeout=5) is not None
         self.origin = self.sim.origin
 
@@ -494,7 +495,7 @@ def test_integer_parameters_travel_as_each_autopilot_encodes_them(stepped):
 def test_ardupilot_refuses_to_arm_before_its_ekf_has_a_position(stepped):
     """As ArduCopter SITL after boot: lat/lon 0 and no 3D fix, GUIDED accepted, arming FAILED
     with "Arm: Need Position Estimate" (CRITICAL) until the estimator has a position."""
-    c = stepped(autopilot="ardupilot", ekf_delay_s=3.0)
+    c = stepped(autopilot="ardupilot", ekf_delay_s=3.0, booted=False)
     gpi = c.recv("GLOBAL_POSITION_INT", within=1.0)
     assert (gpi.lat, gpi.lon) == (0, 0)
     assert c.recv("GPS_RAW_INT", within=1.0).fix_type == mavlink.GPS_FIX_TYPE_NO_FIX
