@@ -66,6 +66,7 @@ def _velocity_after(autopilot, jerk, seconds=0.3):
         ap, pos = sim.autopilot, sim.physics.pos
         if autopilot == "ardupilot":
             ap.set_mode(0, ap.modes.encode(OFFBOARD), pos)
+            sim.run_for(ap.ekf_delay_s)            # no arming before its estimator has a position
         assert ap.arm(0, pos) == mavlink.MAV_RESULT_ACCEPTED
         assert ap.takeoff(0, 2.0, pos) == mavlink.MAV_RESULT_ACCEPTED
         sim.run_for(6.0)
