@@ -25,6 +25,13 @@ position-hold acceleration, which keeps OFFBOARD/GUIDED fed (> 2 Hz) and the veh
 Every other telemetry sample is answered too, by repeating the last setpoint with the new
 sample's time stamp: a lockstep simulator (``sitl_sim.lockstep``) waits for exactly that.
 
+In lockstep the whole flight is stepped, ground phase included: the controller answers from its
+first sample to the disarm after landing, and every command (GUIDED, arm, take-off, OFFBOARD,
+hold, land, disarm) goes out at a sample chosen from telemetry (``_hold_at``): that sample's
+answer waits until the command is acknowledged, so the simulator, waiting for the answer, takes
+the command at that instant. Against a free-running vehicle the ground phase is paced in wall
+time, with retries, and streaming starts at the formation altitude.
+
 Failsafes (docs/safety.md), checked on every sample:
 
 * deadline: a decision that comes a whole period late (the transport hands over only the newest
@@ -101,7 +108,7 @@ class Agent:
         self.id = drone_id
         self.vehicle, self.link, self.policy, self.config, self.log = vehicle, endpoint, policy, config, log
         self.state = HOLD
-        self.streaming = False
+        self.streaming = config.lockstep   # lockstep: answer from the first sample (module docstring)
         self.next_t = -math.inf
         self.seq = 0
         self.hold_xy = None
@@ -125,13 +132,62 @@ class Agent:
         self.engaged_t = math.nan
         self._repeat = None                   # the last setpoint, to answer samples in between
         self.last_message = None              # the last message sent (repeated while braking)
+        self.airborne_t: float | None = None  # vehicle time the ground phase ended (OFFBOARD/GUIDED)
+        self.stopped_t = math.nan             # vehicle time the controller stopped deciding
+        self._first_t: float | None = None    # vehicle time of the first sample answered
+        self._waiters: list = []              # (cond, future): samples to hold, first come first
+        self._held = False                    # a sample is held: its answer waits (``_hold_at``)
+        self._ground = None                   # lockstep: the sample the ground phase starts at
+        self._land_sample = None              # lockstep: the sample the landing starts at
         endpoint.clock = lambda: self.vehicle.telemetry.time_s
         vehicle.position_listeners.append(self._on_position)
 
     # -- the decision ---------------------------------------------------------------------------------
     def _on_position(self, tel) -> None:
-        if not self.streaming or self.state == STOPPED:
+        self._held = False   # (a new sample while one was held: the vehicle did not wait for it)
+        for k, (cond, fut) in enumerate(self._waiters):
+            if fut.done():
+                continue
+            try:
+                due = cond(tel)
+            except Exception as exc:  # a condition must never kill the controller
+                fut.set_exception(exc)
+                continue
+            if due:
+                del self._waiters[k]
+                fut.set_result(tel.time_s)
+                self._held = True
+                return
+        self._waiters = [w for w in self._waiters if not w[1].done()]
+        self._answer(tel)
+
+    def _hold_at(self, cond) -> asyncio.Future:
+        """Lockstep: the first sample at which ``cond(tel)`` holds is not answered; the future
+        gets its vehicle time, and the answer waits until the coroutine awaiting it calls
+        :meth:`_release` (or waits again). What it commands meanwhile reaches a lockstep
+        simulator at that sample's instant: it waits for the answer. One sample is held at a time,
+        the earliest registered waiter first."""
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append((cond, fut))
+        return fut
+
+    def _release(self) -> None:
+        """Answer the held sample (if one is): the vehicle may go on."""
+        if self._held:
+            self._held = False
+            self._answer(self.vehicle.telemetry)
+
+    def _answer(self, tel) -> None:
+        if not self.streaming:
             return
+        if self.state == STOPPED:
+            # lockstep: keep answering (the brake, or the last hold) until the disarm; the
+            # vehicle flies its own mode meanwhile (hold, land), which ignores the setpoint
+            if self.config.lockstep and self._repeat is not None:
+                self._repeat()
+            return
+        if self._first_t is None:
+            self._first_t = tel.time_s
         dt = self.config.dt
         try:
             if self._supervise(tel):
@@ -145,7 +201,8 @@ class Agent:
         skipped = 0
         if math.isfinite(self.next_t) and tel.time_s - self.next_t >= dt:
             skipped = int((tel.time_s - self.next_t) // dt)     # skipped whole periods
-            self.missed += skipped
+            if self.state == POLICY:
+                self.missed += skipped
         self.next_t = (self.next_t + dt) if tel.time_s - self.next_t < dt else tel.time_s + dt
         late = self.state == POLICY and skipped > 0
         if self.state == POLICY:
@@ -221,15 +278,20 @@ class Agent:
         self.event("failsafe", reason=reason, **fields)
         self.release(f"failsafe:{reason}")
         if command_hold:
-            asyncio.ensure_future(self._hold_mode())
+            at = self._hold_at(lambda t, after=tel.time_s: t.time_s > after) if self.config.lockstep else None
+            asyncio.ensure_future(self._hold_mode(at))
 
-    async def _hold_mode(self) -> None:
+    async def _hold_mode(self, at=None) -> None:
         fl = self.vehicle.flavour
         try:
+            if at is not None:   # lockstep: at the next sample
+                await at
             await self.vehicle.hold()
             self.event("hold_mode", mode=fl.mode_name(fl.custom_mode(fl.hold)))
         except VehicleError as exc:
             self.event("hold_mode_failed", error=str(exc))
+        finally:
+            self._release()
 
     def _decide(self, tel) -> None:
         cfg = self.config
@@ -314,32 +376,44 @@ class Agent:
             self.log.event(self.vehicle.telemetry.time_s, name, **fields)
 
     async def connect(self, timeout: float) -> None:
+        if self.config.lockstep:   # the ground phase starts at the first sample after the first answer
+            self._ground = self._hold_at(lambda tel: self._first_t is not None and tel.time_s > self._first_t)
         await self.vehicle.open()
         await self.vehicle.wait_ready(timeout)
         self.event("connected", flavour=self.vehicle.flavour.name, sysid=self.vehicle.sysid,
                    backend=self.vehicle.backend)
 
     async def take_off(self, timeout: float) -> None:
-        """Arm, climb to the formation altitude, stream hold setpoints, enter OFFBOARD/GUIDED."""
-        v, fl = self.vehicle, self.vehicle.flavour
+        """Arm, climb to the formation altitude, stream hold setpoints, enter OFFBOARD/GUIDED.
+        In lockstep every step at a sample (module docstring), streaming from the first."""
+        v, fl, cfg = self.vehicle, self.vehicle.flavour, self.config
         deadline = time.perf_counter() + timeout
-        if fl.guided_before_arm:
-            await self._until_accepted(v.start_offboard, deadline)
-        await self._until_accepted(v.arm, deadline)
-        self.event("armed")
-        await v.takeoff(self.config.altitude)
-        self.event("takeoff")
-        await self._wait(lambda: v.telemetry.rel_alt >= self.config.altitude - 0.15, timeout, "reach altitude")
-        self.streaming = True   # hold setpoints first: PX4 accepts OFFBOARD only while they stream
-        await asyncio.sleep(3 * self.config.dt / self.config.speedup + 0.05)
-        if not fl.is_offboard(v.telemetry.custom_mode):
-            await v.start_offboard()
-        self.event("offboard", mode=fl.offboard_label)
+        try:
+            if cfg.lockstep:
+                await asyncio.wait_for(asyncio.shield(self._ground), timeout)
+            if fl.guided_before_arm:
+                await self._until_accepted(v.start_offboard, deadline)
+            await self._until_accepted(v.arm, deadline)
+            self.event("armed")
+            await v.takeoff(cfg.altitude)
+            self.event("takeoff")
+            await self._wait(lambda: v.telemetry.rel_alt >= cfg.altitude - 0.15, timeout, "reach altitude")
+            self.hold_xy = None   # hold where the climb ended
+            if not cfg.lockstep:
+                self.streaming = True   # hold setpoints first: PX4 accepts OFFBOARD only while they stream
+                await asyncio.sleep(3 * cfg.dt / cfg.speedup + 0.05)
+            if not fl.is_offboard(v.telemetry.custom_mode):
+                await v.start_offboard()
+            self.event("offboard", mode=fl.offboard_label)
+            self.airborne_t = v.telemetry.time_s
+        finally:
+            self._release()
 
     async def _until_accepted(self, call, deadline: float) -> None:
-        """``call()``, again every wall second while the vehicle refuses it, until ``deadline``:
+        """``call()``, again every second while the vehicle refuses it, until ``deadline`` (wall):
         an autopilot just booted refuses GUIDED and arming until its estimator is ready (real
-        ArduCopter SITL: about 30 s, "PreArm: Need Position Estimate"). The last refusal after."""
+        ArduCopter SITL: about 30 s, "PreArm: Need Position Estimate"). The last refusal after.
+        The second is the vehicle's in lockstep, the wall clock's otherwise."""
         waiting = False
         while True:
             try:
@@ -350,7 +424,12 @@ class Agent:
                 if not waiting:
                     self.event("waiting", reason=str(exc))
                     waiting = True
-                await asyncio.sleep(1.0)
+                if self.config.lockstep:
+                    again = self.vehicle.telemetry.time_s + 1.0
+                    await self._wait(lambda: self.vehicle.telemetry.time_s >= again,
+                                     max(0.0, deadline - time.perf_counter()), "be accepted")
+                else:
+                    await asyncio.sleep(1.0)
 
     def engage(self, at: float | None = None) -> None:
         """The policy takes over at vehicle time ``at`` (default: the next sample). One time for
@@ -365,12 +444,15 @@ class Agent:
         """Stop deciding (drop-out, lost, a failsafe, end of mission). A controller that was
         streaming setpoints ends with a brake: whatever comes next (a landing, the autopilot's
         offboard-loss failsafe for a drone whose telemetry was lost), the vehicle must not fly
-        on the last decision meanwhile."""
+        on the last decision meanwhile. (In lockstep the brake answers the samples until the
+        disarm.)"""
         if self.state != STOPPED:
             if self.streaming:
-                self.vehicle.send_brake(self.config.altitude)
+                self._repeat = lambda: self.vehicle.send_brake(self.config.altitude)
+                self._repeat()
             self.state = STOPPED
             self.stop_reason = reason
+            self.stopped_t = self.vehicle.telemetry.time_s
             self.event("stopped", reason=reason)
 
     def hold(self) -> None:
@@ -379,36 +461,65 @@ class Agent:
             self.state = HOLD
             self.hold_xy = None
 
+    def schedule_land(self, after: float) -> None:
+        """Lockstep: :meth:`land` starts at the first sample after vehicle time ``after`` (called
+        at a sample, so the instant does not depend on when the landing coroutine runs)."""
+        if self.config.lockstep and self._land_sample is None:
+            self._land_sample = self._hold_at(lambda tel: tel.time_s > after)
+
     async def land(self, timeout: float) -> bool:
-        """Land and disarm; True when the vehicle reported being on the ground."""
+        """Land and disarm; True when the vehicle reported being on the ground. In lockstep
+        from the sample :meth:`schedule_land` chose (or the next), answering until the disarm."""
         v = self.vehicle
-        self.state = STOPPED
         try:
-            await v.land()
-        except VehicleError:
-            return False
-        self.event("land")
-        try:
-            await self._wait(lambda: v.telemetry.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
-                             or not v.telemetry.armed, timeout, "land")
-        except VehicleError:
-            return False
-        if v.telemetry.armed:
+            if self.config.lockstep:
+                self.schedule_land(-math.inf)
+                await asyncio.wait_for(asyncio.shield(self._land_sample), timeout)
+            self.state = STOPPED
             try:
-                await v.disarm()
+                await v.land()
             except VehicleError:
-                pass
-        self.event("landed")
-        return True
+                return False
+            self.event("land")
+            try:
+                await self._wait(lambda: v.telemetry.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+                                 or not v.telemetry.armed, timeout, "land")
+            except VehicleError:
+                return False
+            if v.telemetry.armed:
+                try:
+                    await v.disarm()
+                except VehicleError:
+                    pass
+            self.streaming = False   # disarmed: out of a lockstep simulator's gate
+            self.event("landed")
+            return True
+        except asyncio.TimeoutError:
+            return False
+        finally:
+            self._release()
 
     async def _wait(self, cond, timeout: float, what: str) -> None:
+        """Until ``cond()`` holds; in lockstep at the first sample where it does, which is held
+        (``_hold_at``) for what the caller commands next."""
         deadline = time.perf_counter() + timeout
-        while not cond():
-            if self.lost():
-                raise VehicleError(f"drone {self.id}: telemetry lost while waiting to {what}")
-            if time.perf_counter() > deadline:
-                raise VehicleError(f"drone {self.id}: did not {what} within {timeout:g} s")
-            await asyncio.sleep(0.02)
+        at = None
+        if self.config.lockstep:
+            self._release()
+            at = self._hold_at(lambda tel: cond())
+        try:
+            while not (at.done() if at is not None else cond()):
+                if self.lost():
+                    raise VehicleError(f"drone {self.id}: telemetry lost while waiting to {what}")
+                if time.perf_counter() > deadline:
+                    raise VehicleError(f"drone {self.id}: did not {what} within {timeout:g} s")
+                if at is not None:
+                    await asyncio.wait([at], timeout=0.02)
+                else:
+                    await asyncio.sleep(0.02)
+        finally:
+            if at is not None and not at.done():
+                at.cancel()
 
     def close(self) -> None:
         self.vehicle.close()

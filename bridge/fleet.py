@@ -71,8 +71,18 @@ class Fleet:
         self._landing: dict[int, asyncio.Task] = {}
         #: ``fn(fleet, status)`` after every recorded sample (the live view); must return quickly
         self.observers: list = []
+        # In lockstep (and with every drone here) the hand-over is decided at a sample as well
+        # (``_on_ground_sample``): a flight is then a function of its seed, ground phase included.
+        self._stepped = cfg.lockstep and roll_call is None
+        self._flying = False
+        self._handed_over = asyncio.Event()
+        self._done = asyncio.Event()
+        self._error: BaseException | None = None
 
     async def run(self) -> dict:
+        listeners = [(a.vehicle.position_listeners, lambda tel: self._on_telemetry()) for a in self.agents]
+        for lst, f in listeners:   # after each controller's own: a vehicle's sample is answered first
+            lst.append(f)
         try:
             await self._connect()
             await self._take_off()
@@ -92,6 +102,8 @@ class Fleet:
         else:
             await self._land_all()
         finally:
+            for lst, f in listeners:
+                lst.remove(f)
             for a in self.agents:
                 a.release("end")
                 a.close()
@@ -139,19 +151,39 @@ class Fleet:
             self._pending_drop = None
         if reason == "dropped" or reason.startswith("failsafe"):
             # a drone that stopped publishing is invisible to the others: take it out of their way
+            agent.schedule_land(agent.stopped_t)
             self._landing[k] = asyncio.ensure_future(self._land_one(agent))
         # A lost drone stays in ``airborne``: if its telemetry comes back (a reboot, a radio
         # outage), it is landed then (see ``_land_returned``) instead of being left hovering.
 
-    async def _fly(self) -> None:
-        """Formation flight. Sampling, drop-outs and the end are decided on telemetry, at vehicle
-        times (``_on_sample``), so a flight in lockstep is the same however busy the machine is;
-        this loop only watches for drones whose telemetry stopped in wall time."""
+    def _on_telemetry(self) -> None:
+        """After every drone's telemetry sample: the hand-over, then the formation flight."""
+        try:
+            if self._flying:
+                self._on_sample()
+            elif self._stepped:
+                self._on_ground_sample()
+        except Exception as exc:   # surfaces in _fly, not in a datagram callback
+            self._error = exc
+            self._done.set()
+
+    def _on_ground_sample(self) -> None:
+        """Lockstep: hand over at the first sample every drone has reported after the last of
+        them entered OFFBOARD/GUIDED (its controller's ``airborne_t``, set while that sample
+        was held, so before any later sample came), with every position of that instant."""
+        ready = [a.airborne_t for a in self.agents]
+        if any(r is None for r in ready):
+            return
+        times = {a.vehicle.telemetry.time_s for a in self.agents}
+        if len(times) == 1 and (t := times.pop()) > max(ready):
+            self._hand_over(t)
+
+    def _hand_over(self, t: float) -> None:
+        """Every controller flies the policy from ``t + settle_s``; sampling starts there."""
         m = self.mission
         self.in_swarm[:] = True
-        t_start = self._now()
         # one hand-over instant for every controller, after a second of hold to settle the climb
-        self.t0 = round(t_start + self.mission.settle_s, 3)
+        self.t0 = round(t + m.settle_s, 3)
         positions = self._positions()
         self.fence = self.fence_spec(positions[:, :2], self.agents[0].config.destination) \
             if callable(self.fence_spec) else self.fence_spec
@@ -167,40 +199,45 @@ class Fleet:
         self._next_drop = m.drop_every if drops_possible else None
         self._next_sample = self.t0
         self._held_since = None
-        self._done = asyncio.Event()
-        self._error: BaseException | None = None
-        listeners = [(a.vehicle.position_listeners, lambda tel: self._sample_safely()) for a in self.agents]
-        for lst, f in listeners:
-            lst.append(f)
-        try:
-            while not self._done.is_set():
+        self._flying = True
+        self._handed_over.set()
+
+    async def _fly(self) -> None:
+        """Formation flight. The hand-over, sampling, drop-outs and the end are decided on
+        telemetry, at vehicle times (``_on_ground_sample``, ``_on_sample``), so a flight in
+        lockstep is the same however busy the machine is; this loop only watches for drones
+        whose telemetry stopped in wall time."""
+        if self._stepped:
+            while not self._handed_over.is_set():
                 try:
-                    await asyncio.wait_for(self._done.wait(), 0.5 * self.dt / self.speedup)
+                    await asyncio.wait_for(self._handed_over.wait(), 0.5)
                 except asyncio.TimeoutError:
                     pass
                 if self._error is not None:
                     raise self._error
-                for k, a in enumerate(self.agents):
-                    if self.in_swarm[k] and a.lost():
-                        self._remove(k, self._now() if self.in_swarm.sum() > 1 else self._next_sample, "lost")
-                self._land_returned()
-                if self.in_swarm.sum() == 0:
-                    if any(a.failsafe for a in self.agents):
-                        self.outcome = "failsafe"
-                        return   # every drone is held (and landed): the flight ends, safely
-                    if all(a.stop_reason == "dropped" for a in self.agents):
-                        return   # every drone left as scheduled (an agent process's own drone)
-                    raise VehicleError("every drone was lost")
-        finally:
-            for lst, f in listeners:
-                lst.remove(f)
-
-    def _sample_safely(self) -> None:
-        try:
-            self._on_sample()
-        except Exception as exc:   # surfaces in _fly, not in a datagram callback
-            self._error = exc
-            self._done.set()
+                if any(a.lost() for a in self.agents):
+                    raise VehicleError("telemetry lost before the hand-over")
+        else:
+            self.in_swarm[:] = True
+            self._hand_over(self._now())
+        while not self._done.is_set():
+            try:
+                await asyncio.wait_for(self._done.wait(), 0.5 * self.dt / self.speedup)
+            except asyncio.TimeoutError:
+                pass
+            if self._error is not None:
+                raise self._error
+            for k, a in enumerate(self.agents):
+                if self.in_swarm[k] and a.lost():
+                    self._remove(k, self._now() if self.in_swarm.sum() > 1 else self._next_sample, "lost")
+            self._land_returned()
+            if self.in_swarm.sum() == 0:
+                if any(a.failsafe for a in self.agents):
+                    self.outcome = "failsafe"
+                    return   # every drone is held (and landed): the flight ends, safely
+                if all(a.stop_reason == "dropped" for a in self.agents):
+                    return   # every drone left as scheduled (an agent process's own drone)
+                raise VehicleError("every drone was lost")
 
     def _on_sample(self) -> None:
         """Called on every drone's telemetry: once all drones in the swarm have reported the next
@@ -252,6 +289,9 @@ class Fleet:
         self._held_since = (self._held_since if self._held_since is not None else t) if good else None
         if (done_dropping and self._held_since is not None and t - self._held_since >= m.hold_s) \
                 or t - self.t0 >= self._max_time:
+            for k in swarm:   # hold now, land at the next sample (lockstep: that very instant)
+                self.agents[k].hold()
+                self.agents[k].schedule_land(t)
             self._done.set()
 
     def _land_returned(self) -> None:

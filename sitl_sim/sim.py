@@ -257,6 +257,8 @@ class Simulator:
     def receive(self, timeout: float = 0.0) -> bool:
         """Handle what arrived (waiting up to ``timeout`` s for something); True if anything did."""
         events = self._poller.poll(timeout)
+        if events and self.lockstep is not None and self.lockstep.first_heard is None:
+            self.lockstep.first_heard = time.monotonic()
         for fd, _ in events:
             i = self._by_fd[fd]
             e = self.endpoints[i]
@@ -310,13 +312,35 @@ class Simulator:
 
     def _owing(self) -> np.ndarray:
         ap = self.autopilot
-        flying = (ap.mode != TAKEOFF) & ~ap.landing
-        return self.lockstep.owing(self.alive(), ap.armed & ~ap.dead, flying)
+        return self.lockstep.owing(self.alive(), ap.armed & ~ap.dead, self.time)
+
+    def await_start(self) -> None:
+        """Lockstep: hold the clock until every vehicle has answered its first telemetry, sent
+        again every 0.1 wall s meanwhile (a client that opens its port later still gets it), or
+        until the timeout after the first client message (``sitl_sim.lockstep``)."""
+        ls, resend = self.lockstep, 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            with self.lock:
+                if ls.ready(now):
+                    break
+                if now >= resend:   # the same instant again: the schedule after it is unchanged
+                    resend = now + 0.1
+                    self.streams.next_due[:] = 0.0
+                    self.streams.tick(self.time, self.endpoints, self.alive())
+                    for e in self.endpoints:
+                        e.flush()
+            if self._poller.poll(0.01):
+                with self.lock:
+                    self.receive()
+        ls.started = True
 
     def await_answers(self) -> None:
         """Lockstep: handle incoming messages until every gated vehicle has answered its newest
         telemetry; a vehicle still silent after the timeout takes its offboard-loss failsafe."""
         ls = self.lockstep
+        if not ls.started:
+            self.await_start()
         with self.lock:
             owing = self._owing()
         if not len(owing):

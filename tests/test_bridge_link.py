@@ -48,9 +48,9 @@ async def _exchange(link, positions, rounds=3, wait=0.05):
     eps = [link.endpoint(i) for i in range(len(positions))]
     for ep in eps:
         await ep.start()
-    for _ in range(rounds):
+    for k in range(rounds):   # one instant per round: the hub ranges by where a receiver was before
         for i, ep in enumerate(eps):
-            ep.publish(packet(i, *positions[i]))
+            ep.publish(packet(i, *positions[i], t=float(k)))
         await asyncio.sleep(wait)
     heard = [{p.sender for p, _ in ep.neighbours(1e9)} for ep in eps]
     for ep in eps:
@@ -69,14 +69,14 @@ def test_local_link_latency_and_loss():
     async def main():
         link = make_link("local", ChannelModel(range_m=10, latency_s=0.2, time_scale=1.0))
         a, b = link.endpoint(0), link.endpoint(1)
-        b.publish(packet(1, 1, 0))          # b announces its position
+        b.publish(packet(1, 1, 0, t=-0.1))  # b announces its position
         a.publish(packet(0, 0, 0))
         assert b.neighbours(1e9) == []      # not yet: 0.2 s latency
         await asyncio.sleep(0.3)
         assert [p.sender for p, _ in b.neighbours(1e9)] == [0]
         lossy = make_link("local", ChannelModel(range_m=10, loss=1.0))
         c, d = lossy.endpoint(0), lossy.endpoint(1)
-        d.publish(packet(1, 1, 0))
+        d.publish(packet(1, 1, 0, t=-0.1))
         c.publish(packet(0, 0, 0))
         await asyncio.sleep(0.01)
         assert d.neighbours(1e9) == []
@@ -236,3 +236,28 @@ def test_bench_link_measures_both_links(tmp_path, capsys):
         assert r["packets"] >= 3 * 2 * 8   # each of 3 endpoints hears 2 others for >= 8 ticks
         assert 0.0 <= r["p50_ms"] <= r["p95_ms"] <= r["p99_ms"] and 0.0 <= r["late_fraction"] <= 1.0
     assert main(["bench", "link", "--drones", "1"]) == 2
+
+
+def test_local_link_does_not_depend_on_who_publishes_first_at_one_instant():
+    """Two drones decide at the same vehicle instant, in either order: each hears the other by where
+    it was before that instant, with the same draws of loss and jitter, and neighbours come by id."""
+    def run(order):
+        now = [0.0]
+        link = make_link("local", ChannelModel(range_m=3.0, loss=0.3, latency_s=0.05, jitter_s=0.02, seed=4))
+        eps = [link.endpoint(i) for i in range(3)]
+        for ep in eps:
+            ep.clock = lambda: now[0]
+        x = {0: 0.0, 1: 2.9, 2: 1.0}
+        heard = []
+        for k in range(40):
+            now[0] = 0.1 * k
+            for i in order:
+                x[i] += 0.01 * (i - 1)   # 0 and 1 drift apart across the range, 2 stays between
+                eps[i].publish(packet(i, x[i], 0.0, t=now[0]))
+            heard.append([[(p.sender, round(age, 9)) for p, age in ep.neighbours(0.25)] for ep in eps])
+        return heard
+
+    first = run([0, 1, 2])
+    assert first == run([2, 1, 0]) == run([1, 0, 2])
+    assert any(len(h[0]) == 2 for h in first) and any(len(h[0]) == 1 for h in first)   # 1 left 0's range
+    assert all([s for s, _ in n] == sorted(s for s, _ in n) for h in first for n in h)

@@ -206,7 +206,7 @@ def test_local_link_with_jitter_rejects_nothing_genuine():
     link = make_link("local", ChannelModel(range_m=10.0, latency_s=0.1, jitter_s=0.08, seed=3), key=KEY)
     a, b = link.endpoint(0), link.endpoint(1)
     b.clock = lambda: now[0]
-    b.publish(packet(1, 1.0, 0.0))
+    b.publish(packet(1, 1.0, 0.0, t=-0.01))   # b was there before a speaks
     order = []
     deliver = b.deliver
     b.deliver = lambda p, at=None: (order.append(p.time_s), deliver(p, at))

@@ -24,23 +24,36 @@ from bridge_helpers import free_udp_block
 
 def test_lockstep_owes_only_gated_vehicles_their_newest_sample():
     ls = Lockstep(3, timeout_s=0.5)
-    alive, armed, off = np.ones(3, bool), np.ones(3, bool), np.array([True, True, False])
+    alive, armed = np.ones(3, bool), np.array([False, True, True])
     ls.sent[:] = 1.0
-    assert list(ls.owing(alive, armed, off)) == []          # nobody answered yet: not gated
+    assert not ls.ready(now_wall=0.0)                              # nobody answered: the clock waits
+    assert list(ls.owing(alive, armed, 1.0)) == []                 # ... and nobody is gated yet
     ls.on_setpoint(0, 0.9, now=1.0)
     ls.on_setpoint(1, 1.0, now=1.0)
+    assert not ls.ready(now_wall=0.0)                              # 2 has not answered
     ls.on_setpoint(2, 0.5, now=1.0)
-    assert list(ls.owing(alive, armed, off)) == [0]          # 1 answered; 2 is landing
-    ls.on_setpoint(0, 5.0, now=1.0)                          # a stamp from the future answers nothing
-    assert list(ls.owing(alive, armed, off)) == [0]
-    ls.on_setpoint(0, 0.999, now=1.0)                        # within time_boot_ms resolution
-    assert list(ls.owing(alive, armed, off)) == []
+    assert ls.ready(now_wall=0.0)
+    assert list(ls.owing(alive, armed, 1.0)) == [0, 2]             # disarmed on the ground too
+    ls.on_setpoint(0, 5.0, now=1.0)                                # a stamp from the future answers nothing
+    assert list(ls.owing(alive, armed, 1.0)) == [0, 2]
+    ls.on_setpoint(0, 0.999, now=1.0)                              # within time_boot_ms resolution
+    assert list(ls.owing(alive, armed, 1.0)) == [2]
+    ls.sent[2] = 2.0
+    assert list(ls.owing(alive, np.array([False, True, False]), 2.0)) == []   # 2 disarmed: out of the gate
+    ls.on_setpoint(2, 2.0, now=2.0)                                # the answer of that very sample
+    assert list(ls.owing(alive, np.array([False, True, False]), 2.0)) == []
+    ls.sent[2] = 2.1
+    ls.on_setpoint(2, 2.033, now=2.1)                              # a later one: back in the gate
+    assert list(ls.owing(alive, np.array([False, True, False]), 2.1)) == [2]
     ls.sent[1] = 2.0
     ls.exclude(1)
-    assert list(ls.owing(alive, armed, off)) == [] and ls.timeouts[1] == 1
-    ls.on_mode(1)                                            # a commanded mode: back in the gate
+    assert 1 not in ls.owing(alive, armed, 2.0) and ls.timeouts[1] == 1
+    ls.on_mode(1)                                                  # a commanded mode: back in the gate
     ls.on_setpoint(1, 1.9, now=2.0)
-    assert list(ls.owing(alive, armed, off)) == [1]
+    assert 1 in ls.owing(alive, armed, 2.0)
+    late = Lockstep(2, timeout_s=0.5)
+    late.first_heard = 10.0                                        # a client spoke at wall 10 s
+    assert not late.ready(10.4) and late.ready(10.6)               # nobody answers: start after the timeout
     with pytest.raises(ValueError):
         Lockstep(1, timeout_s=0)
 

@@ -73,7 +73,9 @@ class Endpoint:
         """A packet that arrives ``delay_s`` seconds of this drone's clock from now (a link's
         latency in vehicle time): it is received, and appears in ``neighbours``, from then on,
         and strictly after ``not_before`` on this drone's clock."""
-        due = max(self.clock() + delay_s, math.nextafter(not_before, math.inf))
+        # from the later of now and the send instant: in lockstep a receiver that has not taken
+        # the sender's sample yet is one sample behind, and the arrival must not depend on that
+        due = max(max(self.clock(), not_before) + delay_s, math.nextafter(not_before, math.inf))
         heapq.heappush(self._held, (due, next(self._order), data, via))
 
     def receive(self, data: bytes, via: int | None, at: float | None = None) -> None:
@@ -103,7 +105,8 @@ class Endpoint:
 
     def neighbours(self, max_age_s: float) -> list[tuple[Packet, float]]:
         """``(packet, age_s)``: newest packet of every sender heard within the last ``max_age_s``
-        seconds of the receiver's clock, with how old its content is.
+        seconds of the receiver's clock, with how old its content is, by sender id (so the order
+        does not depend on which packet came first).
 
         The age is the time since the packet arrived plus how much later than the sender's
         fastest packet it was delivered: ``(now - arrival) + (arrival - stamp) - floor``, where
@@ -116,7 +119,7 @@ class Endpoint:
             due, _, data, via = heapq.heappop(self._held)
             self.receive(data, via, at=due)
         out = []
-        for sender, (p, t) in self._latest.items():
+        for sender, (p, t) in sorted(self._latest.items(), key=lambda item: item[0]):
             if now - t > max_age_s:
                 continue
             held = max(0.0, (t - p.time_s) - self._floor[sender][0])   # set by deliver with _latest

@@ -40,13 +40,15 @@ class ChannelModel:
         dx, dy = sender_xy[0] - receiver_xy[0], sender_xy[1] - receiver_xy[1]
         return dx * dx + dy * dy < self.range_m * self.range_m
 
-    def vehicle_delay(self) -> float | None:
-        """Vehicle seconds until one packet arrives at one receiver, or None if it is lost."""
-        if self.loss and self.rng.random() < self.loss:
+    def vehicle_delay(self, rng: random.Random | None = None) -> float | None:
+        """Vehicle seconds until one packet arrives at one receiver, or None if it is lost
+        (drawn from ``rng``, default the channel's own)."""
+        rng = rng or self.rng
+        if self.loss and rng.random() < self.loss:
             return None
         d = self.latency_s
         if self.jitter_s:
-            d = max(0.0, self.rng.gauss(d, self.jitter_s))
+            d = max(0.0, rng.gauss(d, self.jitter_s))
         return d
 
     def delay(self) -> float | None:
