@@ -486,12 +486,14 @@ class Agent:
                                  or not v.telemetry.armed, timeout, "land")
             except VehicleError:
                 return False
+            # stop answering first: a lockstep simulator lets the vehicle go at the disarm, and an
+            # answer to a sample after it would put it back in the gate
+            self.streaming = False
             if v.telemetry.armed:
                 try:
                     await v.disarm()
                 except VehicleError:
                     pass
-            self.streaming = False   # disarmed: out of a lockstep simulator's gate
             self.event("landed")
             return True
         except asyncio.TimeoutError:

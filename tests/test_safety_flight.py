@@ -1,7 +1,8 @@
 """Never fly away, end to end: real simulator processes, real MAVLink, a loaded CPU, a stalled
 controller process, a policy that flies straight out.
 
-* lockstep: the default mission flown on a quiet and on a loaded machine gives the same flight;
+* lockstep: the default mission flown on a quiet and on a loaded machine gives the same flight,
+  to float precision, from the ground to the ground;
 * free-running on a machine that cannot keep up: every drone whose decisions come late brakes and
   holds, and no drone ever leaves the fence (read back from the MAVLink logs; close approaches
   are not ruled out there, see docs/safety.md, "What is left");
@@ -47,10 +48,10 @@ def cpu_hog(processes: int = 2):
             h.wait()
 
 
-def _fly(tmp_path, name, *extra, timeout=420):
+def _fly(tmp_path, name, *extra, mission=MISSION, timeout=420):
     base, client = free_udp_block(8), free_udp_block(8)
     out = tmp_path / name
-    r = consdecaf("fly", *MISSION, "--speedup", 5, "--out", out, "--base-port", base, "--client-port", client,
+    r = consdecaf("fly", *mission, "--speedup", 5, "--out", out, "--base-port", base, "--client-port", client,
                   "--quiet", "--no-plot", *extra, timeout=timeout)
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
     return r, summary, out
@@ -66,21 +67,58 @@ def _outside(out: Path, fence: dict) -> float:
     return beyond_fence(_tracks(out), fence)
 
 
+#: what a flight's summary holds that is measured in wall time, not flown: left out of the comparison
+WALL_CLOCK = {"latency_p50_ms", "latency_p99_ms", "sim_lockstep"}
+
+
+def _same(a, b, where="summary", tol=1e-6):
+    """Assert two JSON values equal, numbers within ``tol``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert sorted(a) == sorted(b), f"{where}: keys {sorted(a)} != {sorted(b)}"
+        for k in a:
+            _same(a[k], b[k], f"{where}.{k}", tol)
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), f"{where}: {a} != {b}"
+        for k, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{where}[{k}]", tol)
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a is not None and b is not None and abs(a - b) <= tol, f"{where}: {a} != {b}"
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
 @pytest.mark.slow
 def test_lockstep_flight_is_the_same_on_a_loaded_machine(tmp_path):
-    r, quiet, _ = _fly(tmp_path, "quiet")
+    """The default mission (``consdecaf fly --speedup 5``: 8 drones, one dropped every 10 s down to
+    5) flown quiet and beside two CPU hogs with 20 ms added to every decision: in lockstep the
+    whole flight, ground phase included, is a function of its seed, so both give the same
+    summary and the same positions at every vehicle instant of every drone's MAVLink log."""
+    # patient: beside the hogs, on a machine already loaded, the bridge stalled once for 1.2 wall s
+    # and the default 1 s timeout held 7 drones; determinism holds while no timeout fires
+    patient = ("--lockstep-timeout", 5)
+    r, quiet, quiet_out = _fly(tmp_path, "quiet", *patient, mission=())
     assert r.returncode == 0, r.stderr + r.stdout
     with cpu_hog():
-        r, loaded, _ = _fly(tmp_path, "loaded", "--inject-decision-delay", 0.02)
+        r, loaded, loaded_out = _fly(tmp_path, "loaded", *patient, "--inject-decision-delay", 0.02, mission=(),
+                                     timeout=600)
     assert r.returncode == 0, r.stderr + r.stdout
     for s in (quiet, loaded):
-        assert s["lockstep"] and s["formed"] and s["collisions"] == 0
+        assert s["lockstep"] and s["formed"] and s["collisions"] == 0 and len(s["dropouts"]) == 3
         assert s["missed_deadlines"] == 0 and s["late_decisions_braked"] == 0 and not s["failsafes"]
-    # the same drop-outs at the same instants, the same outcome
-    assert [(d["t"], d["drone"]) for d in quiet["dropouts"]] == [(d["t"], d["drone"]) for d in loaded["dropouts"]]
-    assert abs(quiet["time_to_form_s"] - loaded["time_to_form_s"]) <= 1.0
-    assert abs(quiet["final_hd_m"] - loaded["final_hd_m"]) <= 0.1
-    assert quiet["arrived"] == loaded["arrived"]
+        assert s["sim_lockstep"]["timeouts"] == [0] * 8        # the simulator never gave up waiting
+    assert loaded["sim_lockstep"]["wait_wall_s"] > quiet["sim_lockstep"]["wait_wall_s"]   # it did wait
+    _same({k: v for k, v in quiet.items() if k not in WALL_CLOCK},
+          {k: v for k, v in loaded.items() if k not in WALL_CLOCK})
+    a, b = np.load(quiet_out / "trajectory.npz"), np.load(loaded_out / "trajectory.npz")
+    assert a["t"].shape == b["t"].shape and np.array_equal(a["alive"], b["alive"])
+    for key in ("t", "positions", "hd", "distance"):
+        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-6, err_msg=key)
+    flown = [np.linalg.norm(np.diff(x["positions"], axis=0), axis=2).sum(axis=0) for x in (a, b)]
+    np.testing.assert_allclose(*flown, rtol=0, atol=1e-6)   # distance flown per drone
+    for qa, lo in zip(_tracks(quiet_out), _tracks(loaded_out)):   # every reported position, ground to ground
+        assert sorted(qa) == sorted(lo) and len(qa) > 500
+        np.testing.assert_allclose(np.array([qa[t] for t in sorted(qa)]), np.array([lo[t] for t in sorted(lo)]),
+                                   rtol=0, atol=1e-6)
 
 
 @pytest.mark.slow
