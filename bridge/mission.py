@@ -66,13 +66,15 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
               observers=(), gcs: str | None = None, swarm: int = 0,
               roll_call_timeout_s: float = 60.0, setpoint: str = "accel",
-              neighbour_timeout_s: float = 0.5) -> tuple[dict, "Fleet"]:
+              neighbour_timeout_s: float = 0.5, lockstep_timeout_s: float = 1.0) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
     ``origin`` (a GeodeticOrigin) is the geodetic point of ENU (0, 0, 0); None: the first vehicle's
     home, from its first GLOBAL_POSITION_INT.
-    ``lockstep``: the vehicles wait for the controllers (``consdecaf sim --lockstep``);
+    ``lockstep``: the vehicles wait for the controllers (``consdecaf sim --lockstep``), for at most
+    ``lockstep_timeout_s`` wall s (the simulator's ``--lockstep-timeout``: a drone is lost only
+    after its telemetry stopped for longer);
     ``fence``: see :class:`bridge.fleet.Fleet`; ``notice(text)``: failsafe lines.
     ``link_key``: the swarm's link key (every packet signed and checked), None for an
     unauthenticated link. ``observers``: ``fn(fleet, status)`` after every recorded sample
@@ -94,6 +96,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     cfg.decision_delay_s = decision_delay_s
     cfg.setpoint = setpoint
     cfg.neighbour_timeout_s = neighbour_timeout_s
+    cfg.lockstep_timeout_s = lockstep_timeout_s
     env = policies[0].env_config
     channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
     mission = policy_mission(env, mission)

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.frames import GeodeticOrigin
 from bridge.vehicle import MavlinkVehicle
@@ -146,3 +147,107 @@ def test_lockstep_waits_for_a_silent_controller_then_holds_the_vehicle(setpoint)
     assert silent[-1][1] - t0 > 1.0, "after the timeout the simulator must run on"
     assert sim.lockstep.timeouts[0] == 1
     assert sim.autopilot.mode[0] == HOLD        # PX4's offboard-loss failsafe
+
+
+class GroundVehicle:
+    """The vehicle interface of the controller with its ground-phase commands, recording every
+    setpoint and command with the vehicle time it went out at (no MAVLink: the same over real
+    sockets is tests/test_safety_flight.py)."""
+
+    backend = "test"
+
+    def __init__(self):
+        from bridge import flavours
+        from bridge.vehicle import Telemetry
+
+        self.flavour = flavours.PX4
+        self.telemetry = Telemetry(custom_mode=self.flavour.custom_mode(self.flavour.hold),
+                                   landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND)
+        self.position_listeners, self.sent, self.sysid = [], [], 1
+
+    def _out(self, what):
+        self.sent.append((what, self.telemetry.time_s))
+
+    def send_acceleration(self, accel, altitude=None):
+        self._out("setpoint")
+
+    def send_brake(self, altitude=None):
+        self._out("setpoint")
+
+    async def _command(self, what):
+        await asyncio.sleep(0.001)   # the acknowledgement's round trip
+        self._out(what)
+
+    async def arm(self):
+        await self._command("arm")
+        self.telemetry.armed = True
+
+    async def takeoff(self, altitude):
+        await self._command("takeoff")
+
+    async def start_offboard(self):
+        await self._command("offboard")
+        self.telemetry.custom_mode = self.flavour.custom_mode(self.flavour.offboard)
+
+    async def land(self):
+        await self._command("land")
+
+    async def disarm(self):
+        await self._command("disarm")
+        self.telemetry.armed = False
+        return True
+
+    async def open(self):
+        pass
+
+    async def wait_ready(self, timeout):
+        pass
+
+
+def test_lockstep_ground_commands_go_out_at_a_sample_before_its_answer():
+    """In lockstep a controller answers from its first sample; arming and take-off go out at the
+    next sample, OFFBOARD at the first sample at the formation altitude, landing at the sample after
+    the one it was scheduled from, and the disarm at the first sample on the ground: each before
+    that sample's answer, whenever the coroutine that sends it gets to run."""
+    from bridge.agent import Agent, AgentConfig
+    from bridge.link.channel import ChannelModel
+    from bridge.link.local import LocalLink
+
+    async def main():
+        v = GroundVehicle()
+        agent = Agent(0, v, LocalLink(ChannelModel()).endpoint(0), None, AgentConfig(lockstep=True, speedup=5))
+        agent.lost = lambda: False
+        tel = v.telemetry
+        await agent.connect(5)
+
+        async def sample(t, z, answered=True):
+            tel.time_s, tel.position, tel.velocity, tel.rel_alt = t, np.array([0.0, 0.0, z]), np.zeros(3), z
+            for f in v.position_listeners:
+                f(tel)
+            while answered and (not v.sent or v.sent[-1] != ("setpoint", t)):   # a lockstep simulator waits
+                await asyncio.sleep(0.001)
+
+        takeoff = asyncio.ensure_future(agent.take_off(5))
+        await asyncio.sleep(0.01)                   # the coroutine may run late: nothing changes
+        for k in range(12):
+            await sample(round(k / 30, 3), min(2.0, 0.25 * k))
+        await takeoff
+        agent.schedule_land(0.4)                    # as the fleet does, at a sample
+        land = asyncio.ensure_future(agent.land(5))
+        tel.landed_state = mavlink.MAV_LANDED_STATE_IN_AIR
+        for k in range(12, 16):
+            await sample(round(k / 30, 3), 0.0)
+        tel.landed_state = mavlink.MAV_LANDED_STATE_ON_GROUND
+        await sample(round(16 / 30, 3), 0.0, answered=False)
+        assert await land
+        return v.sent
+
+    sent = asyncio.run(main())
+    commands = [(what, t) for what, t in sent if what != "setpoint"]
+    assert commands == [("arm", 0.033), ("takeoff", 0.033), ("offboard", 0.267), ("land", 0.433),
+                        ("disarm", 0.533)]
+    for what, t in commands[:-1]:   # each went out before its sample's one answer
+        answers = [k for k, s in enumerate(sent) if s == ("setpoint", t)]
+        assert len(answers) == 1 and sent.index((what, t)) < answers[0], (what, t)
+    assert ("setpoint", 0.533) not in sent   # disarmed: that sample is left unanswered
+    assert [t for what, t in sent if what == "setpoint"][0] == 0.0   # answered from the first sample

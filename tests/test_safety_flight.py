@@ -93,9 +93,10 @@ def test_lockstep_flight_is_the_same_on_a_loaded_machine(tmp_path):
     5) flown quiet and beside two CPU hogs with 20 ms added to every decision: in lockstep the
     whole flight, ground phase included, is a function of its seed, so both give the same
     summary and the same positions at every vehicle instant of every drone's MAVLink log."""
-    # patient: beside the hogs, on a machine already loaded, the bridge stalled once for 1.2 wall s
-    # and the default 1 s timeout held 7 drones; determinism holds while no timeout fires
-    patient = ("--lockstep-timeout", 5)
+    # patient: beside the hogs, on a machine at load 7-8 already, the bridge stalled for 1.2 and
+    # 2.5 wall s; the default 1 s timeout then held 7 drones, the 2 s telemetry timeout lost one.
+    # The flight is a function of its seed while no wall-clock timeout fires.
+    patient = ("--lockstep-timeout", 10)
     r, quiet, quiet_out = _fly(tmp_path, "quiet", *patient, mission=())
     assert r.returncode == 0, r.stderr + r.stdout
     with cpu_hog():

@@ -86,7 +86,7 @@ def run(args) -> int:
             signing_key=signing_key(args), altitude=args.altitude, ids=[args.id], lockstep=args.lockstep,
             fence=fence_from_args(args), notice=lambda text: print(f"agent {args.id}: {text}", flush=True),
             link_key=lkey, swarm=args.swarm, roll_call_timeout_s=args.swarm_timeout, setpoint=args.setpoint,
-            neighbour_timeout_s=timeout))
+            neighbour_timeout_s=timeout, lockstep_timeout_s=args.lockstep_timeout))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     a = fleet.agents[0]

@@ -445,7 +445,7 @@ def run(args) -> int:
             mission=mission, backend=args.backend, origin=home, signing_key=key,
             altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
             decision_delay_s=args.inject_decision_delay, link_key=lkey, gcs=args.gcs, setpoint=args.setpoint,
-            neighbour_timeout_s=timeout,
+            neighbour_timeout_s=timeout, lockstep_timeout_s=args.lockstep_timeout,
             observers=[view.observe] if view is not None else ())))
     except (VehicleError, LinkError, GcsForwardError) as exc:
         raise CliError(str(exc)) from None
