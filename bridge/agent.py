@@ -371,9 +371,10 @@ class Agent:
             timeout = max(timeout, cfg.lockstep_timeout_s + 1.0)
         return time.perf_counter() - tel.last_wall > timeout
 
-    def event(self, name: str, **fields) -> None:
+    def event(self, name: str, at: float | None = None, **fields) -> None:
+        """Log an event at vehicle time ``at`` (default: the newest sample's)."""
         if self.log is not None:
-            self.log.event(self.vehicle.telemetry.time_s, name, **fields)
+            self.log.event(self.vehicle.telemetry.time_s if at is None else at, name, **fields)
 
     async def connect(self, timeout: float) -> None:
         if self.config.lockstep:   # the ground phase starts at the first sample after the first answer
@@ -486,15 +487,17 @@ class Agent:
                                  or not v.telemetry.armed, timeout, "land")
             except VehicleError:
                 return False
-            # stop answering first: a lockstep simulator lets the vehicle go at the disarm, and an
-            # answer to a sample after it would put it back in the gate
+            # stop answering first: a lockstep simulator lets the vehicle go at the disarm (so the
+            # next sample may come before the acknowledgement), and an answer to a sample after
+            # it would put it back in the gate
             self.streaming = False
+            on_ground = v.telemetry.time_s
             if v.telemetry.armed:
                 try:
                     await v.disarm()
                 except VehicleError:
                     pass
-            self.event("landed")
+            self.event("landed", at=on_ground)
             return True
         except asyncio.TimeoutError:
             return False

@@ -27,6 +27,7 @@ import pytest
 from pymavlink import mavutil
 
 from bridge.fence import Fence
+from bridge.flightlog import read_log
 from bridge.frames import PX4_DEFAULT_ORIGIN, GeodeticOrigin
 from bridge.tracks import beyond_fence, closest_pair, longest_silence, track, tracks
 
@@ -108,18 +109,28 @@ def test_lockstep_flight_is_the_same_on_a_loaded_machine(tmp_path):
         assert s["missed_deadlines"] == 0 and s["late_decisions_braked"] == 0 and not s["failsafes"]
         assert s["sim_lockstep"]["timeouts"] == [0] * 8        # the simulator never gave up waiting
     assert loaded["sim_lockstep"]["wait_wall_s"] > quiet["sim_lockstep"]["wait_wall_s"]   # it did wait
-    _same({k: v for k, v in quiet.items() if k not in WALL_CLOCK},
-          {k: v for k, v in loaded.items() if k not in WALL_CLOCK})
-    a, b = np.load(quiet_out / "trajectory.npz"), np.load(loaded_out / "trajectory.npz")
-    assert a["t"].shape == b["t"].shape and np.array_equal(a["alive"], b["alive"])
+    _assert_same_flight(quiet, quiet_out, loaded, loaded_out)
+
+
+def _assert_same_flight(a: dict, a_out: Path, b: dict, b_out: Path) -> None:
+    """Two flights with summaries ``a``, ``b`` and folders ``a_out``, ``b_out`` are the same to
+    1e-6: summary, samples, distance flown, every position each drone reported until its disarm."""
+    _same({k: v for k, v in a.items() if k not in WALL_CLOCK}, {k: v for k, v in b.items() if k not in WALL_CLOCK})
+    x, y = np.load(a_out / "trajectory.npz"), np.load(b_out / "trajectory.npz")
+    assert x["t"].shape == y["t"].shape and np.array_equal(x["alive"], y["alive"])
     for key in ("t", "positions", "hd", "distance"):
-        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-6, err_msg=key)
-    flown = [np.linalg.norm(np.diff(x["positions"], axis=0), axis=2).sum(axis=0) for x in (a, b)]
+        np.testing.assert_allclose(x[key], y[key], rtol=0, atol=1e-6, err_msg=key)
+    flown = [np.linalg.norm(np.diff(z["positions"], axis=0), axis=2).sum(axis=0) for z in (x, y)]
     np.testing.assert_allclose(*flown, rtol=0, atol=1e-6)   # distance flown per drone
-    for qa, lo in zip(_tracks(quiet_out), _tracks(loaded_out)):   # every reported position, ground to ground
-        assert sorted(qa) == sorted(lo) and len(qa) > 500
-        np.testing.assert_allclose(np.array([qa[t] for t in sorted(qa)]), np.array([lo[t] for t in sorted(lo)]),
-                                   rtol=0, atol=1e-6)
+    # every reported position, from the first sample to the disarm (then the clock runs free)
+    for k, (ta, tb) in enumerate(zip(_tracks(a_out), _tracks(b_out))):
+        landed = [[e["t"] for e in read_log(out / f"drone{k}.jsonl") if e.get("event") == "landed"]
+                  for out in (a_out, b_out)]
+        assert landed[0] == landed[1] and len(landed[0]) == 1
+        until = [t for t in sorted(ta) if t <= 1000 * landed[0][0]]
+        assert until == [t for t in sorted(tb) if t <= 1000 * landed[0][0]] and len(until) > 500
+        np.testing.assert_allclose(np.array([ta[t] for t in until]), np.array([tb[t] for t in until]),
+                                   rtol=0, atol=1e-6, err_msg=f"drone {k}")
 
 
 @pytest.mark.slow
