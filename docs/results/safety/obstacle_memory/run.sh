@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Flown on branch silent-neighbours (git worktree add /tmp/sn 898c260, run there): main has no --obstacle-memory.
 # The separation guard keeps clear of a neighbour gone silent for --obstacle-memory (10 s) after
 # the policy stops counting it (docs/safety.md, "A neighbour gone silent"). A/B on the same machine
 # in the same hour: every case flown with --obstacle-memory 10 and 0 (0: forgotten with the policy
