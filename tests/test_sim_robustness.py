@@ -129,6 +129,9 @@ def test_ardupilot_flavour_guided_takeoff_velocity_timeout():
         m = client(sim)
         hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
         assert hb.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+        # as with ArduCopter, wait for a position estimate (lat/lon 0 until then) before arming
+        assert m.recv_match(type="GLOBAL_POSITION_INT", condition="GLOBAL_POSITION_INT.lat != 0",
+                            blocking=True, timeout=10) is not None
         m.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0)   # GUIDED
         assert ack_for(m, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED
         m.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
