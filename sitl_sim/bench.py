@@ -18,7 +18,7 @@ import time
 
 import pybullet as p
 
-from .testing import free_port_bases, ports_free
+from .testing import free_port_bases, ports_free, take_off
 
 READER = r"""
 import select, socket, sys
@@ -57,11 +57,7 @@ def _hovering(n: int, vehicle_base: int, client_base: int):
 
     sim = Simulator(num_drones=n, speedup=0, vehicle_base=vehicle_base, client_base=client_base,
                     client_host="127.0.0.1", bind_host="127.0.0.1")
-    ap, ph = sim.autopilot, sim.physics
-    for i in range(n):
-        ap.arm(i, ph.pos)
-        ap.takeoff(i, 2.0, ph.pos)
-    sim.run_for(4.0)
+    take_off(sim, 2.0, settle_s=4.0)
     return sim
 
 

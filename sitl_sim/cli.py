@@ -77,9 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-unsigned", action="store_true",
                         help="with --signing-key, still accept unsigned messages (e.g. for MAVSDK)")
     parser.add_argument("--lockstep", action="store_true",
-                        help="advance only when every controller flying in OFFBOARD/GUIDED has answered its newest "
-                             "GLOBAL_POSITION_INT (a setpoint stamped with its time_boot_ms); --speedup is then "
-                             "the most it runs")
+                        help="advance only when every controller has answered its vehicle's newest "
+                             "GLOBAL_POSITION_INT (a setpoint stamped with its time_boot_ms), from its first "
+                             "setpoint until the vehicle disarms; --speedup is then the most it runs")
     parser.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
                         help="wall seconds a controller may stay silent in lockstep before its vehicle takes the "
                              "offboard-loss failsafe (default 1)")

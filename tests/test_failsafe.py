@@ -9,7 +9,6 @@ import math
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
 
 from bridge import flavours
 from bridge.agent import POLICY, STOPPED, Agent, AgentConfig
@@ -236,6 +235,7 @@ def test_scheduled_release_happens_at_its_vehicle_time():
 def test_simulator_fence_from_the_autopilots_parameters(flavour):
     from sitl_sim.modes import HOLD, LAND, OFFBOARD
     from sitl_sim.sim import Simulator
+    from sitl_sim.testing import take_off
     from bridge_helpers import free_udp_block
 
     sim = Simulator(1, speedup=0, autopilot=flavour, vehicle_base=free_udp_block(1), client_base=free_udp_block(1))
@@ -250,12 +250,7 @@ def test_simulator_fence_from_the_autopilots_parameters(flavour):
             sim.set_param("FENCE_ACTION", 2.0)
             expected = LAND
         ap, pos = sim.autopilot, sim.physics.pos
-        if flavour == "ardupilot":
-            ap.set_mode(0, ap.modes.encode(OFFBOARD), pos)
-            sim.run_for(ap.ekf_delay_s)            # no arming before its estimator has a position
-        assert ap.arm(0, pos) == mavlink.MAV_RESULT_ACCEPTED
-        assert ap.takeoff(0, 2.0, pos) == mavlink.MAV_RESULT_ACCEPTED
-        sim.run_for(6.0)
+        take_off(sim)
         if flavour == "px4":
             ap.setpoint(0, (np.nan,) * 3, (1.0, 0.0, 0.0), (np.nan,) * 3, None)
             ap.set_mode(0, ap.modes.encode(OFFBOARD), pos)

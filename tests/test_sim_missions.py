@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl_sim import Simulator
 from sitl_sim import fence
 from sitl_sim.mavlink.mission import RETRIES
-from sitl_sim.testing import free_port_bases
+from sitl_sim.testing import free_port_bases, take_off
 
 MISSION, FENCE, RALLY = 0, 1, 2
 
@@ -106,12 +106,7 @@ class Stepped:
                                                         x, y, alt, mission_type)
 
     def take_off(self, alt=2.0):
-        ap, pos = self.sim.autopilot, self.sim.physics.pos
-        if ap.ardupilot:
-            ap.set_mode(0, ap.modes.encode(5), pos)       # GUIDED
-        assert ap.arm(0, pos) == mavlink.MAV_RESULT_ACCEPTED
-        assert ap.takeoff(0, alt, pos) == mavlink.MAV_RESULT_ACCEPTED
-        self.step(5.0)
+        take_off(self.sim, alt, settle_s=5.0)
 
 
 @pytest.fixture

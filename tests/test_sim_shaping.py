@@ -53,23 +53,18 @@ def test_sqrt_controller_is_linear_then_square_root():
 
 
 def _velocity_after(autopilot, jerk, seconds=0.3):
-    from pymavlink.dialects.v20 import common as mavlink
 
     from bridge_helpers import free_udp_block
     from sitl_sim.modes import OFFBOARD
     from sitl_sim.sim import Simulator
+    from sitl_sim.testing import take_off
 
     sim = Simulator(1, speedup=0, autopilot=autopilot, vehicle_base=free_udp_block(1), client_base=free_udp_block(1))
     try:
         if jerk is not None:
             sim.set_param("PSC_JERK_XY", jerk)
         ap, pos = sim.autopilot, sim.physics.pos
-        if autopilot == "ardupilot":
-            ap.set_mode(0, ap.modes.encode(OFFBOARD), pos)
-            sim.run_for(ap.ekf_delay_s)            # no arming before its estimator has a position
-        assert ap.arm(0, pos) == mavlink.MAV_RESULT_ACCEPTED
-        assert ap.takeoff(0, 2.0, pos) == mavlink.MAV_RESULT_ACCEPTED
-        sim.run_for(6.0)
+        take_off(sim)
         if autopilot == "px4":
             ap.setpoint(0, (np.nan,) * 3, (np.nan,) * 3, (0.0, 0.0, 0.0), None)
             ap.set_mode(0, ap.modes.encode(OFFBOARD), pos)
