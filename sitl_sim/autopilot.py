@@ -1,12 +1,13 @@
 """The autopilot of every drone, vectorized: mode state machine, land detector, battery, cascade.
 
 PX4 semantics (flavour ``px4``): arming only when landed; OFFBOARD accepted only while setpoints
-stream; no setpoint for ``COM_OF_LOSS_T`` in OFFBOARD → Hold; takeoff to ``MIS_TAKEOFF_ALT`` then
+(trajectory or attitude) stream; no setpoint for ``COM_OF_LOSS_T`` in OFFBOARD → Hold; POSCTL and
+ALTCTL fly MANUAL_CONTROL sticks (``sitl_sim.manual``); takeoff to ``MIS_TAKEOFF_ALT`` then
 Hold; land then auto-disarm after ``COM_DISARM_LAND``; disarm ``COM_DISARM_PRFLT`` after arming
 without takeoff; battery at ``BAT_LOW_THR`` → Land, empty → motors stop. AUTO.MISSION (only with
 a mission), AUTO.RTL and orbits are flown by ``sitl_sim.navigator``.
-ArduCopter semantics (flavour ``ardupilot``): GUIDED takes position, velocity and acceleration
-targets at any time; ``GUID_TIMEOUT`` without a velocity/acceleration target → stop and hold,
+ArduCopter semantics (flavour ``ardupilot``): GUIDED takes position, velocity, acceleration and
+attitude targets at any time; ``GUID_TIMEOUT`` without a velocity/acceleration/attitude target → stop and hold,
 still GUIDED; NAV_TAKEOFF in GUIDED with param7 = altitude above home.
 
 All positions here are ENU world coordinates; the MAVLink layer converts to and from NED.
@@ -20,7 +21,8 @@ from pymavlink import mavutil
 
 from . import fence
 from . import modes as M
-from .control import Cascade
+from .control import AttitudeTarget, Cascade
+from .manual import ManualControl
 from .navigator import Navigator
 from .params import QuadParams
 from .physics import START_YAW
@@ -52,8 +54,17 @@ class Autopilot:
         self.vel_sp = np.full((n, 3), np.nan)
         self.acc_sp = np.full((n, 3), np.nan)
         self.yaw_sp = np.full(n, START_YAW)    # as the drones spawn
+        self.yaw_rate = np.full(n, np.nan)     # ENU rad/s feed-forward (PX4 yawspeed), NaN = none
+        self.yaw_free = np.zeros(n, bool)      # the heading follows yaw_rate (no yaw setpoint)
         self.off_sp = np.full((n, 9), np.nan)  # last offboard setpoint (pos, vel, acc), kept in any mode
         self.off_yaw = np.full(n, np.nan)
+        self.off_yaw_rate = np.full(n, np.nan)
+        # The last SET_ATTITUDE_TARGET (sitl_sim.control.AttitudeTarget), flown in OFFBOARD/GUIDED
+        # while it is newer than the last position target (off_attitude).
+        self.att = AttitudeTarget.empty(n)
+        self.off_attitude = np.zeros(n, bool)
+        self.att_climb = np.full(n, np.nan)    # ArduCopter: the attitude target's climb rate (m/s)
+        self.manual = ManualControl(n, params)
         self.last_sp = np.full(n, -np.inf)     # sim time of the last valid setpoint
         self.sp_timed = np.zeros(n, bool)      # the active GUIDED target is velocity/acceleration
         self.takeoff_z = np.zeros(n)
@@ -90,11 +101,14 @@ class Autopilot:
             self.events.append((i, f"Flight mode {self.modes.labels[mode]}", R.MAV_SEVERITY_INFO))
         self.acc_sp[i] = NAN3
         self.vel_sp[i] = NAN3
+        self.yaw_rate[i] = np.nan
+        self.yaw_free[i] = False
         self.sp_timed[i] = False
         self.landing[i] = mode == M.LAND
         self.cascade.position.speed_xy[i] = np.inf
-        if mode in (M.HOLD, M.POSCTL):
+        if mode in (M.HOLD, M.POSCTL, M.ALTCTL):
             self.pos_sp[i] = pos[i]
+            self.manual.reset(i)
         elif mode == M.LAND:
             self.pos_sp[i] = (pos[i, 0], pos[i, 1], np.nan)
             self.vel_sp[i] = (np.nan, np.nan, -self.land_speed())
@@ -149,8 +163,9 @@ class Autopilot:
         self.flew[i] = False
         self.low_battery_acted[i] = False
         self.cascade.position.vel_int[i] = 0.0
-        if self.mode[i] in (M.HOLD, M.POSCTL):
+        if self.mode[i] in (M.HOLD, M.POSCTL, M.ALTCTL):
             self.pos_sp[i] = pos[i]
+            self.manual.reset(i)
         self.nav.on_arm(i)
         return R.MAV_RESULT_ACCEPTED
 
@@ -217,25 +232,70 @@ class Autopilot:
         self.nav.orbit(i, pos, centre, z, radius, speed, yaw_mode, radians)
         return R.MAV_RESULT_ACCEPTED
 
-    def setpoint(self, i: int, pos, vel, acc, yaw) -> bool:
-        """Offboard/guided target, ENU world (NaN = not set). False if rejected as invalid."""
+    def setpoint(self, i: int, pos, vel, acc, yaw, yaw_rate: float | None = None) -> bool:
+        """Offboard/guided target, ENU world (NaN = not set); ``yaw_rate`` ENU rad/s. False if
+        rejected as invalid. A yaw rate without a yaw turns the heading at that rate."""
         sp = np.concatenate([pos, vel, acc])
         given = ~np.isnan(sp)
-        if not given.any() or not np.isfinite(sp[given]).all():
+        if not (given.any() or yaw is not None or yaw_rate is not None) or not np.isfinite(sp[given]).all():
             return False
         if (np.abs(sp[0:3][given[0:3]]) > 1e4).any() or (np.abs(sp[3:9][given[3:9]]) > 100).any():
             return False
-        if yaw is not None and not np.isfinite(yaw):
+        if yaw is not None and not np.isfinite(yaw) or yaw_rate is not None and not abs(yaw_rate) <= 100:
             return False
         self.off_sp[i] = sp
         if yaw is not None:
             self.off_yaw[i] = yaw
+        elif yaw_rate is not None:
+            self.off_yaw[i] = np.nan            # the heading is the rate's
+        self.off_yaw_rate[i] = np.nan if yaw_rate is None else yaw_rate
+        self.off_attitude[i] = False
+        self.last_sp[i] = self.time
+        if self.mode[i] == M.OFFBOARD:
+            self._apply_setpoint(i)
+        return True
+
+    def attitude_setpoint(self, i: int, rot, thrust: float | None, rates, yaw_rate: float | None) -> bool:
+        """SET_ATTITUDE_TARGET: ``rot`` (3, 3) FLU→ENU or None (keep the last; all NaN: fly
+        ``rates``), ``thrust`` 0..1 or None (keep the last), ``rates`` (3,) FLU rad/s (NaN: not
+        set), ``yaw_rate`` an ENU feed-forward with an attitude. PX4: thrust ∝ collective force,
+        ``MPC_THR_HOVER`` hovers; ArduCopter: a climb rate (0.5 holds) unless ``GUID_OPTIONS`` bit 3,
+        then thrust with ``MOT_THST_HOVER`` hovering. False if rejected as invalid."""
+        if thrust is not None and not 0.0 <= thrust <= 1.0 or not np.all(np.isnan(rates) | (np.abs(rates) <= 100)):
+            return False
+        att = self.att
+        if rot is not None:
+            att.rot[i] = rot
+            att.rates[i] = rates
+        if thrust is not None:
+            thrust_is_thrust = not self.ardupilot or int(self.params["GUID_OPTIONS"]) & 8
+            if thrust_is_thrust:
+                hover = self.params["MOT_THST_HOVER" if self.ardupilot else "MPC_THR_HOVER"]
+                att.collective[i] = self.quad.weight * thrust / hover
+                self.att_climb[i] = np.nan
+            else:                               # ArduCopter's GCS_MAVLINK_Copter: thrust → climb rate
+                up, down = self.params["WPNAV_SPEED_UP"] / 100, self.params["WPNAV_SPEED_DN"] / 100
+                att.collective[i] = np.nan
+                self.att_climb[i] = (thrust - 0.5) * 2 * (up if thrust > 0.5 else down)
+        elif not np.isfinite(att.collective[i]) and not np.isfinite(self.att_climb[i]):
+            att.collective[i] = self.quad.weight if not self.ardupilot else np.nan
+            self.att_climb[i] = 0.0 if self.ardupilot else np.nan
+        self.off_yaw_rate[i] = np.nan if yaw_rate is None else yaw_rate
+        self.off_attitude[i] = True
         self.last_sp[i] = self.time
         if self.mode[i] == M.OFFBOARD:
             self._apply_setpoint(i)
         return True
 
     def _apply_setpoint(self, i: int) -> None:
+        self.yaw_rate[i] = self.off_yaw_rate[i]
+        if self.off_attitude[i]:
+            self.pos_sp[i], self.vel_sp[i], self.acc_sp[i] = NAN3, (np.nan, np.nan, self.att_climb[i]), NAN3
+            self.sp_timed[i] = True
+            self.yaw_free[i] = False
+            if self.shaping is not None:
+                self.shaping.active[i] = False
+            return
         sp = self.off_sp[i]
         self.pos_sp[i], self.vel_sp[i] = sp[0:3], sp[3:6]
         self.acc_sp[i] = np.clip(sp[6:9], -20.0, 20.0)
@@ -244,6 +304,7 @@ class Autopilot:
             self.shaping.target(i, sp[3:5], sp[6:8], self.vel_now[i])
         if np.isfinite(self.off_yaw[i]):
             self.yaw_sp[i] = self.off_yaw[i]
+        self.yaw_free[i] = not np.isfinite(self.off_yaw[i]) and np.isfinite(self.off_yaw_rate[i])
 
     # -- vectorized supervision (transitions) ------------------------------------------------------
     def supervise(self, t: float, pos: np.ndarray, vel: np.ndarray) -> None:
@@ -335,6 +396,8 @@ class Autopilot:
         if self.ardupilot:
             self.pos_sp[i], self.vel_sp[i], self.acc_sp[i] = pos[i], NAN3, NAN3
             self.sp_timed[i] = False
+            self.off_attitude[i] = False
+            self.yaw_rate[i], self.yaw_free[i] = np.nan, False
         else:
             self.enter(i, M.HOLD, pos)
 
@@ -357,9 +420,19 @@ class Autopilot:
                 vel_sp, acc_sp = vel_sp.copy(), acc_sp.copy()
                 vel_sp[shaped, :2], acc_sp[shaped, :2] = v_s[shaped], a_s[shaped]
         self.vel_now = vel
-        rpm = self.cascade.update(dt, pos, vel, rot, omega_body, self.pos_sp, vel_sp, acc_sp, self.yaw_sp)
+        heading = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+        manual = (self.mode == M.POSCTL) | (self.mode == M.ALTCTL) if not self.ardupilot else np.zeros(self.n, bool)
+        takeoff_stick = manual.copy()
+        if manual.any():
+            takeoff_stick &= self.landed & self.manual.want_takeoff(self.time)
+            self.manual.update(self.time, manual & self.armed, self.mode == M.POSCTL, pos, vel, heading, self)
+        free = self.yaw_free & ~manual
+        self.yaw_sp[free] = heading[free]       # the heading follows the yaw rate
+        self.att.active = (self.mode == M.OFFBOARD) & self.off_attitude
+        rpm = self.cascade.update(dt, pos, vel, rot, omega_body, self.pos_sp, vel_sp, acc_sp, self.yaw_sp,
+                                  self.yaw_rate, self.att)
         flying_mode = ((self.mode == M.TAKEOFF) | (self.mode == M.OFFBOARD) & ~(self.ardupilot & self.landed)
-                       | M.navigated(self.mode) & ~self.landing)
+                       | M.navigated(self.mode) & ~self.landing | manual & (~self.landed | takeoff_stick))
         idle = self.armed & self.landed & ~flying_mode
         off = ~self.armed | self.dead
         rpm[idle] = self.idle_rpm

@@ -10,6 +10,8 @@ ENU, body frame FLU. Each class is usable without the simulator (see tests/test_
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .params import GRAVITY, QuadParams
@@ -98,8 +100,10 @@ class AttitudeControl:
         f[:, :2] *= scale[:, None]
         return f
 
-    def update(self, rot: np.ndarray, force_sp: np.ndarray, yaw_sp: np.ndarray):
-        """Rate setpoint (N, 3) FLU and collective thrust (N,) in newtons; ``yaw_sp`` ENU rad."""
+    def update(self, rot: np.ndarray, force_sp: np.ndarray, yaw_sp: np.ndarray, yaw_rate=None):
+        """Rate setpoint (N, 3) FLU and collective thrust (N,) in newtons; ``yaw_sp`` ENU rad,
+        ``yaw_rate`` (N,) ENU rad/s a feed-forward added to the heading's rate (NaN = none), as
+        PX4's ``yawspeed`` setpoint."""
         b3_d = force_sp / np.sqrt((force_sp ** 2).sum(axis=1))[:, None]
         z = rot[:, :, 2]                                                  # current thrust axis
         axis = _cross(z, b3_d)
@@ -113,6 +117,8 @@ class AttitudeControl:
         rate_sp = np.empty_like(tilt_body)
         rate_sp[:, :2] = self.kp[:2] * tilt_body[:, :2]
         rate_sp[:, 2] = self.kp[2] * yaw_err                              # tilt_body[:, 2] is 0
+        if yaw_rate is not None:
+            rate_sp[:, 2] += _nan0(yaw_rate)
         np.clip(rate_sp, -10.0, 10.0, out=rate_sp)
         thrust = (force_sp * z).sum(axis=1)                               # project on body z (PX4)
         return rate_sp, np.maximum(thrust, 0.0)
@@ -155,6 +161,23 @@ class Mixer:
         return np.sqrt(f * (1.0 / self.quad.kf))
 
 
+@dataclass
+class AttitudeTarget:
+    """SET_ATTITUDE_TARGET for N drones, flown instead of the position controller's output where
+    ``active``: an attitude ``rot`` (N, 3, 3) FLU→ENU (NaN: none, fly ``rates``), a collective
+    thrust (N,) in newtons (NaN: what holds the vertical velocity setpoint, as ArduCopter's
+    climb-rate thrust), and body rates (N, 3) FLU rad/s (with no attitude; NaN reads as 0)."""
+
+    active: np.ndarray
+    rot: np.ndarray
+    collective: np.ndarray
+    rates: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> "AttitudeTarget":
+        return cls(np.zeros(n, bool), np.full((n, 3, 3), np.nan), np.full(n, np.nan), np.full((n, 3), np.nan))
+
+
 class Cascade:
     """The whole cascade for N drones: one call from state and setpoints to motor RPM commands."""
 
@@ -171,10 +194,31 @@ class Cascade:
         self.attitude.refresh()
         self.rate.refresh()
 
-    def update(self, dt, pos, vel, rot, omega_body, pos_sp, vel_sp, acc_sp, yaw_sp) -> np.ndarray:
+    def update(self, dt, pos, vel, rot, omega_body, pos_sp, vel_sp, acc_sp, yaw_sp, yaw_rate=None,
+               target: AttitudeTarget | None = None) -> np.ndarray:
         acc = self.position.update(dt, pos, vel, pos_sp, vel_sp, acc_sp)
         force = self.attitude.thrust_vector(acc)
-        rate_sp, thrust = self.attitude.update(rot, force, yaw_sp)
+        on = target is not None and target.active.any()
+        if on:
+            force, yaw_sp, collective = self._attitude_target(target, force, yaw_sp)
+        rate_sp, thrust = self.attitude.update(rot, force, yaw_sp, yaw_rate)
+        if on:
+            thrust = np.where(target.active, collective, thrust)
+            rates_only = target.active & ~np.isfinite(target.rot[:, 0, 0])
+            rate_sp[rates_only] = _nan0(target.rates[rates_only])
         self.thrust = thrust
         torque = self.rate.update(omega_body, rate_sp)
         return self.mixer.update(thrust, torque)
+
+    def _attitude_target(self, target: AttitudeTarget, force, yaw_sp):
+        """The thrust vector and heading an attitude target asks for, and its collective."""
+        att = target.active & np.isfinite(target.rot[:, 0, 0])
+        axis = np.where(att[:, None], target.rot[:, :, 2], 0.0)
+        # NaN collective: the thrust along the target's axis whose vertical part holds the vertical
+        # velocity the position controller asks for (ArduCopter's climb-rate thrust).
+        lift = force[:, 2] / np.maximum(axis[:, 2], 0.2)
+        collective = np.where(np.isfinite(target.collective), target.collective, np.where(att, lift, force[:, 2]))
+        collective = np.maximum(collective, 0.0)
+        force = np.where(att[:, None], axis * np.maximum(collective, 1e-6)[:, None], force)
+        yaw_sp = np.where(att, np.arctan2(target.rot[:, 1, 0], target.rot[:, 0, 0]), yaw_sp)
+        return force, yaw_sp, collective

@@ -8,8 +8,11 @@ LOCAL_POSITION_NED is instead relative to its own home.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pymap3d
+from scipy.spatial.transform import Rotation
 
 # PX4 SITL's default home (Zürich): PX4_HOME_LAT / PX4_HOME_LON / PX4_HOME_ALT.
 DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
@@ -43,6 +46,34 @@ def euler_frd_ned(rot: np.ndarray):
 
 def rates_flu_to_frd(omega: np.ndarray) -> np.ndarray:
     return omega * np.array([1.0, -1.0, -1.0])
+
+
+rates_frd_to_flu = rates_flu_to_frd
+
+
+def heading_to_enu(v_frd: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """(…, 3) vectors (forward, right, down) in the frame turned by the heading only, as
+    MAV_FRAME_BODY_NED/BODY_FRD setpoints and sticks are read → ENU. ``heading``: ENU yaw (…,)."""
+    v = np.asarray(v_frd, float)
+    c, s = np.cos(heading), np.sin(heading)
+    # forward is (cos h, sin h) in ENU, right is (sin h, -cos h)
+    return np.stack([v[..., 0] * c + v[..., 1] * s, v[..., 0] * s - v[..., 1] * c, -v[..., 2]], axis=-1)
+
+
+# A FRD→NED attitude as an FLU→ENU one: R_enu_flu = P · R_ned_frd · D (P swaps NED and ENU, D flips y, z).
+_P = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_D = np.diag([1.0, -1.0, -1.0])
+
+
+def attitude_ned_to_enu(q_wxyz) -> np.ndarray:
+    """MAVLink attitude quaternion (w, x, y, z), FRD body in NED, → rotation matrix (3, 3) FLU→ENU,
+    the convention of ``QuadPhysics.rot``. Raises ValueError for a zero or non-finite quaternion."""
+    w, x, y, z = (float(c) for c in q_wxyz)
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(norm) or norm < 1e-6:
+        raise ValueError("attitude quaternion must be finite and non-zero")
+    r_ned = Rotation.from_quat([x / norm, y / norm, z / norm, w / norm]).as_matrix()
+    return _P @ r_ned @ _D
 
 
 class GeodeticOrigin:

@@ -13,9 +13,10 @@ from pymavlink import mavutil
 mav = mavutil.mavlink
 
 # Internal modes (what the vehicle does). MISSION, RTL and ORBIT are flown by sitl_sim.navigator.
-POSCTL, HOLD, TAKEOFF, LAND, OFFBOARD, MISSION, RTL, ORBIT = 1, 2, 3, 4, 5, 6, 7, 8
+# POSCTL and ALTCTL fly MANUAL_CONTROL sticks (sitl_sim.manual) in the PX4 flavour.
+POSCTL, HOLD, TAKEOFF, LAND, OFFBOARD, MISSION, RTL, ORBIT, ALTCTL = 1, 2, 3, 4, 5, 6, 7, 8, 9
 NAMES = {POSCTL: "POSCTL", HOLD: "HOLD", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD",
-         MISSION: "MISSION", RTL: "RTL", ORBIT: "ORBIT"}
+         MISSION: "MISSION", RTL: "RTL", ORBIT: "ORBIT", ALTCTL: "ALTCTL"}
 NAVIGATED = (MISSION, RTL, ORBIT)
 
 
@@ -34,10 +35,10 @@ def px4_mode(main: int, sub: int = 0) -> int:
 class PX4Modes:
     autopilot = mav.MAV_AUTOPILOT_PX4
     name = "px4"
-    # pymavlink's PX4 name for each internal mode; ALTCTL and POSCTL have no RC here, so they hold.
+    # pymavlink's PX4 name for each internal mode (POSCTL and ALTCTL fly MANUAL_CONTROL sticks).
     _flies_as = {POSCTL: "POSCTL", HOLD: "LOITER", TAKEOFF: "TAKEOFF", LAND: "LAND", OFFBOARD: "OFFBOARD",
-                 MISSION: "MISSION", RTL: "RTL"}
-    _decode = {name: mode for mode, name in _flies_as.items()} | {"ALTCTL": POSCTL}
+                 MISSION: "MISSION", RTL: "RTL", ALTCTL: "ALTCTL"}
+    _decode = {name: mode for mode, name in _flies_as.items()}
     _by_main_sub = {(main, sub): name for name, (_, main, sub) in mavutil.px4_map.items()}
     _encode = {mode: px4_mode(*mavutil.px4_map[name][1:]) for mode, name in _flies_as.items()}
     # PX4's own labels: AUTO sub-modes as AUTO.<sub> (AUTO.LOITER is what QGC calls Hold).
@@ -71,7 +72,7 @@ class ArduCopterModes:
     # ArduCopter's name for each internal mode (also its label), and the other modes it accepts.
     # ORBIT is PX4's (DO_ORBIT is unsupported in this flavour); it only needs a label and a number.
     labels = {POSCTL: "STABILIZE", HOLD: "LOITER", TAKEOFF: "GUIDED", LAND: "LAND", OFFBOARD: "GUIDED",
-              MISSION: "AUTO", RTL: "RTL", ORBIT: "CIRCLE"}
+              MISSION: "AUTO", RTL: "RTL", ORBIT: "CIRCLE", ALTCTL: "ALT_HOLD"}
     _encode = {mode: _ACM_NUMBER[name] for mode, name in labels.items()}
     _decode = {_ACM_NUMBER[name]: mode for name, mode in {
         "STABILIZE": POSCTL, "ALT_HOLD": POSCTL, "GUIDED": OFFBOARD, "LOITER": HOLD, "LAND": LAND,

@@ -101,6 +101,17 @@ def px4_defaults() -> dict:
         "RTL_CONE_ANG": 45.0,      # deg half-angle of the cone above the destination (0 = none)
         "RTL_MIN_DIST": 10.0,      # m, within this horizontal distance the cone applies
         "RTL_LAND_DELAY": 0.0,     # s hovering at the destination before landing (-1 = hover)
+        # Manual flight (MANUAL_CONTROL sticks in POSCTL and ALTCTL; sitl_sim.manual), PX4's
+        # FlightTaskManualPosition/ManualAltitude parameters; speeds scaled as MPC_XY_VEL_MAX (12 → 3 m/s).
+        "MPC_VEL_MANUAL": 2.5,     # m/s at full stick in POSCTL (PX4 10)
+        "MPC_MAN_TILT_MAX": 35.0,  # deg of tilt at full stick in ALTCTL
+        "MPC_MAN_Y_MAX": 150.0,    # deg/s yaw rate at full stick
+        "MPC_HOLD_DZ": 0.1,        # stick deadzone
+        "MPC_XY_MAN_EXPO": 0.6, "MPC_Z_MAN_EXPO": 0.6, "MPC_YAW_EXPO": 0.6,   # stick expo
+        "MPC_HOLD_MAX_XY": 0.8,    # m/s under which centred sticks lock the position
+        "MPC_HOLD_MAX_Z": 0.6,     # m/s under which a centred throttle locks the altitude
+        "COM_RC_LOSS_T": 0.5,      # s without MANUAL_CONTROL → sticks read as centred
+        "MPC_THR_HOVER": 0.5,      # SET_ATTITUDE_TARGET thrust that hovers (thrust ∝ collective force)
     }
 
 
@@ -125,9 +136,16 @@ def ardupilot_defaults() -> dict:
         # GUIDED velocity/acceleration targets are shaped (sitl_sim.shaping); 0 = sent as they come
         "PSC_JERK_XY": 5.0,        # m/s³, jerk limit of the shaped horizontal path
         "WPNAV_ACCEL": 250.0,      # cm/s², acceleration limit of the shaped horizontal path
+        # SET_ATTITUDE_TARGET in GUIDED: thrust is a climb rate (0.5 holds) unless GUID_OPTIONS bit 3
+        "WPNAV_SPEED_UP": 250.0,   # cm/s climb at thrust 1
+        "WPNAV_SPEED_DN": 150.0,   # cm/s descent at thrust 0
+        "GUID_OPTIONS": 0.0,       # bit 3 (8): thrust is thrust, hovering at MOT_THST_HOVER
+        "MOT_THST_HOVER": 0.35,    # hover thrust (ArduCopter's default before it learns it)
     })
     for name in ("GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "GF_ACTION", "NAV_ACC_RAD", "RTL_RETURN_ALT",
-                 "RTL_CONE_ANG", "RTL_MIN_DIST", "RTL_LAND_DELAY"):
+                 "RTL_CONE_ANG", "RTL_MIN_DIST", "RTL_LAND_DELAY", "MPC_VEL_MANUAL", "MPC_MAN_TILT_MAX",
+                 "MPC_MAN_Y_MAX", "MPC_HOLD_DZ", "MPC_XY_MAN_EXPO", "MPC_Z_MAN_EXPO", "MPC_YAW_EXPO",
+                 "MPC_HOLD_MAX_XY", "MPC_HOLD_MAX_Z", "COM_RC_LOSS_T", "MPC_THR_HOVER"):
         params.pop(name)
     return params
 
@@ -140,7 +158,7 @@ def ardupilot_defaults() -> dict:
 INT8, INT16, INT32 = mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_INT32
 PX4_INT_PARAMS = {"GF_ACTION": INT32}
 ARDUPILOT_INT_PARAMS = {"DISARM_DELAY": INT8, "LAND_SPEED": INT16, "FENCE_ENABLE": INT8, "FENCE_TYPE": INT8,
-                        "FENCE_ACTION": INT8, "RTL_ALT": INT32, "RTL_CLIMB_MIN": INT16, "RTL_LOIT_TIME": INT32}
+                        "FENCE_ACTION": INT8, "GUID_OPTIONS": INT32, "RTL_ALT": INT32, "RTL_CLIMB_MIN": INT16, "RTL_LOIT_TIME": INT32}
 INT_RANGE = {INT8: (-2 ** 7, 2 ** 7 - 1), INT16: (-2 ** 15, 2 ** 15 - 1), INT32: (-2 ** 31, 2 ** 31 - 1)}
 
 

@@ -1,6 +1,7 @@
 """Real clients against the simulator: MAVSDK-Python 4.x, MAVProxy, the examples, the child process."""
 
 import asyncio
+import math
 import os
 import shutil
 import signal
@@ -8,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from sitl_sim import Simulator
@@ -70,6 +72,102 @@ def test_mavsdk_two_drones_takeoff_offboard_acceleration_land():
         asyncio.run(asyncio.wait_for(both(), 90))
     finally:
         sim.stop()
+
+
+def _heading(sim):
+    r = sim.physics.rot[0]
+    return math.atan2(r[1, 0], r[0, 0])
+
+
+@pytest.mark.slow
+def test_mavsdk_body_velocity_attitude_and_manual_control():
+    """MAVSDK's own calls: offboard set_velocity_body and set_attitude, manual_control in POSCTL and
+    ALTCTL. Rates are measured over the simulator's clock, not the wall's."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.manual_control import ManualControlAsync
+    from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync, VelocityBodyYawspeed
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+    sim = start_sim(1, speedup=2)
+
+    async def hold(seconds, each=None):
+        """Sleep ``seconds`` of wall time (calling ``each`` every 50 ms); the simulated seconds
+        that passed and the unwrapped heading turned."""
+        t0, turned, last = sim.time, 0.0, _heading(sim)
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if each is not None:
+                await each()
+            await asyncio.sleep(0.05)
+            now = _heading(sim)
+            turned += (now - last + math.pi) % (2 * math.pi) - math.pi
+            last = now
+        return sim.time - t0, turned
+
+    def forward_speed():
+        v, h = sim.physics.vel[0], _heading(sim)
+        return v[0] * math.cos(h) + v[1] * math.sin(h)
+
+    async def run():
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(config) as mavsdk:
+            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{sim.client_base}")
+            drone = await mavsdk.first_autopilot(timeout_s=10)
+            action, offboard, tel = ActionAsync(drone), OffboardAsync(drone), TelemetryAsync(drone)
+            manual = ManualControlAsync(drone)
+            await action.arm()
+            await action.takeoff()
+            assert await _until(lambda: _alt_above(tel, 2.0))
+
+            await offboard.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 30.0))
+            await offboard.start()
+            assert await _until(lambda: _mode_is(tel, FlightMode.OFFBOARD), timeout=5)
+            await hold(1.0)
+            dt, turned = await hold(2.0)
+            assert -35 < math.degrees(turned) / dt < -20          # 30°/s clockwise
+            assert abs(forward_speed() - 1.0) < 0.25               # along its heading, wherever that is
+
+            yaw_ned = math.degrees(math.pi / 2 - _heading(sim))
+            z0, v0, t0 = sim.physics.pos[0, 2], forward_speed(), sim.time
+            await offboard.set_attitude(Attitude(0.0, -10.0, yaw_ned, sim.params["MPC_THR_HOVER"]))
+            await hold(1.0)
+            accel = (forward_speed() - v0) / (sim.time - t0)
+            assert 0.8 < accel < 2.2                               # g·tan(10°) = 1.7 m/s², less the tilting
+            assert abs(sim.physics.pos[0, 2] - z0) < 0.5
+            await offboard.stop()
+
+            await manual.set_manual_control_input(0.0, 0.0, 0.5, 0.0)
+            await manual.start_position_control()
+            assert await _until(lambda: _mode_is(tel, FlightMode.POSCTL), timeout=5)
+            await hold(4.0, lambda: manual.set_manual_control_input(1.0, 0.0, 0.5, 0.0))
+            assert abs(forward_speed() - sim.params["MPC_VEL_MANUAL"]) < 0.4
+            await hold(4.0, lambda: manual.set_manual_control_input(0.0, 0.0, 0.5, 0.0))
+            assert np.abs(sim.physics.vel[0]).max() < 0.15          # centred: stopped and held
+
+            await manual.start_altitude_control()
+            assert await _until(lambda: _mode_is(tel, FlightMode.ALTCTL), timeout=5)
+            z0 = sim.physics.pos[0, 2]
+            await hold(1.5, lambda: manual.set_manual_control_input(0.0, 0.0, 0.5, 0.0))
+            assert abs(sim.physics.pos[0, 2] - z0) < 0.1
+            v0, t0 = forward_speed(), sim.time
+            await hold(0.5, lambda: manual.set_manual_control_input(1.0, 0.0, 0.5, 0.0))
+            assert (forward_speed() - v0) / (sim.time - t0) > 3.0    # tan(35°)·g = 6.9 m/s², from rest
+            assert abs(sim.physics.pos[0, 2] - z0) < 0.3
+
+    try:
+        asyncio.run(asyncio.wait_for(run(), 120))
+    finally:
+        sim.stop()
+
+
+async def _until(pred, timeout=20):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if await pred():
+            return True
+        await asyncio.sleep(0.05)
+    return False
 
 
 async def _alt_above(tel, alt):

@@ -26,6 +26,21 @@ FORCE_DISARM_MAGIC = 21196
 # type_mask "ignore" bits (MAVLINK.md): position 1|2|4, velocity 8|16|32, acceleration 64|128|256.
 IGNORE_POS, IGNORE_VEL, IGNORE_ACC = (1, 2, 4), (8, 16, 32), (64, 128, 256)
 IGNORE_YAW = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+IGNORE_YAW_RATE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+# Frames of SET_POSITION_TARGET_LOCAL_NED each flavour takes, as its handler reads them.
+# PX4 (mavlink_receiver.cpp): LOCAL_NED, and BODY_NED whose velocity and acceleration are turned by
+# the vehicle's attitude and whose position is ignored; any other frame is refused.
+# ArduCopter (GCS_MAVLINK_Copter): LOCAL_NED; LOCAL_OFFSET_NED, BODY_NED and BODY_OFFSET_NED
+# positions are offsets from the vehicle, and the two body frames turn vectors (and the yaw) by
+# its heading.
+PX4_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED)
+ARDUPILOT_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_NED,
+                    mavlink.MAV_FRAME_BODY_OFFSET_NED)
+ATT_IGNORE_RATES = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,
+                    mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
+                    mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+ATT_IGNORE_THRUST = mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+ATT_IGNORE_ATTITUDE = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 ON_REQUEST = (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,)
 
 
@@ -175,31 +190,88 @@ class CommandHandler:
             self.sim.lockstep.on_mode(i)
 
     # -- setpoints ---------------------------------------------------------------------------------
+    def _heading(self, i: int) -> float:
+        rot = self.sim.physics.rot[i]
+        return float(np.arctan2(rot[1, 0], rot[0, 0]))
+
     def on_set_position_target_local_ned(self, i: int, msg) -> None:
-        if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+        """A local target in a frame the flavour takes (``PX4_FRAMES``, ``ARDUPILOT_FRAMES``), and
+        the yaw rate where the mask uses it."""
+        ardupilot, frame = self.sim.autopilot.ardupilot, msg.coordinate_frame
+        if frame not in (ARDUPILOT_FRAMES if ardupilot else PX4_FRAMES):
             self.rejected_setpoints[i] += 1
             return
         mask = msg.type_mask
+        if frame == mavlink.MAV_FRAME_BODY_NED and not ardupilot:
+            mask |= IGNORE_POS[0] | IGNORE_POS[1] | IGNORE_POS[2]      # PX4 ignores a body position
 
         def pick(values, bits):
             return np.array([v if not mask & b else np.nan for v, b in zip(values, bits)], float)
 
-        home = self.sim.homes[i]
         pos_ned = pick((msg.x, msg.y, msg.z), IGNORE_POS)
         vel_ned = pick((msg.vx, msg.vy, msg.vz), IGNORE_VEL)
         acc_ned = pick((msg.afx, msg.afy, msg.afz), IGNORE_ACC)
         yaw = None if mask & IGNORE_YAW else float(frames.yaw_ned_to_enu(msg.yaw))
+        yaw_rate = None if mask & IGNORE_YAW_RATE else -float(msg.yaw_rate)      # NED clockwise → ENU
         # A field the mask says is used must be a finite number (NaN there is rejected, not "unset").
         fields = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)
         if any(not mask & b and not math.isfinite(v) for v, b in zip(fields, IGNORE_POS + IGNORE_VEL + IGNORE_ACC)):
             self.rejected_setpoints[i] += 1
             return
-        ok = self.sim.autopilot.setpoint(i, home + frames.ned_to_enu(pos_ned), frames.ned_to_enu(vel_ned),
-                                         frames.ned_to_enu(acc_ned), yaw)
+        body = frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
+        if body and not ardupilot:              # PX4: R(attitude) · FRD vector, all three axes or none
+            rot = self.sim.physics.rot[i]
+            vel, acc = (rot @ frames.rates_frd_to_flu(v) if np.isfinite(v).all() else np.full(3, np.nan)
+                        for v in (vel_ned, acc_ned))
+        elif body:                              # ArduCopter: turned by the heading; the yaw is relative
+            heading = self._heading(i)
+            vel, acc = frames.heading_to_enu(vel_ned, heading), frames.heading_to_enu(acc_ned, heading)
+            pos_ned = frames.enu_to_ned(frames.heading_to_enu(pos_ned, heading))
+            if yaw is not None:
+                yaw = float(np.mod(heading - msg.yaw + np.pi, 2 * np.pi) - np.pi)
+        else:
+            vel, acc = frames.ned_to_enu(vel_ned), frames.ned_to_enu(acc_ned)
+        origin = self.sim.homes[i] if frame == mavlink.MAV_FRAME_LOCAL_NED else self.sim.physics.pos[i]
+        ok = self.sim.autopilot.setpoint(i, origin + frames.ned_to_enu(pos_ned), vel, acc, yaw, yaw_rate)
+        self._setpoint_done(i, msg, ok)
+
+    def _setpoint_done(self, i: int, msg, ok: bool) -> None:
         if not ok:
             self.rejected_setpoints[i] += 1
         elif self.sim.lockstep is not None:
             self.sim.lockstep.on_setpoint(i, msg.time_boot_ms * 1e-3, self.sim.time)
+
+    def on_set_attitude_target(self, i: int, msg) -> None:
+        """SET_ATTITUDE_TARGET (PX4 OFFBOARD, ArduCopter GUIDED): the quaternion (FRD in NED) and
+        thrust, or body rates where the attitude is ignored, per the type_mask."""
+        mask = msg.type_mask
+        rates_used = [not mask & b for b in ATT_IGNORE_RATES]
+        rates_frd = np.array([v if used else np.nan for v, used in
+                              zip((msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), rates_used)], float)
+        thrust = None if mask & ATT_IGNORE_THRUST else float(msg.thrust)
+        rot, yaw_rate = None, None
+        try:
+            if not mask & ATT_IGNORE_ATTITUDE:
+                rot = frames.attitude_ned_to_enu(msg.q)
+                if rates_used[2]:
+                    yaw_rate = -float(msg.body_yaw_rate)        # PX4 yaw_sp_move_rate, NED → ENU
+                rates = np.full(3, np.nan)
+            elif any(rates_used):
+                rot, rates = np.full((3, 3), np.nan), frames.rates_frd_to_flu(rates_frd)
+            else:
+                rates = np.full(3, np.nan)
+        except ValueError:
+            ok = False
+        else:
+            ok = (rot is not None or thrust is not None) and \
+                self.sim.autopilot.attitude_setpoint(i, rot, thrust, rates, yaw_rate)
+        self._setpoint_done(i, msg, ok)
+
+    def on_manual_control(self, i: int, msg) -> None:
+        """Sticks for POSCTL and ALTCTL (PX4 flavour; sitl_sim.manual)."""
+        if self.sim.autopilot.ardupilot:
+            return
+        self.sim.autopilot.manual.input(i, msg.x, msg.y, msg.z, msg.r, self.sim.time)
 
     # -- parameters --------------------------------------------------------------------------------
     def _param_type(self, name: str) -> int:

@@ -106,7 +106,7 @@ class _Link:
                 if m is not None and "signature" in str(getattr(m, "reason", "")).lower():
                     self.rejected_signature += 1
                 continue
-            tsys = getattr(m, "target_system", None)
+            tsys = getattr(m, "target_system", getattr(m, "target", None))   # MANUAL_CONTROL: target
             tcomp = getattr(m, "target_component", None)
             if (tsys is not None and tsys not in (0, self.sysid)) or (tcomp is not None and tcomp not in (0, 1)):
                 self.ignored_other_target += 1
