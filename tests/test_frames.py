@@ -32,3 +32,19 @@ def test_enu_ned_swap_is_the_same_on_both_sides():
     assert np.array_equal(sim_frames.enu_to_ned(v), [[2.0, 1.0, -3.0], [5.0, -4.0, 6.0]])
     assert np.array_equal(bridge_frames.enu_to_ned(v), sim_frames.enu_to_ned(v))
     assert np.array_equal(bridge_frames.ned_to_enu(bridge_frames.enu_to_ned(v)), v)
+
+
+def test_attitude_quaternion_and_heading_frame_to_enu():
+    from scipy.spatial.transform import Rotation
+
+    # NED yaw 90° (east), pitch -10° (nose down), roll 5° (right wing down), as MAVSDK builds it
+    x, y, z, w = Rotation.from_euler("ZYX", [90, -10, 5], degrees=True).as_quat()
+    rot = sim_frames.attitude_ned_to_enu([w, x, y, z])
+    assert np.allclose(rot @ rot.T, np.eye(3))
+    assert abs(np.arctan2(rot[1, 0], rot[0, 0])) < 1e-9       # nose east: ENU heading 0
+    axis = rot[:, 2]                                          # thrust axis leans forward (east), right (south)
+    assert axis[0] > 0.15 and axis[1] < -0.05 and axis[2] > 0.95
+    # Heading north: forward is north, right is east, down is -up.
+    assert np.allclose(sim_frames.heading_to_enu(np.array([1.0, 0.5, -0.2]), np.pi / 2), [0.5, 1.0, 0.2])
+    assert np.allclose(sim_frames.rates_frd_to_flu(sim_frames.rates_flu_to_frd(np.array([1.0, 2.0, 3.0]))),
+                       [1.0, 2.0, 3.0])

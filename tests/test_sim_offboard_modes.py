@@ -192,6 +192,10 @@ def test_ardupilot_guided_attitude_thrust_is_a_climb_rate(stepped):
     assert s.sim.physics.vel[0, 1] > 2.5
     stream(s, send(0.7), 2.0)                        # (0.7 - 0.5) · 2 · WPNAV_SPEED_UP 2.5 m/s = 1 m/s
     assert abs(s.sim.physics.vel[0, 2] - 1.0) < 0.15
+    s.sim.set_param("GUID_OPTIONS", 8)               # bit 3: thrust is thrust, MOT_THST_HOVER hovers
+    level, vz = quaternion(0.0, 0.0, 0.0), s.sim.physics.vel[0, 2]
+    stream(s, lambda: s.m.mav.set_attitude_target_send(0, 1, 1, ATT_ONLY, level, 0, 0, 0, 0.35), 2.0)
+    assert abs(s.sim.physics.vel[0, 2] - vz) < 0.15   # the weight, no more: the climb neither grows nor stops
 
 
 def manual(s, x=0, y=0, z=500, r=0, target=1):
@@ -242,3 +246,10 @@ def test_altctl_throttle_holds_altitude_and_a_full_stick_tilts(stepped):
     assert abs(s.sim.physics.vel[0, 2] - s.sim.params["MPC_Z_VEL_MAX_UP"]) < 0.15
     stream(s, manual(s, z=0), 12.0)                  # full down to the ground, and landed
     assert s.sim.autopilot.landed[0]
+    s.step(2.5)                                      # COM_DISARM_LAND
+    assert not s.sim.autopilot.armed[0]
+    assert s.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED
+    stream(s, manual(s), 1.0)                        # armed, throttle centred: stays down
+    assert s.sim.autopilot.landed[0]
+    stream(s, manual(s, z=900), 2.0)                 # throttle over 65 %: takes off
+    assert s.sim.physics.pos[0, 2] - s.sim.homes[0, 2] > 1.0
