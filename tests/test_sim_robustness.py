@@ -131,6 +131,8 @@ def test_ardupilot_flavour_guided_takeoff_velocity_timeout():
         assert hb.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA
         m.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0)   # GUIDED
         assert ack_for(m, mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED
+        # no arming before its estimator has a position (GPS_RAW_INT reports a fix from then on)
+        assert m.recv_match(type="GPS_RAW_INT", condition="GPS_RAW_INT.fix_type>=3", blocking=True, timeout=5)
         m.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
         assert ack_for(m, mav.MAV_CMD_COMPONENT_ARM_DISARM) == mav.MAV_RESULT_ACCEPTED
         m.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 1.5)
