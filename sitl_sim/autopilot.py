@@ -263,6 +263,8 @@ class Autopilot:
         then thrust with ``MOT_THST_HOVER`` hovering. False if rejected as invalid."""
         if thrust is not None and not 0.0 <= thrust <= 1.0 or not np.all(np.isnan(rates) | (np.abs(rates) <= 100)):
             return False
+        if rot is None and not self.off_attitude[i]:
+            return False                        # a thrust alone, with no attitude or rates to keep
         att = self.att
         if rot is not None:
             att.rot[i] = rot
