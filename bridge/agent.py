@@ -86,7 +86,7 @@ class AgentConfig:
     accel_limit: float = 0.5            #: horizontal limit of every command (training: 0.5)
     speed_limit: float = 2.0            #: no acceleration along v beyond this speed (training: 2)
     lockstep: bool = False              #: the vehicles wait for our answers (our simulator, --lockstep)
-    lockstep_timeout_s: float = 1.0     #: ... and give up on a silent controller after this (wall s)
+    lockstep_timeout_s: float = 5.0     #: ... and give up on a silent controller after this (wall s)
     failsafe_run: int = 3               #: late decisions in a row → hold mode, controller stops
     failsafe_misses: int = 5            #: ... or late decisions within ...
     failsafe_window: int = 10           #: ... this many decisions

@@ -67,7 +67,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               observers=(), gcs: str | None = None, swarm: int = 0,
               roll_call_timeout_s: float = 60.0, setpoint: str = "auto",
               neighbour_timeout_s: float = 0.5, velocity_lead_s: float = 0.3,
-              lockstep_timeout_s: float = 1.0) -> tuple[dict, "Fleet"]:
+              lockstep_timeout_s: float = 5.0) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);

@@ -80,9 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="advance only when every controller has answered its vehicle's newest "
                              "GLOBAL_POSITION_INT (a setpoint stamped with its time_boot_ms), from its first "
                              "setpoint until the vehicle disarms; --speedup is then the most it runs")
-    parser.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
+    parser.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                         help="wall seconds a controller may stay silent in lockstep before its vehicle takes the "
-                             "offboard-loss failsafe (default 1)")
+                             "offboard-loss failsafe (default 5)")
     parser.add_argument("--ekf-delay", type=float, default=None, metavar="S",
                         help="vehicle seconds after boot before a drone has a position estimate: lat/lon 0 "
                              "and arming refused until then (default: 2 for ardupilot, 0 for px4; real "

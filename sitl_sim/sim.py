@@ -92,7 +92,7 @@ class Simulator:
                  control_rate: float = 60.0, io_rate: float = 60.0,
                  physics_options: PhysicsOptions | None = None, quad: QuadParams = CF2X,
                  params: dict | None = None, tcp_base: int | None = None, lockstep: bool = False,
-                 lockstep_timeout: float = 1.0, ekf_delay_s: float | None = None):
+                 lockstep_timeout: float = 5.0, ekf_delay_s: float | None = None):
         if num_drones < 1:
             raise ValueError("num_drones must be at least 1")
         if speedup < 0 or not math.isfinite(speedup):

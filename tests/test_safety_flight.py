@@ -94,14 +94,13 @@ def test_lockstep_flight_is_the_same_on_a_loaded_machine(tmp_path):
     5) flown quiet and beside two CPU hogs with 20 ms added to every decision: in lockstep the
     whole flight, ground phase included, is a function of its seed, so both give the same
     summary and the same positions at every vehicle instant of every drone's MAVLink log."""
-    # patient: beside the hogs, on a machine at load 7-8 already, the bridge stalled for 1.2 and
-    # 2.5 wall s; the default 1 s timeout then held 7 drones, the 2 s telemetry timeout lost one.
-    # The flight is a function of its seed while no wall-clock timeout fires.
-    patient = ("--lockstep-timeout", 10)
-    r, quiet, quiet_out = _fly(tmp_path, "quiet", *patient, mission=())
+    # The flight is a function of its seed while no wall-clock timeout fires: beside the hogs, on a
+    # machine at load 7-8 already, the bridge stalled for 1.2 and 2.5 wall s, which the default
+    # --lockstep-timeout (5 s, once 1 s) now outlasts.
+    r, quiet, quiet_out = _fly(tmp_path, "quiet", mission=())
     assert r.returncode == 0, r.stderr + r.stdout
     with cpu_hog():
-        r, loaded, loaded_out = _fly(tmp_path, "loaded", *patient, "--inject-decision-delay", 0.02, mission=(),
+        r, loaded, loaded_out = _fly(tmp_path, "loaded", "--inject-decision-delay", 0.02, mission=(),
                                      timeout=600)
     assert r.returncode == 0, r.stderr + r.stdout
     for s in (quiet, loaded):

@@ -72,9 +72,10 @@ def add_vehicle_arguments(p) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="the vehicles wait for the controllers (a `consdecaf sim --lockstep` at --connect; "
                         "`fly` without --connect is in lockstep unless --realtime)")
-    p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="wall seconds a silent controller holds up the others in lockstep before its vehicle "
-                        "takes the offboard-loss failsafe (default 1)")
+                        "takes the offboard-loss failsafe (default 5: longer than this machine's worst stalls "
+                        "under load, docs/safety.md)")
     p.add_argument("--fence", default="auto", metavar="auto|off|R|X,Y,R",
                    help="mission geofence checked by every controller: 'auto' (default) a circle around the starts "
                         "and the destination plus --fence-margin, R metres around that centre, X,Y,R in ENU, or off")
