@@ -68,6 +68,9 @@ class AgentConfig:
     dt: float = 0.1                     #: control period, vehicle seconds (training dt)
     speedup: float = 1.0                #: vehicle seconds per wall second (for the deadline)
     neighbour_timeout_s: float = 0.5    #: forget a sender not heard for this long (vehicle s)
+    obstacle_memory_s: float = 10.0     #: ... but keep it in the separation guard this long (vehicle s)
+    obstacle_brake: float = 1.0         #: m/s² a silent drone's autopilot brakes at, at least (as bridge.fence)
+    leaving_clear_s: float = 1.0        #: a leaving drone is kept this long after it has braked (vehicle s)
     telemetry_timeout_s: float = 1.5    #: no telemetry for this long (vehicle s) → drone lost
     min_timeout_wall_s: float = 0.5     #: ... but never less than this many wall seconds
     alt_kp: float = 2.0                 #: altitude PD, (m/s²)/m
@@ -238,7 +241,7 @@ class Agent:
         p, v = tel.position, tel.velocity
         az = float(np.clip(cfg.alt_kp * (cfg.altitude - tel.rel_alt) - cfg.alt_kd * v[2],
                            -cfg.alt_acc_limit, cfg.alt_acc_limit))
-        heard = self.link.neighbours(cfg.neighbour_timeout_s)
+        heard, obstacles = self._neighbours()
         message = None
         up = bool(self.link.connected)
         if up != self.link_up:
@@ -258,7 +261,8 @@ class Agent:
                 msgs = np.stack([pk.message if pk.message is not None and len(pk.message) == size
                                  else np.zeros(size, np.float32) for pk, _ in heard])
             slot = self.id if self.id < getattr(self.policy, "n_max", 0) else None  # agent_id policies
-            accel, message = self.policy.step(p[:2], v[:2], nbr_p, nbr_v, msgs, cfg.destination, agent_index=slot)
+            accel, message = self.policy.step(p[:2], v[:2], nbr_p, nbr_v, msgs, cfg.destination, agent_index=slot,
+                                              obstacles=obstacles)
             axy = np.clip(np.asarray(accel, float), -cfg.accel_limit, cfg.accel_limit)
             speed = float(np.hypot(v[0], v[1]))
             if speed >= cfg.speed_limit and axy @ v[:2] > 0:   # the training env's speed clip
@@ -285,6 +289,40 @@ class Agent:
             self.log.decision(tel.time_s, self.state if flying or self.state != POLICY else HOLD,
                               p, v, axy, az, len(heard), latency, max(ages, default=None))
 
+    def _neighbours(self):
+        """``(heard, obstacles)``: the ``(packet, age)`` of every neighbour the policy counts (heard
+        within ``neighbour_timeout_s``, not leaving), and ``(positions, velocities)`` of those only
+        the separation guard keeps clear of: heard within ``obstacle_memory_s`` but silent since,
+        or leaving. A silent drone is still in the air: its vehicle flies on its last setpoint until
+        the autopilot's own timeout (``Flavour.setpoint_timeout_s``), then stops, braking at
+        ``obstacle_brake`` at least. It is placed where its last packet puts it moved on by its
+        velocity for that long at most (``p + v·min(age, timeout + |v| / 2b)``), and is at rest
+        after that. A leaving drone braked when it left and is being landed: it is kept until it
+        has stopped (``|v| / 2b``) and ``leaving_clear_s`` more, not for the whole memory, so that
+        it does not hold the swarm off the place it left."""
+        cfg = self.config
+        heard = self.link.neighbours(cfg.neighbour_timeout_s)
+        counted = {pk.sender for pk, _ in heard if not pk.leaving}
+        ghosts = [(pk, age) for pk, age in self.link.neighbours(max(cfg.obstacle_memory_s, cfg.neighbour_timeout_s))
+                  if pk.sender not in counted]
+        if not ghosts:
+            return heard, None
+        fl = self.vehicle.flavour
+        coast = fl.setpoint_timeout_s if fl is not None else 1.0
+        ps, vs = [], []
+        for pk, age in ghosts:
+            v = pk.velocity[:2]
+            # p + v·stop: where it comes to rest. A leaving drone braked at once and is landing:
+            # kept only until it has stopped and begun to descend (leaving_clear_s more)
+            stop = (0.0 if pk.leaving else coast) + float(np.hypot(*v)) / (2 * cfg.obstacle_brake)
+            if pk.leaving and age > stop + cfg.leaving_clear_s:
+                continue
+            ps.append(pk.position[:2] + v * min(age, stop))
+            vs.append(v if age < stop else np.zeros(2))
+        if not ps:
+            return heard, None
+        return [(pk, age) for pk, age in heard if pk.sender in counted], (np.array(ps), np.array(vs))
+
     def _sender(self, v, accel):
         """The function that sends this decision's command, now and repeated until the next: the
         acceleration, or (``setpoint="velocity"``) the velocity it reaches after the lead."""
@@ -296,8 +334,9 @@ class Agent:
         target = tuple(float(x) for x in np.asarray(v, float) + lead * np.asarray(accel))
         return lambda: vehicle.send_velocity(target, accel, altitude=cfg.altitude)
 
-    def _publish(self, tel, message) -> None:
-        self.link.publish(Packet(self.id, self.seq, tel.time_s, tel.position.copy(), tel.velocity.copy(), message))
+    def _publish(self, tel, message, leaving: bool = False) -> None:
+        self.link.publish(Packet(self.id, self.seq, tel.time_s, tel.position.copy(), tel.velocity.copy(), message,
+                                 leaving=leaving))
         self.seq += 1
 
     # -- phases ---------------------------------------------------------------------------------------
@@ -369,6 +408,9 @@ class Agent:
         if self.state != STOPPED:
             if self.streaming:
                 self.vehicle.send_brake(self.config.altitude)
+            if self.state == POLICY and self.vehicle.telemetry is not None:
+                # the neighbours stop counting it at once; their guards keep clear of it a while
+                self._publish(self.vehicle.telemetry, None, leaving=True)
             self.state = STOPPED
             self.stop_reason = reason
             self.event("stopped", reason=reason)

@@ -66,7 +66,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               notice=None, decision_delay_s: float = 0.0, link_key: bytes | None = None,
               observers=(), gcs: str | None = None, swarm: int = 0,
               roll_call_timeout_s: float = 60.0, setpoint: str = "accel",
-              neighbour_timeout_s: float = 0.5) -> tuple[dict, "Fleet"]:
+              neighbour_timeout_s: float = 0.5, obstacle_memory_s: float = 10.0) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
@@ -85,7 +85,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     (:mod:`bridge.link.rollcall`, at most ``roll_call_timeout_s`` wall s), then hands over.
     ``setpoint``: ``"accel"`` or ``"velocity"`` (:class:`bridge.agent.AgentConfig`; velocity needs
     the pymavlink backend); ``neighbour_timeout_s``: a neighbour not heard for this long (vehicle s)
-    is forgotten."""
+    is forgotten by the policy, and after ``obstacle_memory_s`` by the separation guard too
+    (:meth:`bridge.agent.Agent._neighbours`)."""
     if setpoint == "velocity" and backend != "pymavlink":
         raise ValueError(f"velocity setpoints need the pymavlink backend, not {backend!r}")
     out = Path(out) if out is not None else None
@@ -94,6 +95,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     cfg.decision_delay_s = decision_delay_s
     cfg.setpoint = setpoint
     cfg.neighbour_timeout_s = neighbour_timeout_s
+    cfg.obstacle_memory_s = obstacle_memory_s
     env = policies[0].env_config
     channel = channel or ChannelModel(range_m=policies[0].delta_obs, time_scale=speedup)
     mission = policy_mission(env, mission)
@@ -151,6 +153,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["lockstep"] = lockstep
     summary["setpoint"] = setpoint
     summary["neighbour_timeout_s"] = neighbour_timeout_s
+    summary["obstacle_memory_s"] = obstacle_memory_s
     summary["outcome"] = fleet.outcome
     summary["fence"] = None if fleet.fence is None else fleet.fence.as_dict()
     summary["flavour"] = getattr(fleet, "flavour", None)

@@ -179,26 +179,33 @@ class Policy:
         self.message = torch.zeros(self.message_size) if self.message_size else None
 
     @torch.no_grad()
-    def forward(self, obs: Observation, agent_index=None):
-        """Batched inference: ``(acceleration (B, A, 2) clipped, next_message or None, h, estimate)``."""
+    def forward(self, obs: Observation, agent_index=None, guard_obs: Observation | None = None):
+        """Batched inference: ``(acceleration (B, A, 2) clipped, next_message or None, h, estimate)``.
+        ``guard_obs``: what the separation guard keeps clear of, when it is more than the policy
+        sees (``step``'s obstacles); default ``obs``."""
         mean, message, h, estimate = self.model(obs, agent_index)
         accel = (mean * self.action_scale).clamp(-self.accel_limit, self.accel_limit)
         if self.guard is not None:
-            accel = self.guard(obs, accel, self.accel_limit)
+            accel = self.guard(obs if guard_obs is None else guard_obs, accel, self.accel_limit)
         return accel, message, h, estimate
 
     @torch.no_grad()
-    def act(self, obs: Observation, agent_index: int | None = None) -> tuple[np.ndarray, torch.Tensor | None]:
+    def act(self, obs: Observation, agent_index: int | None = None,
+            guard_obs: Observation | None = None) -> tuple[np.ndarray, torch.Tensor | None]:
         """One drone: ``obs`` from ``local_observation`` (batch and agent size 1).
         Returns ``(acceleration (2,) m/s² numpy, message (M,) or None)`` and keeps the message."""
         index = None if agent_index is None else torch.tensor([[int(agent_index)]])
-        accel, message, _, _ = self.forward(obs, index)
+        accel, message, _, _ = self.forward(obs, index, guard_obs)
         self.message = None if message is None else message[0, 0].clone()
         return accel[0, 0].numpy().astype(np.float64), self.message
 
     def step(self, own_position, own_velocity, neighbour_positions, neighbour_velocities,
-             neighbour_messages, destination, agent_index: int | None = None):
-        """Build the local observation (with the kept own message) and act; see the module docstring."""
+             neighbour_messages, destination, agent_index: int | None = None, obstacles=None):
+        """Build the local observation (with the kept own message) and act; see the module docstring.
+
+        ``obstacles``: ``(positions (k, 2), velocities (k, 2))`` of drones the separation guard
+        must keep clear of although the policy no longer counts them (a neighbour gone silent or
+        leaving the swarm, ``bridge.agent``); they reach the guard only, and only with one on."""
         use = self.message is not None
         if use and neighbour_messages is None and len(neighbour_positions):
             neighbour_messages = torch.zeros(len(neighbour_positions), self.message_size)  # nothing received
@@ -206,7 +213,16 @@ class Policy:
                                 destination, self.delta_obs, self.n_max,
                                 own_message=self.message if use else None,
                                 neighbour_messages=neighbour_messages if use else None)
-        return self.act(obs, agent_index)
+        guard_obs = None
+        if self.guard is not None and obstacles is not None and len(obstacles[0]):
+            guard_obs = local_observation(
+                own_position, own_velocity,
+                np.concatenate([np.asarray(neighbour_positions, float).reshape(-1, 2),
+                                np.asarray(obstacles[0], float).reshape(-1, 2)]),
+                np.concatenate([np.asarray(neighbour_velocities, float).reshape(-1, 2),
+                                np.asarray(obstacles[1], float).reshape(-1, 2)]),
+                destination, self.delta_obs, self.n_max)
+        return self.act(obs, agent_index, guard_obs)
 
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"

@@ -236,3 +236,14 @@ def test_bench_link_measures_both_links(tmp_path, capsys):
         assert r["packets"] >= 3 * 2 * 8   # each of 3 endpoints hears 2 others for >= 8 ticks
         assert 0.0 <= r["p50_ms"] <= r["p95_ms"] <= r["p99_ms"] and 0.0 <= r["late_fraction"] <= 1.0
     assert main(["bench", "link", "--drones", "1"]) == 2
+
+
+def test_the_leaving_flag_survives_encoding_and_signing():
+    from bridge.link.auth import Gate, Sealer
+
+    p = packet(2, 0.0, 1.0)
+    p.leaving = True
+    assert Packet.decode(p.encode()).leaving and not Packet.decode(packet(2, 0.0, 1.0).encode()).leaving
+    key = bytes(range(32))
+    opened = Gate(key).open(Sealer(key).seal(p), 2)
+    assert opened is not None and opened.leaving

@@ -62,7 +62,7 @@ class StraightOut:
     def reset(self):
         pass
 
-    def step(self, p, v, nbr_p, nbr_v, msgs, destination, agent_index=None):
+    def step(self, p, v, nbr_p, nbr_v, msgs, destination, agent_index=None, obstacles=None):
         return np.array([0.5, 0.0]), None
 
 
@@ -250,3 +250,55 @@ def test_simulator_fence_from_the_autopilots_parameters(flavour):
         assert np.hypot(*(sim.physics.pos[0, :2] - sim.homes[0, :2])) < 4.5
     finally:
         sim.close()
+
+
+def test_a_silent_neighbour_leaves_the_policy_but_stays_in_the_guard():
+    """Forgotten by the policy after ``neighbour_timeout_s``; kept in the separation guard for
+    ``obstacle_memory_s``, where its autopilot takes it: on along its last velocity until the
+    flavour's setpoint timeout (PX4 COM_OF_LOSS_T 1 s), braking, then at rest."""
+    from bridge.link.packet import Packet
+
+    agent, _ = _agent(AgentConfig(neighbour_timeout_s=0.5, obstacle_memory_s=10.0, obstacle_brake=1.0))
+    now = [1.0]
+    agent.link.clock = lambda: now[0]
+    agent.link.deliver(Packet(1, 0, 1.0, np.array([1.0, 0.0, 2.0]), np.array([0.5, 0.0, 0.0]), None))
+    heard, obstacles = agent._neighbours()
+    assert [pk.sender for pk, _ in heard] == [1] and obstacles is None
+    now[0] = 2.0                                   # silent for 1 s
+    heard, (ps, vs) = agent._neighbours()
+    assert heard == []
+    np.testing.assert_allclose(ps, [[1.5, 0.0]])
+    np.testing.assert_allclose(vs, [[0.5, 0.0]])
+    now[0] = 5.0                                   # 1 s coasting + 0.5 / (2 · 1) s braking: at rest
+    _, (ps, vs) = agent._neighbours()
+    np.testing.assert_allclose(ps, [[1.625, 0.0]])
+    np.testing.assert_allclose(vs, [[0.0, 0.0]])
+    now[0] = 11.5                                  # past the memory
+    assert agent._neighbours() == ([], None)
+    # a leaving drone is not counted from its leaving packet on, but kept clear of while it brakes
+    # (0.5 m/s at 1 m/s²: 0.25 s) and leaving_clear_s (1 s) more, as it begins to descend
+    agent.link.deliver(Packet(2, 0, 11.5, np.array([0.0, 1.0, 2.0]), np.array([0.5, 0.0, 0.0]), None, leaving=True))
+    heard, (ps, _) = agent._neighbours()
+    assert heard == [] and ps.tolist() == [[0.0, 1.0]]
+    now[0] = 12.7
+    _, (ps, vs) = agent._neighbours()
+    np.testing.assert_allclose(ps, [[0.125, 1.0]])
+    np.testing.assert_allclose(vs, [[0.0, 0.0]])
+    now[0] = 12.8
+    assert agent._neighbours() == ([], None)
+
+
+def test_a_stopping_controller_tells_its_neighbours_it_is_leaving():
+    def go():
+        agent, v = _agent()
+        other = agent.link.hub.endpoint(1)
+        other.position = np.array([0.5, 0.0, 2.0])
+        other.clock = lambda: 10.0
+        agent.engage(1.0)
+        for k in range(30, 36):
+            v.sample(round(k / 30, 3))
+        agent.release("dropped")
+        return other
+    other = _run(go)
+    (packet, _), = other.neighbours(20.0)
+    assert packet.sender == 0 and packet.leaving

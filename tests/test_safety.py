@@ -1,6 +1,7 @@
 """The separation guard (consdecaf.safety): leaves free flight alone, keeps drones apart when the
 commanded accelerations would make them collide, and sees only what the observation holds."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -59,3 +60,24 @@ def test_neighbours_out_of_range_are_not_avoided():
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="min_separation > 0"):
         SeparationGuard(min_separation=0.0)
+
+
+def test_obstacles_reach_the_guard_but_not_the_policy():
+    """A drone the policy no longer counts (gone silent, leaving: ``bridge.agent``) is still kept
+    clear of: ``Policy.step``'s obstacles go into the guard's observation only."""
+    from consdecaf.policy import load_policy
+
+    policy = load_policy("classical")
+    policy.guard = SeparationGuard(min_separation=0.4)
+    own_p, own_v, dest = np.zeros(2), np.array([1.0, 0.0]), (5.0, 0.0)   # flying east, towards the destination
+    empty = np.zeros((0, 2))
+    free, _ = policy.step(own_p, own_v, empty, empty, None, dest)
+    policy.reset()
+    guarded, _ = policy.step(own_p, own_v, empty, empty, None, dest,
+                             obstacles=(np.array([[0.6, 0.0]]), np.zeros((1, 2))))   # at rest, 0.6 m ahead
+    assert free[0] > 0 and guarded[0] < -1.0          # brakes hard for what it was not told to count
+    policy.guard = None
+    policy.reset()
+    unguarded, _ = policy.step(own_p, own_v, empty, empty, None, dest,
+                               obstacles=(np.array([[0.6, 0.0]]), np.zeros((1, 2))))
+    np.testing.assert_allclose(unguarded, free)        # without a guard, obstacles change nothing

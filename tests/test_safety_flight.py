@@ -121,7 +121,7 @@ class StraightOut:
     def reset(self):
         pass
 
-    def step(self, p, v, nbr_p, nbr_v, msgs, destination, agent_index=None):
+    def step(self, p, v, nbr_p, nbr_v, msgs, destination, agent_index=None, obstacles=None):
         return np.array([0.5, 0.0]), None
 
 

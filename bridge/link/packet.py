@@ -5,7 +5,7 @@ Payload (little-endian, 44 + 4·M bytes)::
     offset  type        field
     0       4 bytes     magic b"CDAF"
     4       uint8       version (1)
-    5       uint8       flags (0)
+    5       uint8       flags: bit 0 signed, bit 1 leaving
     6       uint16      sender id (0-based drone index)
     8       uint32      sequence number
     12      float64     sender's vehicle time, s
@@ -15,7 +15,9 @@ Payload (little-endian, 44 + 4·M bytes)::
 
 With flags bit 0 set (``FLAG_SIGNED``, a swarm key is in use) a 24-byte trailer follows: a uint64
 stamp and a 16-byte MAC (:mod:`bridge.link.auth` makes and checks them; :meth:`Packet.decode`
-only skips them).
+only skips them). With bit 1 set (``FLAG_LEAVING``) the sender has stopped flying with the swarm
+(dropped out, held by a failsafe, landing): its neighbours stop counting it in the formation at
+once, and their separation guards keep clear of it for a while (``bridge.agent``).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 MAGIC = b"CDAF"
 VERSION = 1
 FLAG_SIGNED = 0x01
+FLAG_LEAVING = 0x02
 SIGNED_TRAILER = 24   #: uint64 stamp + 16-byte MAC (bridge.link.auth)
 MAC_BYTES = 16
 _HEADER = struct.Struct("<4sBBHId3f3f")
@@ -45,8 +48,11 @@ class Packet:
     position: np.ndarray          #: (3,) ENU
     velocity: np.ndarray          #: (3,) ENU
     message: np.ndarray | None    #: (M,) float32 or None
+    leaving: bool = False         #: the sender's last packet: it has stopped flying with the swarm
 
     def encode(self, flags: int = 0) -> bytes:
+        if self.leaving:
+            flags |= FLAG_LEAVING
         head = _HEADER.pack(MAGIC, VERSION, flags, self.sender, self.seq & 0xFFFFFFFF, self.time_s,
                             *map(float, self.position[:3]), *map(float, self.velocity[:3]))
         if self.message is None:
@@ -67,7 +73,7 @@ class Packet:
         msg = np.frombuffer(data, "<f4", offset=_HEADER.size).copy() if len(data) > _HEADER.size else None
         if not np.isfinite(pv).all() or (msg is not None and not np.isfinite(msg).all()):
             raise PacketError("link packet with non-finite values")
-        return cls(sender, seq, t, np.array(pv[:3]), np.array(pv[3:]), msg)
+        return cls(sender, seq, t, np.array(pv[:3]), np.array(pv[3:]), msg, leaving=bool(flags & FLAG_LEAVING))
 
 
 def signed_body(data: bytes) -> bytes | None:

@@ -48,7 +48,7 @@ def run(args) -> int:
     from bridge.mission import fly
     from bridge.vehicle import VehicleError
     from .fly import (channel_from_args, check_setpoint, fence_from_args, link_key, link_words, load, mqtt_options,
-                      neighbour_timeout, origin, signing_key)
+                      neighbour_options, origin, signing_key)
 
     torch.set_num_threads(1)
     if args.id < 0:
@@ -69,7 +69,7 @@ def run(args) -> int:
     if args.drop_at is not None and not 0 < args.drop_at < args.duration:
         raise CliError(f"--drop-at must lie between 0 and --duration ({args.duration:g}) vehicle s")
     check_setpoint(args)
-    timeout = neighbour_timeout(args)
+    neighbours = neighbour_options(args)
     factory, path = load(args)
     policy = factory()
     lkey = link_key(args)
@@ -86,7 +86,7 @@ def run(args) -> int:
             signing_key=signing_key(args), altitude=args.altitude, ids=[args.id], lockstep=args.lockstep,
             fence=fence_from_args(args), notice=lambda text: print(f"agent {args.id}: {text}", flush=True),
             link_key=lkey, swarm=args.swarm, roll_call_timeout_s=args.swarm_timeout, setpoint=args.setpoint,
-            neighbour_timeout_s=timeout))
+            **neighbours))
     except (VehicleError, LinkError) as exc:
         raise CliError(str(exc)) from None
     a = fleet.agents[0]

@@ -27,6 +27,10 @@ def add_link_arguments(p) -> None:
     g.add_argument("--neighbour-timeout", type=float, default=0.5, metavar="S",
                    help="forget a neighbour not heard for this long, vehicle s; until then it is seen where its "
                         "last packet puts it, moved on by its velocity (default 0.5)")
+    g.add_argument("--obstacle-memory", type=float, default=10.0, metavar="S",
+                   help="keep a neighbour gone silent (or leaving the swarm) in the separation guard, not the "
+                        "policy, for this long after its last packet, vehicle s; 0: forget it with the policy "
+                        "(default 10)")
     add_link_key_arguments(g)
 
 
@@ -198,12 +202,15 @@ def origin(args):
         raise CliError(str(exc)) from None
 
 
-def neighbour_timeout(args) -> float:
+def neighbour_options(args) -> dict:
+    """``--neighbour-timeout`` and ``--obstacle-memory`` as ``bridge.mission.fly``'s keywords."""
     from consdecaf.cli import CliError
 
     if not args.neighbour_timeout > 0:
         raise CliError(f"--neighbour-timeout must be > 0 vehicle seconds, got {args.neighbour_timeout:g}")
-    return args.neighbour_timeout
+    if not args.obstacle_memory >= 0:
+        raise CliError(f"--obstacle-memory must be >= 0 vehicle seconds, got {args.obstacle_memory:g}")
+    return {"neighbour_timeout_s": args.neighbour_timeout, "obstacle_memory_s": args.obstacle_memory}
 
 
 def check_setpoint(args) -> None:
@@ -362,7 +369,7 @@ def run(args) -> int:
         raise CliError("--realtime and --lockstep exclude each other")
     lockstep = args.lockstep or not (args.connect or args.realtime)
     check_setpoint(args)
-    timeout = neighbour_timeout(args)
+    neighbours = neighbour_options(args)
     if lockstep and args.backend == "mavsdk":
         raise CliError("--backend mavsdk cannot fly in lockstep (MAVSDK stamps setpoints with its own clock "
                        "and resends them itself); add --realtime")
@@ -445,7 +452,7 @@ def run(args) -> int:
             mission=mission, backend=args.backend, origin=home, signing_key=key,
             altitude=args.altitude, progress=progress, lockstep=lockstep, fence=fence, notice=notice,
             decision_delay_s=args.inject_decision_delay, link_key=lkey, gcs=args.gcs, setpoint=args.setpoint,
-            neighbour_timeout_s=timeout,
+            **neighbours,
             observers=[view.observe] if view is not None else ())))
     except (VehicleError, LinkError, GcsForwardError) as exc:
         raise CliError(str(exc)) from None
