@@ -372,7 +372,9 @@ class Agent:
         self.streaming = True   # hold setpoints first: PX4 accepts OFFBOARD only while they stream
         await asyncio.sleep(3 * self.config.dt / self.config.speedup + 0.05)
         if not fl.is_offboard(v.telemetry.custom_mode):
-            await v.start_offboard()
+            # PX4 refuses OFFBOARD until its setpoints have streamed a while, which on a loaded
+            # machine can take longer than the wait above: ask again
+            await self._until_accepted(v.start_offboard, deadline)
         self.event("offboard", mode=fl.offboard_label)
 
     async def _until_accepted(self, call, deadline: float) -> None:
