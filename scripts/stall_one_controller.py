@@ -74,7 +74,7 @@ def speeds(track: dict, t0: float, t1: float, over: int = 6) -> tuple[float, flo
 
 
 def fly(out: Path, drones: int, setpoint: str, autopilot: str, victim: int, at: float, stall: float,
-        duration: float, seed: int, neighbour_timeout: float = 0.5) -> dict:
+        duration: float, seed: int, neighbour_timeout: float = 0.5, obstacle_memory: float = 10.0) -> dict:
     mosquitto = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
     if not os.access(mosquitto, os.X_OK):
         raise SystemExit("stall_one_controller: mosquitto is not installed (apt-get install mosquitto)")
@@ -111,7 +111,8 @@ def fly(out: Path, drones: int, setpoint: str, autopilot: str, victim: int, at: 
             agents.append(subprocess.Popen(
                 [*CLI, "agent", "--id", str(i), "--connect", f"udpin:0.0.0.0:{client + i}", "--link", link,
                  f"--origin={origin}", "--duration", str(duration), "--out", str(folder), "--setpoint", setpoint,
-                 "--seed", str(seed), "--neighbour-timeout", str(neighbour_timeout)],
+                 "--seed", str(seed), "--neighbour-timeout", str(neighbour_timeout),
+                 "--obstacle-memory", str(obstacle_memory)],
                 cwd=ROOT, stdout=(out / f"agent{i}.txt").open("w"), stderr=subprocess.STDOUT,
                 env=dict(os.environ, PYTHONUNBUFFERED="1")))
         procs.extend(agents)
@@ -141,7 +142,7 @@ def fly(out: Path, drones: int, setpoint: str, autopilot: str, victim: int, at: 
     air = closest_pair(all_tracks, above=0.5)   # both in the air: not one landing beside a landed one
     start, silent = longest_silence(out / f"agent{victim}" / f"drone{victim}.tlog")
     return {"setpoint": setpoint, "autopilot": autopilot, "victim": victim, "at_s": at, "stall_s": stall,
-            "neighbour_timeout_s": neighbour_timeout,
+            "neighbour_timeout_s": neighbour_timeout, "obstacle_memory_s": obstacle_memory,
             "victim_silent_from_s": round(start, 3), "victim_silent_s": round(silent, 3),
             "victim_speed_m_s": [round(x, 2) for x in speeds(all_tracks[victim], start, start + silent + 1.0)],
             "closest_to_victim_m": round(closest_to(all_tracks, victim, start, above=0.5), 3),
@@ -157,7 +158,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--drones", type=int, default=5)
-    p.add_argument("--setpoint", choices=["accel", "velocity"], default="accel")
+    p.add_argument("--setpoint", choices=["auto", "accel", "velocity"], default="auto")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
     p.add_argument("--victim", type=int, default=0, help="the drone whose controller stalls (default 0)")
     p.add_argument("--at", type=float, default=3.0, help="vehicle s of policy flight before the stall (default 3)")
@@ -165,9 +166,10 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=20.0, help="each agent's formation flight, vehicle s")
     p.add_argument("--seed", type=int, default=0, help="start positions (as consdecaf fly --seed)")
     p.add_argument("--neighbour-timeout", type=float, default=0.5, help="the agents' --neighbour-timeout (default 0.5)")
+    p.add_argument("--obstacle-memory", type=float, default=10.0, help="the agents' --obstacle-memory (default 10)")
     a = p.parse_args()
     result = fly(a.out, a.drones, a.setpoint, a.autopilot, a.victim, a.at, a.stall, a.duration, a.seed,
-                 a.neighbour_timeout)
+                 a.neighbour_timeout, a.obstacle_memory)
     (a.out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result), flush=True)
 

@@ -1,47 +1,35 @@
 #!/usr/bin/env bash
-# The separation guard keeps clear of a neighbour gone silent (or leaving) for --obstacle-memory
-# (default 10 s) after the policy has stopped counting it (docs/safety.md, "A silent neighbour").
-# The same cases as ../setpoint_type/run.sh, flown with it: the quiet lockstep default mission, the
-# free-running overload (30 ms injected per decision, two CPU hogs, speed-up 5) and one controller
-# process stopped with SIGSTOP for 2 s, on both flavours and both setpoint types.
-# Usage: bash docs/results/safety/obstacle_memory/run.sh   (from the repository root; about 40 min
-# on 2 cores shared with other jobs). Writes summaries/*.json, results.json and tables.md here.
-set -euo pipefail
+# The separation guard keeps clear of a neighbour gone silent for --obstacle-memory (10 s) after
+# the policy stops counting it (docs/safety.md, "A neighbour gone silent"). A/B on the same machine
+# in the same hour: every case flown with --obstacle-memory 10 and 0 (0: forgotten with the policy
+# after --neighbour-timeout 0.5 s, as before), one after the other.
+#  - stall: one `consdecaf agent` process of five stopped with SIGSTOP for 2 s at 1, 4 and 7 s of
+#    policy flight (scripts/stall_one_controller.py), PX4 with accelerations, PX4 with velocities,
+#    ArduPilot with the default (auto: velocities);
+#  - the quiet lockstep default mission (8 → 5), both flavours, --setpoint auto: what the memory
+#    costs the re-forming.
+# Usage: bash docs/results/safety/obstacle_memory/run.sh   (from the repository root; resumable;
+# about 30 min on 2 cores beside other jobs). Then: python scripts/obstacle_memory_table.py.
+set -uo pipefail
 runs=runs/obstacle_memory
 mkdir -p $runs
-fly() { consdecaf fly --quiet --no-plot --base-port 41580 --client-port 41540 "$@"; }
-for ap in px4 ardupilot; do
-  for sp in accel velocity; do
-    for seed in 0 1; do
-      fly --speedup 5 --seed $seed --autopilot $ap --setpoint $sp --out $runs/lockstep_${ap}_${sp}_s$seed \
-        > $runs/lockstep_${ap}_${sp}_s$seed.txt
-    done
-  done
-done
+done_() { [ -f "$runs/$1/summary.json" ] || [ -f "$runs/$1/result.json" ]; }
 for at in 1 4 7; do
-  for ap in px4 ardupilot; do
-    for sp in accel velocity; do
-      python scripts/stall_one_controller.py --autopilot $ap --setpoint $sp --at $at --stall 2 --duration 15 \
-        --out $runs/stall_${ap}_${sp}_at$at > $runs/stall_${ap}_${sp}_at$at.txt
+  for case in "px4 accel" "px4 velocity" "ardupilot auto"; do
+    set -- $case
+    for mem in 10 0; do
+      n=stall_$1_$2_at${at}_m$mem
+      done_ $n && continue
+      python scripts/stall_one_controller.py --autopilot $1 --setpoint $2 --at $at --stall 2 --duration 15 \
+        --obstacle-memory $mem --out $runs/$n > $runs/$n.txt 2>&1
     done
   done
 done
-python -c "while True: pass" & h1=$!; python -c "while True: pass" & h2=$!
-trap 'kill $h1 $h2 2>/dev/null || true' EXIT
-for rep in 1 2 3; do
-  for ap in px4 ardupilot; do
-    for sp in accel velocity; do
-      fly --drones 6 --drop-every 60 --drop-floor 5 --max-time 15 --seed 1 --speedup 5 --realtime --force \
-        --inject-decision-delay 0.03 --autopilot $ap --setpoint $sp --out $runs/overload_${ap}_${sp}_r$rep \
-        > $runs/overload_${ap}_${sp}_r$rep.txt || true   # exits 1 when every drone ended in a failsafe
-    done
+for ap in px4 ardupilot; do
+  for mem in 10 0; do
+    n=lockstep_${ap}_auto_s0_m$mem
+    done_ $n && continue
+    consdecaf fly --quiet --no-plot --base-port 41580 --client-port 41540 --speedup 5 --seed 0 --autopilot $ap \
+      --obstacle-memory $mem --out $runs/$n > $runs/$n.txt 2>&1
   done
 done
-kill $h1 $h2
-out=docs/results/safety/obstacle_memory
-mkdir -p $out/summaries
-for d in $runs/*/; do
-  n=$(basename $d)
-  if [ -f $d/summary.json ]; then cp $d/summary.json $out/summaries/$n.json; else cp $d/result.json $out/summaries/$n.json; fi
-done
-python scripts/setpoint_table.py $runs $out > $out/tables.md
