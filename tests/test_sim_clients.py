@@ -33,14 +33,6 @@ def test_mavsdk_two_drones_takeoff_offboard_acceleration_land():
 
     sim = start_sim(2, speedup=4)
 
-    async def until(pred, timeout=20):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if await pred():
-                return True
-            await asyncio.sleep(0.05)
-        return False
-
     async def one(i):
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         async with Mavsdk(config) as mavsdk:
@@ -50,20 +42,20 @@ def test_mavsdk_two_drones_takeoff_offboard_acceleration_land():
             action, offboard, tel = ActionAsync(drone), OffboardAsync(drone), TelemetryAsync(drone)
             assert not await tel.armed()
             await action.arm()
-            assert await until(tel.armed)
+            assert await _until(tel.armed)
             await action.takeoff()
-            assert await until(tel.in_air)
-            assert await until(lambda: _alt_above(tel, 2.0))
+            assert await _until(tel.in_air)
+            assert await _until(lambda: _alt_above(tel, 2.0))
             start = (await tel.position_velocity_ned()).position
             await offboard.set_acceleration_ned(AccelerationNed(0.0, 0.5, 0.0))   # east
             await offboard.start()
-            assert await until(lambda: _mode_is(tel, FlightMode.OFFBOARD), timeout=5)
+            assert await _until(lambda: _mode_is(tel, FlightMode.OFFBOARD), timeout=5)
             await asyncio.sleep(1.5)
             pos = (await tel.position_velocity_ned()).position
             assert pos.east_m - start.east_m > 1.0 and abs(pos.north_m - start.north_m) < 0.5
             await action.land()
-            assert await until(lambda: _not(tel.in_air), timeout=40)
-            assert await until(lambda: _not(tel.armed), timeout=20)
+            assert await _until(lambda: _not(tel.in_air), timeout=40)
+            assert await _until(lambda: _not(tel.armed), timeout=20)
 
     async def both():
         await asyncio.gather(one(0), one(1))

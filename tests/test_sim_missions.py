@@ -21,20 +21,6 @@ from sim_helpers import Stepped
 MISSION, FENCE, RALLY = 0, 1, 2
 
 
-@pytest.fixture
-def stepped():
-    made = []
-
-    def make(**kw):
-        s = Stepped(**kw)
-        made.append(s)
-        return s
-
-    yield make
-    for s in made:
-        s.close()
-
-
 QGC_WPL = """QGC WPL 110
 0\t1\t0\t16\t0\t0\t0\t0\t47.397742\t8.545594\t488.0\t1
 1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t3.0\t1

@@ -10,27 +10,12 @@ from scipy.spatial.transform import Rotation
 
 from sitl_sim.params import GRAVITY
 
-from sim_helpers import Stepped
 
 VEL_YAWRATE = 0x05C7        # velocity and yaw rate used (MAVSDK set_velocity_body)
 POS_ONLY = 3576
 ATT_ONLY = 7                # body rates ignored (MAVSDK set_attitude)
 RATES_ONLY = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 PX4_OFFBOARD, PX4_POSCTL, PX4_ALTCTL, PX4_HOLD = (6, 0), (3, 0), (2, 0), (4, 3)
-
-
-@pytest.fixture
-def stepped():
-    made = []
-
-    def make(**kw):
-        s = Stepped(**kw)
-        made.append(s)
-        return s
-
-    yield make
-    for s in made:
-        s.close()
 
 
 def heading(s):
