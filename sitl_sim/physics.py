@@ -86,6 +86,7 @@ class QuadPhysics:
                            physicsClientId=cid)
             p.changeDynamics(b, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
             self.bodies.append(b)
+        self._body_index = {b: i for i, b in enumerate(self.bodies)}
         self.motor_pos, self.spin = motor_layout(params)
         # thrust (N, 4) @ _arm_xy → body torques about x and y.
         self._arm_xy = np.stack([self.motor_pos[:, 1], -self.motor_pos[:, 0]], axis=1)
@@ -185,10 +186,10 @@ class QuadPhysics:
     def count_contacts(self) -> None:
         """Count contact onsets: drone-drone always, drone-ground when not expected.
 
-        Only pairs closer than two collision radii are asked, so the cost stays low.
+        Drone pairs come from PyBullet's contact list of the last step (one call, whatever the swarm
+        size); the ground is asked only for drones whose height crossed the touch-down band.
         """
         cid = self.client
-        r = self.params.collision_radius
         low = self.pos[:, 2] < self.rest_z + 0.02
         for i in np.nonzero(low != self.in_contact_ground)[0]:
             touching = bool(low[i]) and bool(p.getContactPoints(self.bodies[i], self.plane, physicsClientId=cid))
@@ -196,12 +197,11 @@ class QuadPhysics:
                 self.collisions_ground[i] += 1
             self.in_contact_ground[i] = touching
         pairs = set()
-        if self.n > 1:
-            d = np.linalg.norm(self.pos[:, None, :] - self.pos[None, :, :], axis=-1)
-            ii, jj = np.nonzero(np.triu(d < 2 * r + 0.01, 1))
-            for i, j in zip(ii.tolist(), jj.tolist()):
-                if p.getContactPoints(self.bodies[i], self.bodies[j], physicsClientId=cid):
-                    pairs.add((i, j))
+        index = self._body_index
+        for c in p.getContactPoints(physicsClientId=cid):
+            i, j = index.get(c[1]), index.get(c[2])
+            if i is not None and j is not None and i != j:
+                pairs.add((min(i, j), max(i, j)))
         for i, j in pairs - self._drone_pairs:
             self.collisions_drone += 1
             self.collisions_drone_per[i] += 1

@@ -104,3 +104,25 @@ def test_battery_low_lands_and_empty_stops_motors():
     assert ap.dead[0] and not ap.armed[0]
     assert (ap.control(4 / 240, ph.pos, ph.vel, ph.rot, ph.omega_body) == 0).all()
     ph.close()
+
+
+def test_drone_contacts_are_counted_once_per_onset_and_per_pair():
+    import pybullet as p
+
+    r = CF2X.collision_radius
+    ph = QuadPhysics(np.array([[0.0, 0.0, 1.0], [1.5 * r, 0.0, 1.0], [5.0, 0.0, 1.0]]))   # 0 and 1 overlap
+    try:
+        for _ in range(3):                      # one contact, however long it lasts
+            ph.step(1)
+            ph.count_contacts()
+        assert ph.collisions_drone == 1 and ph.collisions_drone_per.tolist() == [1, 1, 0]
+        p.resetBasePositionAndOrientation(ph.bodies[1], [0.0, 3.0, 1.0], [0, 0, 0, 1], physicsClientId=ph.client)
+        ph.step(1)
+        ph.count_contacts()
+        p.resetBasePositionAndOrientation(ph.bodies[2], [0.0, 3.0 + 1.5 * r, 1.0], [0, 0, 0, 1],
+                                          physicsClientId=ph.client)
+        ph.step(1)
+        ph.count_contacts()                     # a new pair: 1 and 2
+        assert ph.collisions_drone == 2 and ph.collisions_drone_per.tolist() == [1, 2, 1]
+    finally:
+        ph.close()
