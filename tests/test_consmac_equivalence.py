@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from consdecaf.models import ModelConfig, build_model
-from consdecaf.models.base import whole_swarms
+from consdecaf.models.base import FormationModel, whole_swarms
 from consdecaf.models.consmac import ConsMAC
 from consdecaf.observation import Observation
 from training.env import FormationEnv
@@ -100,7 +100,11 @@ def reference_attend(model, obs, mem, swarms=None):
 
 
 class ReferenceConsMAC(ConsMAC):
-    """ConsMAC whose forward is the reference: the same weights, the old computation."""
+    """ConsMAC whose forward is the reference: the same weights, the old computation; ``act`` and
+    ``train_outputs`` pick from that forward (``FormationModel``'s), as the rollout and the update
+    did before they skipped outputs."""
+
+    act, train_outputs = FormationModel.act, FormationModel.train_outputs
 
     def forward(self, obs, agent_index=None):
         return reference_forward(self, obs, agent_index)
@@ -123,8 +127,14 @@ def _pair(config, n_max, name="consmac", seed=0):
 
         class ReferenceNoCE(ConsMACNoCE):
             forward, freeze_auxiliary = ReferenceConsMAC.forward, ReferenceConsMAC.freeze_auxiliary
+            act, train_outputs = FormationModel.act, FormationModel.train_outputs
 
         reference = ReferenceNoCE(n_max, config)
+    gen = torch.Generator().manual_seed(seed + 100)
+    with torch.no_grad():  # biases start at zero; random ones, so that a bias computed wrong shows
+        for n, p in model.named_parameters():
+            if n.endswith("bias"):
+                p.copy_(torch.randn(p.shape, generator=gen) * 0.1)
     reference.load_state_dict(model.state_dict())
     return model, reference
 
@@ -184,6 +194,29 @@ def test_forward_and_gradients_equal_the_reference(name, config, n_max, agents):
         for i, (a, b) in enumerate(zip(new, old)):
             _close(a, b, f"{what} output {i}")
         g_new, g_old = _grads(model, new), _grads(reference, old)
+        for n in g_new:
+            _close(g_new[n], g_old[n], f"{what} grad {n}", atol=1e-5, rtol=1e-3)
+
+
+@pytest.mark.parametrize("config,n_max,agents", [(RECIPE, 8, 7), (SMALL, 6, 4)], ids=["n7_recipe", "small"])
+@pytest.mark.parametrize("name", ["consmac", "consmac_no_ce"])
+def test_the_rollout_and_update_outputs_equal_the_reference_forward(name, config, n_max, agents):
+    """``act`` (the rollout's: no global estimate) and ``train_outputs`` (the update's: no message,
+    no ``h``) against the reference forward's outputs, and ``train_outputs``' gradients."""
+    model, reference = _pair(config, n_max, name)
+    obs = _swarm_obs(model, n_max, agents)
+    pre, rows = model.precompute(obs), torch.tensor([4, 0, 2])
+    with torch.no_grad():
+        for what, o in {"raw": obs, "precomputed": pre}.items():
+            (mean, message), old = model.act(o), reference(o)
+            _close(mean, old[0], f"{what} act mean", atol=1e-6)
+            _close(message, old[1], f"{what} act message", atol=1e-6)
+    for what, o in {"minibatch": pre.rows(rows), "frozen": model.freeze_auxiliary(pre).rows(rows)}.items():
+        new, old = model.train_outputs(o), reference.train_outputs(o)
+        for i, (a, b) in enumerate(zip(new, old)):
+            _close(a, b, f"{what} train output {i}", atol=1e-6)
+        g_new, g_old = _grads(model, new), _grads(reference, old)
+        assert any(g.abs().sum() > 0 for g in g_new.values())
         for n in g_new:
             _close(g_new[n], g_old[n], f"{what} grad {n}", atol=1e-5, rtol=1e-3)
 

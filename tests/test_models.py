@@ -210,3 +210,22 @@ def test_swarm_attention_equals_the_per_receiver_attention():
     torch.testing.assert_close(h1[active], h2[active], atol=1e-5, rtol=1e-5)
     for a, b in zip(g1, g2):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_the_rollout_and_update_outputs_are_the_forward_outputs(name):
+    """``act`` (what the rollout and evaluation read) and ``train_outputs`` (what the update's losses
+    read) give ``forward``'s numbers, on a swarm batch, its precomputed minibatch and one drone."""
+    model = _fresh(name, relay_map=True, match_hint=True)
+    obs = swarm_obs(model, num_envs=4, delta_obs=1.5)
+    pre = model.precompute(obs).rows(torch.tensor([3, 1]))
+    one = obs.select((slice(2, 3), slice(1, 2)))
+    with torch.no_grad():
+        for what, o, index in (("swarm", obs, None), ("minibatch", pre, None), ("one drone", one, torch.tensor([[1]]))):
+            mean, message, _, estimate = model(o, index)
+            for got, want, part in ((model.act(o, index), (mean, message), "act"),
+                                    (model.train_outputs(o) if index is None else None, (mean, estimate), "train")):
+                for a, b in zip(got or want, want):
+                    assert (a is None) == (b is None), f"{what} {part}"
+                    if a is not None:
+                        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5, msg=lambda m: f"{what} {part}: {m}")

@@ -52,7 +52,7 @@ def evaluate(model, env_config: EnvConfig | dict, action_scale: float, episodes:
     was = model.training
     model.eval()
     for _ in range(T):
-        mean, message, _, _ = model(obs)
+        mean, message = model.act(obs)
         accel = (mean * action_scale).clamp(-cfg.accel_limit, cfg.accel_limit)
         if guard is not None:
             accel = guard(obs, accel, cfg.accel_limit)

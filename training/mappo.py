@@ -138,7 +138,7 @@ def update(model, critic, optimizer, steps: dict, cfg, sigma_fn, value_norm: Val
             idx = order[start:start + size]
             mb_obs = obs.rows(idx)
             active = mb_obs.active
-            mean, _, _, estimate = model(mb_obs)
+            mean, estimate = model.train_outputs(mb_obs)
             dist = torch.distributions.Normal(mean, sigma_fn())
             logprob = dist.log_prob(actions[idx]).sum(-1)  # (mb, A)
             entropy = dist.entropy().sum(-1)

@@ -65,7 +65,7 @@ def collect(env, model, critic, sigma: torch.Tensor, action_scale: float, reward
             # once, kept for the update, which runs this batch through the network again
             pre = model.precompute(obs)
             derived.append(pre.derived)
-            mean, message, _, _ = model(pre)
+            mean, message = model.act(pre)
             value = critic(state)
             dist = torch.distributions.Normal(mean, sigma)
             u = dist.sample()

@@ -248,13 +248,25 @@ class FormationModel(nn.Module):
         own = torch.ones_like(obs.visible[..., :1])
         return torch.cat([own, obs.visible], dim=-1)
 
+    def act(self, obs: Observation, agent_index: torch.Tensor | None = None):
+        """``(action_mean, next_message)`` of ``forward``: what a drone needs for one step (a
+        rollout, an evaluation). A model may skip what only training reads."""
+        action_mean, next_message, _, _ = self(obs, agent_index)
+        return action_mean, next_message
+
+    def train_outputs(self, obs: Observation):
+        """``(action_mean, global_estimate)`` of ``forward``: what the PPO update's losses read
+        (``training.mappo.update``). A model may skip the message and ``h``."""
+        action_mean, _, _, global_estimate = self(obs)
+        return action_mean, global_estimate
+
     def finish(self, obs: Observation, action_mean, next_message, *outputs):
         """Zero every per-agent output in inactive slots (paper: inactive drones are all-zero), and
         append the relay's channels to the message when there is a ``relay``."""
         if self.relay is not None and next_message is not None:
             relayed = self._relayed(obs)[2]
-            self._relay_cache = None  # the forward is over
             next_message = torch.cat([next_message, relayed.to(next_message.dtype)], dim=-1)
+        self._relay_cache = None  # the forward is over
         act = obs.active.unsqueeze(-1)
         return tuple(None if o is None else o * act.to(o.dtype) for o in (action_mean, next_message, *outputs))
 

@@ -51,26 +51,52 @@ class ConsMAC(FormationModel):
         return [self.distance_encoder, self.memory_updater, self.attention, self.global_estimator]
 
     def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
+        return self._outputs(obs, agent_index)
+
+    def act(self, obs: Observation, agent_index: torch.Tensor | None = None):
+        """``forward``'s action mean and message, without the global estimate (which only the CE
+        loss reads)."""
+        mean, message, _, _ = self._outputs(obs, agent_index, estimate=False)
+        return mean, message
+
+    def train_outputs(self, obs: Observation):
+        """``forward``'s action mean and global estimate, without the message and ``h`` (which the
+        update's losses do not read)."""
+        mean, _, _, estimate = self._outputs(obs, message=False)
+        return mean, estimate
+
+    def _outputs(self, obs: Observation, agent_index: torch.Tensor | None = None, message: bool = True,
+                 estimate: bool = True):
+        """``forward``; ``message`` False leaves out the message and ``h`` (None), ``estimate`` False
+        the global estimate: the same numbers for what is computed."""
         o = self.encode_observation(obs, agent_index)  # (B, A, O)
         frozen = obs.derived.get("h") if obs.derived is not None and agent_index is None else None
         if frozen is not None:  # ``freeze_auxiliary``: the CE module's output, computed once
-            h, estimate = frozen, None
+            h, global_estimate = frozen, None
         else:
-            h, estimate = self._consensus(obs, o)
+            h = self._aggregate(obs, o)
+            global_estimate = None
+            if estimate and self.global_estimator is not None:
+                global_estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
         # PE: eqs. (13)-(15); the PPO loss stops at h when the CE loss trains the CE module
         h_pe = h.detach() if self.with_ce else h
         w = torch.sigmoid(self.weight_encoder(o))
+        if not message:  # eq. (15) of eq. (14) without the message: see ``_action_mean``
+            return self.finish(obs, self._action_mean(o, w, h_pe), None, None, global_estimate)
         next_message = self.observation_encoder(o) + w * h_pe  # eq. (14)
         action_mean = self.executor(next_message)  # eq. (15)
-        return self.finish(obs, action_mean, next_message, h, estimate)
+        return self.finish(obs, action_mean, next_message, h, global_estimate)
 
-    def _consensus(self, obs: Observation, o: torch.Tensor):
-        """The CE module, eqs. (7)-(11): ``(h (B, A, M), global estimate or None)``."""
-        h = self._aggregate(obs, o)
-        estimate = None
-        if self.global_estimator is not None:
-            estimate = torch.log_softmax(self.global_estimator(h), dim=-1)  # eq. (11)
-        return h, estimate
+    def _action_mean(self, o: torch.Tensor, w: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """``executor(observation_encoder(o) + w h)`` without the message: both the executor and the
+        encoder's output layer are linear, so ``W_e (W_3 y + b_3 + w h) + b_e = (W_e W_3) y +
+        (W_e b_3 + b_e) + w (W_e h)`` (``y`` the encoder's last hidden layer), two outputs per
+        product where the message has ``M``."""
+        *hidden, out = self.observation_encoder
+        ex = self.executor
+        y = nn.Sequential(*hidden)(o)
+        return (nn.functional.linear(y, ex.weight @ out.weight, ex.weight @ out.bias + ex.bias)
+                + w * nn.functional.linear(h, ex.weight))
 
     def _aggregate(self, obs: Observation, o: torch.Tensor) -> torch.Tensor:
         """``h (B, A, M)``, eqs. (7)-(10): the memory updater, then the attention."""
