@@ -9,7 +9,9 @@ inside the telemetry callback — telemetry in → setpoint out without a schedu
    extrapolated by the packet's age (``p + v·age``: time since it arrived plus the time the link
    held it beyond that sender's fastest delivery, ``Endpoint.neighbours``; no shared clock needed);
 3. the policy's ``step`` — which builds the local state with ``consdecaf.observation``
-   (CPU, batch of one, no gradients) — gives the horizontal acceleration and the next message;
+   (CPU, no gradients) — gives the horizontal acceleration and the next message; with a
+   ``bridge.batch.DecisionBatch`` the forward is made with the other drones' of this loop turn,
+   each row from its own drone's inputs alone, and steps 4-5 follow it (``_finish``);
 4. SET_POSITION_TARGET_LOCAL_NED (``setpoint``; "auto", the default, is velocity on ArduPilot and
    acceleration on PX4): x/y acceleration from the policy; on PX4 with a
    z position setpoint at the formation altitude (type_mask 3387: the autopilot holds the height,
@@ -110,8 +112,11 @@ class Agent:
     """The controller of drone ``drone_id``; see the module docstring."""
 
     def __init__(self, drone_id: int, vehicle, endpoint: Endpoint, policy, config: AgentConfig,
-                 log=None):
+                 log=None, batch=None):
+        """``batch``: a :class:`bridge.batch.DecisionBatch` shared with the process's other
+        controllers (their decisions of one loop turn in one forward), or None (decide alone)."""
         self.id = drone_id
+        self.batch = batch
         self.vehicle, self.link, self.policy, self.config, self.log = vehicle, endpoint, policy, config, log
         self.state = HOLD
         self.streaming = config.lockstep   # lockstep: answer from the first sample (module docstring)
@@ -303,41 +308,74 @@ class Agent:
         cfg = self.config
         if cfg.decision_delay_s > 0 and self.state == POLICY:   # a slow machine, as the stress tests make one
             time.sleep(cfg.decision_delay_s)
-        p, v = tel.position, tel.velocity
+        v = tel.velocity
         az = float(np.clip(cfg.alt_kp * (cfg.altitude - tel.rel_alt) - cfg.alt_kd * v[2],
                            -cfg.alt_acc_limit, cfg.alt_acc_limit))
         heard = self.link.neighbours(cfg.neighbour_timeout_s)
-        message = None
         up = bool(self.link.connected)
         if up != self.link_up:
             if self.link_up is not None:   # a broker restart: hold while down, fly again when up
                 self.event("link_up" if up else "link_down")
             self.link_up = up
-        flying = self.state == POLICY and up
-        ages = []
-        if flying:
-            nbr_p = np.array([pk.position[:2] + pk.velocity[:2] * age for pk, age in heard]).reshape(-1, 2)
-            nbr_v = np.array([pk.velocity[:2] for pk, _ in heard]).reshape(-1, 2)
-            ages = [tel.time_s - pk.time_s for pk, _ in heard]
-            self.packet_ages.extend(ages)
-            msgs = None
-            if getattr(self.policy, "message_size", 0) and heard:
-                size = self.policy.message_size
-                msgs = np.stack([pk.message if pk.message is not None and len(pk.message) == size
-                                 else np.zeros(size, np.float32) for pk, _ in heard])
-            slot = self.id if self.id < getattr(self.policy, "n_max", 0) else None  # agent_id policies
-            accel, message = self.policy.step(p[:2], v[:2], nbr_p, nbr_v, msgs, cfg.destination, agent_index=slot)
-            axy = np.clip(np.asarray(accel, float), -cfg.accel_limit, cfg.accel_limit)
-            speed = float(np.hypot(v[0], v[1]))
-            if speed >= cfg.speed_limit and axy @ v[:2] > 0:   # the training env's speed clip
-                axy = axy - (axy @ v[:2]) / speed ** 2 * v[:2]
-            self.hold_xy = None
-        else:
-            if self.hold_xy is None:
-                self.hold_xy = p[:2].copy()
-            axy = np.clip(cfg.hold_kp * (self.hold_xy - p[:2]) - cfg.hold_kd * v[:2],
-                          -cfg.accel_limit, cfg.accel_limit)
-        send = self._sender(v, (float(axy[0]), float(axy[1]), az))
+        if not (self.state == POLICY and up):
+            self._command(tel, self._hold_accel(tel), az, None, len(heard), ())
+            return
+        inputs = self._policy_inputs(tel, heard)
+        inputs["az"] = az
+        if self.batch is not None:   # decided with the other drones of this loop turn (bridge.batch)
+            self.batch.submit(self, inputs)
+            return
+        accel, message = self.policy.step(inputs["own_position"], inputs["own_velocity"],
+                                          inputs["neighbour_positions"], inputs["neighbour_velocities"],
+                                          inputs["neighbour_messages"], inputs["destination"],
+                                          agent_index=inputs["agent_index"])
+        self._finish(inputs, accel, message)
+
+    def _policy_inputs(self, tel, heard) -> dict:
+        """What this drone's policy decides on: its own state and what its link delivered."""
+        p, v = tel.position, tel.velocity
+        nbr_p = np.array([pk.position[:2] + pk.velocity[:2] * age for pk, age in heard]).reshape(-1, 2)
+        nbr_v = np.array([pk.velocity[:2] for pk, _ in heard]).reshape(-1, 2)
+        ages = [tel.time_s - pk.time_s for pk, _ in heard]
+        self.packet_ages.extend(ages)
+        msgs = None
+        if getattr(self.policy, "message_size", 0) and heard:
+            size = self.policy.message_size
+            msgs = np.stack([pk.message if pk.message is not None and len(pk.message) == size
+                             else np.zeros(size, np.float32) for pk, _ in heard])
+        slot = self.id if self.id < getattr(self.policy, "n_max", 0) else None  # agent_id policies
+        return {"tel": tel, "ages": ages, "own_position": p[:2], "own_velocity": v[:2],
+                "neighbour_positions": nbr_p, "neighbour_velocities": nbr_v, "neighbour_messages": msgs,
+                "destination": self.config.destination, "agent_index": slot}
+
+    def _finish(self, inputs: dict, accel, message) -> None:
+        """The policy's decision on ``inputs``: clip, send, publish (now, or when the batch made it)."""
+        cfg, tel = self.config, inputs["tel"]
+        if self.state == STOPPED:   # stopped while the batch was pending: its brake answered the sample
+            return
+        if self.state != POLICY:    # held meanwhile (end of the mission): answer with the hold
+            self._command(tel, self._hold_accel(tel), inputs["az"], None, len(inputs["ages"]), ())
+            return
+        v = tel.velocity
+        axy = np.clip(np.asarray(accel, float), -cfg.accel_limit, cfg.accel_limit)
+        speed = float(np.hypot(v[0], v[1]))
+        if speed >= cfg.speed_limit and axy @ v[:2] > 0:   # the training env's speed clip
+            axy = axy - (axy @ v[:2]) / speed ** 2 * v[:2]
+        self.hold_xy = None
+        self._command(tel, axy, inputs["az"], message, len(inputs["ages"]), inputs["ages"], flying=True)
+
+    def _hold_accel(self, tel) -> np.ndarray:
+        """Position hold where the drone was when the policy last stopped steering it."""
+        cfg, p, v = self.config, tel.position, tel.velocity
+        if self.hold_xy is None:
+            self.hold_xy = p[:2].copy()
+        return np.clip(cfg.hold_kp * (self.hold_xy - p[:2]) - cfg.hold_kd * v[:2], -cfg.accel_limit, cfg.accel_limit)
+
+    def _command(self, tel, axy, az: float, message, heard: int, ages, flying: bool = False) -> None:
+        """Send this sample's setpoint (and repeat it until the next decision), count the
+        decision's latency, publish, log."""
+        cfg = self.config
+        send = self._sender(tel.velocity, (float(axy[0]), float(axy[1]), az))
         send()
         self._repeat = send
         latency = time.perf_counter() - tel.rx_wall
@@ -351,7 +389,7 @@ class Agent:
         self._publish(tel, self.last_message)
         if self.log is not None:
             self.log.decision(tel.time_s, self.state if flying or self.state != POLICY else HOLD,
-                              p, v, axy, az, len(heard), latency, max(ages, default=None))
+                              tel.position, tel.velocity, axy, az, heard, latency, max(ages, default=None))
 
     @property
     def setpoint(self) -> str:
@@ -422,7 +460,8 @@ class Agent:
                 self.streaming = True   # hold setpoints first: PX4 accepts OFFBOARD only while they stream
                 await asyncio.sleep(3 * cfg.dt / cfg.speedup + 0.05)
             if not fl.is_offboard(v.telemetry.custom_mode):
-                await v.start_offboard()
+                # (refused while the setpoints have not reached it yet: a starved machine)
+                await self._until_accepted(v.start_offboard, deadline)
             self.event("offboard", mode=fl.offboard_label)
             self.airborne_t = v.telemetry.time_s
         finally:

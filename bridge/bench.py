@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import sys
 import tempfile
 import time
@@ -21,9 +22,11 @@ from pathlib import Path
 import numpy as np
 
 
-def _policy_path(args, tmp: Path) -> Path:
+def _policy_path(args, tmp: Path):
     if args.policy:
-        return Path(args.policy)
+        from consdecaf.controllers import is_classical
+
+        return args.policy if is_classical(args.policy) else Path(args.policy)
     from consdecaf.models import ModelConfig, build_model
     from consdecaf.policy import PolicyError, bundled_policy_path, save_policy
 
@@ -52,10 +55,50 @@ def _bare_step_ms(policy, repeats: int = 300) -> float:
     return 1e3 * float(np.median(times))
 
 
+def _schedstat(pid="self"):
+    """``(on-CPU s, waiting-to-run s)`` of a process so far (Linux ``/proc/PID/schedstat``), or None."""
+    try:
+        run_ns, wait_ns, _ = open(f"/proc/{pid}/schedstat").read().split()
+    except (OSError, ValueError):
+        return None
+    return int(run_ns) * 1e-9, int(wait_ns) * 1e-9
+
+
+class _CpuShare:
+    """A fleet observer: wall time, and the bridge's and the simulator's time on a CPU and waiting
+    for one (runnable, not running), from the first recorded sample of the formation flight to the
+    last: what bounds the latency on a shared machine."""
+
+    def __init__(self, sim_pid: int):
+        self.sim_pid, self.first, self.last = sim_pid, None, None
+
+    def __call__(self, fleet, status) -> None:
+        snap = (time.perf_counter(), _schedstat(), _schedstat(self.sim_pid), float(status["t_rel"]))
+        self.first = self.first or snap
+        self.last = snap
+
+    def shares(self) -> dict:
+        if self.first is None or self.last is None or self.last[0] <= self.first[0]:
+            return {}
+        wall = self.last[0] - self.first[0]
+        vehicle = self.last[3] - self.first[3]
+        out = {"flight_wall_s": round(wall, 2), "flight_vehicle_s": round(vehicle, 2)}
+        for k, name in ((1, "bridge"), (2, "sim")):
+            if self.first[k] is not None and self.last[k] is not None:
+                cpu = self.last[k][0] - self.first[k][0]
+                out[f"{name}_cpu"] = round(cpu / wall, 3)
+                out[f"{name}_waiting"] = round((self.last[k][1] - self.first[k][1]) / wall, 3)
+                # CPU seconds per vehicle second: the cores it takes to keep 1x (x speedup for K x);
+                # a starved bridge skips samples (it decides on the newest), so this is a floor
+                out[f"{name}_cpu_per_vehicle_s"] = round(cpu / vehicle, 3) if vehicle > 0 else None
+        return out
+
+
 def measure_fly(path, n: int, speedup: float, seconds: float, base_port: int, client_port: int,
-                bare_ms: float | None = None) -> dict:
+                bare_ms: float | None = None, batch: bool = True) -> dict:
     """Fly ``n`` simulated drones with the policy at ``path`` for ``seconds`` of formation flight
-    (free-running at ``speedup``, no drop-outs): per-decision latency and missed deadlines."""
+    (free-running at ``speedup``, no drop-outs): per-decision latency and missed deadlines.
+    ``batch``: the decisions of a loop turn in one forward (``bridge.batch``), else each alone."""
     from consdecaf.policy import load_policy
     from .fleet import MissionConfig
     from .frames import GeodeticOrigin
@@ -68,12 +111,21 @@ def measure_fly(path, n: int, speedup: float, seconds: float, base_port: int, cl
         urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
         mission = MissionConfig(drop_every=0, max_time_s=seconds, connect_timeout=20,
                                 takeoff_timeout=60, land_timeout=60)
-        summary, fleet = asyncio.run(fly(lambda: load_policy(path, fleet=n), urls, speedup=speedup,
-                                         mission=mission, origin=GeodeticOrigin(*sim.ready["origin"])))
+        base = load_policy(path, fleet=n)
+        share = _CpuShare(sim.proc.pid)
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+        summary, fleet = asyncio.run(fly(base.twin, urls, speedup=speedup, mission=mission, batch=batch,
+                                         origin=GeodeticOrigin(*sim.ready["origin"]), observers=[share]))
     finally:
         sim.stop()
     lat = np.array([x for a in fleet.agents for x in a.latencies]) * 1e3
-    return {"drones": n, "speedup": speedup, "decisions": int(lat.size),
+    batches = summary["decision_batches"]
+    return {"drones": n, "speedup": speedup, "decisions": int(lat.size), "batched": batch,
+            "expected_decisions": int(round(n * seconds / fleet.dt)),
+            "decisions_per_forward": round(batches["decisions"] / batches["forwards"], 1)
+            if batches and batches["forwards"] else 1.0,
+            "failsafes": len(summary["failsafes"]),
+            "load_1min": None if load is None else round(load, 2), **share.shares(),
             "p50_ms": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
             "p99_ms": round(float(np.percentile(lat, 99)), 3) if lat.size else None,
             "missed_deadlines": int(sum(a.missed for a in fleet.agents)),
@@ -82,26 +134,48 @@ def measure_fly(path, n: int, speedup: float, seconds: float, base_port: int, cl
             "p50_over_bare": round(float(np.percentile(lat, 50)) / bare_ms, 2) if lat.size and bare_ms else None}
 
 
+def _cores(row: dict, speedup: float) -> str:
+    b, s = row.get("bridge_cpu_per_vehicle_s"), row.get("sim_cpu_per_vehicle_s")
+    return "-" if b is None or s is None else f"{b * speedup:.2f}+{s * speedup:.2f}"
+
+
+SCHEDULES = {"batched": True, "per-drone": False}
+
+
 def bench_fly(args) -> int:
     import torch
 
     from consdecaf.policy import load_policy
 
     torch.set_num_threads(1)
+    schedules = list(SCHEDULES) if args.schedule == "both" else [args.schedule]
     with tempfile.TemporaryDirectory() as tmp:
         path = _policy_path(args, Path(tmp))
         bare = _bare_step_ms(load_policy(path))
-        rows = [measure_fly(path, n, args.speedup, args.seconds, args.base_port, args.client_port, bare)
-                for n in args.drones]
+        rows = [measure_fly(path, n, args.speedup, args.seconds, args.base_port, args.client_port, bare,
+                            batch=SCHEDULES[schedule])
+                for n in args.drones for schedule in schedules]
     if args.json:
         print(json.dumps({"policy": str(path), "results": rows}, indent=2))
         return 0
-    print(f"bench fly: policy {path.name}, sim speedup {args.speedup:g}, {args.seconds:g} s of formation flight")
-    print(f"{'drones':>6} {'decisions':>9} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} {'deadline ms':>11} "
-          f"{'bare step ms':>12} {'p50/bare':>8}")
+    name = path.name if isinstance(path, Path) else str(path)
+    print(f"bench fly: policy {name}, sim speedup {args.speedup:g}, {args.seconds:g} s of formation flight; "
+          "decisions: made (of a full flight's); dec/fwd: decisions per forward; cpu / wait: share of the "
+          "flight's wall time the bridge (and the simulator) ran on a CPU / were ready but waited for one")
+    print("cores needed: CPU seconds per vehicle second x speedup, bridge + simulator (at least: a starved "
+          "bridge skips samples)")
+    print(f"{'drones':>6} {'schedule':>9} {'decisions':>13} {'dec/fwd':>7} {'p50 ms':>8} {'p99 ms':>8} {'missed':>7} "
+          f"{'failsafes':>9} {'deadline ms':>11} {'bare step ms':>12} {'p50/bare':>8} {'cpu/wait':>9} "
+          f"{'sim cpu/wait':>12} {'load':>5}")
     for r in rows:
-        print(f"{r['drones']:>6} {r['decisions']:>9} {r['p50_ms']!s:>8} {r['p99_ms']!s:>8} {r['missed_deadlines']:>7} "
-              f"{r['deadline_ms']:>11} {r['bare_step_ms']:>12} {r['p50_over_bare']!s:>8}")
+        made = f"{r['decisions']} ({r['expected_decisions']})"
+        sched = "batched" if r["batched"] else "per-drone"
+        cpu = f"{r.get('bridge_cpu', '-')}/{r.get('bridge_waiting', '-')}"
+        sim_cpu = f"{r.get('sim_cpu', '-')}/{r.get('sim_waiting', '-')}"
+        print(f"{r['drones']:>6} {sched:>9} {made:>13} {r['decisions_per_forward']:>7} {r['p50_ms']!s:>8} "
+              f"{r['p99_ms']!s:>8} {r['missed_deadlines']:>7} {r['failsafes']:>9} {r['deadline_ms']:>11} "
+              f"{r['bare_step_ms']:>12} {r['p50_over_bare']!s:>8} {cpu:>9} {sim_cpu:>12} {r['load_1min']!s:>5} "
+              f"{_cores(r, args.speedup):>12}")
     sys.stdout.flush()
     return 0
 

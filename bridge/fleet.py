@@ -75,6 +75,7 @@ class Fleet:
         # (``_on_ground_sample``): a flight is then a function of its seed, ground phase included.
         self._stepped = cfg.lockstep and roll_call is None
         self._flying = False
+        self._sample_due = False   # an _on_sample is scheduled for the end of this loop turn
         self._handed_over = asyncio.Event()
         self._done = asyncio.Event()
         self._error: BaseException | None = None
@@ -157,12 +158,24 @@ class Fleet:
         # outage), it is landed then (see ``_land_returned``) instead of being left hovering.
 
     def _on_telemetry(self) -> None:
-        """After every drone's telemetry sample: the hand-over, then the formation flight."""
+        """After every drone's telemetry sample: the hand-over, then the formation flight. In
+        flight the check runs once per turn of the event loop, after every sample (and batched
+        decision, ``bridge.batch``) of that turn: it looks at every drone, so once per sample it
+        would cost the square of the fleet size per period."""
+        if self._flying:
+            if not self._sample_due:
+                self._sample_due = True
+                asyncio.get_running_loop().call_soon(self._end_of_turn)
+        elif self._stepped:
+            self._checked(self._on_ground_sample)
+
+    def _end_of_turn(self) -> None:
+        self._sample_due = False
+        self._checked(self._on_sample)
+
+    def _checked(self, step) -> None:
         try:
-            if self._flying:
-                self._on_sample()
-            elif self._stepped:
-                self._on_ground_sample()
+            step()
         except Exception as exc:   # surfaces in _fly, not in a datagram callback
             self._error = exc
             self._done.set()

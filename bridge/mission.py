@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from .agent import Agent, AgentConfig
+from .batch import DecisionBatch
 from .fleet import Fleet, MissionConfig
 from .flightlog import FlightLog
 from .frames import GeodeticOrigin
@@ -67,10 +68,13 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
               observers=(), gcs: str | None = None, swarm: int = 0,
               roll_call_timeout_s: float = 60.0, setpoint: str = "auto",
               neighbour_timeout_s: float = 0.5, velocity_lead_s: float = 0.3,
-              lockstep_timeout_s: float = 5.0) -> tuple[dict, "Fleet"]:
+              lockstep_timeout_s: float = 5.0, batch: bool = True) -> tuple[dict, "Fleet"]:
     """Fly the formation with one controller per URL; returns ``(summary, fleet)``.
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
+    twins of one policy (``Policy.twin``, one network) decide together, one batched forward per
+    turn of the event loop (``bridge.batch``), unless ``batch`` is False (each drone's forward
+    alone, in its telemetry callback);
     ``origin`` (a GeodeticOrigin) is the geodetic point of ENU (0, 0, 0); None: the first vehicle's
     home, from its first GLOBAL_POSITION_INT.
     ``lockstep``: the vehicles wait for the controllers (``consdecaf sim --lockstep``), for at most
@@ -110,6 +114,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
         range_relay = await start_relay(link.config, channel, key=link_key, log=_relay_log(out))
     agents, endpoints = [], []
+    decisions = DecisionBatch() if batch else None
     try:
         for k, (i, url) in enumerate(zip(ids, urls)):
             ep = link.endpoint(i)
@@ -120,7 +125,7 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
                                    link_id=k, position_rate_hz=max(10.0, 3.0 / cfg.dt))
             if forward is not None:
                 vehicle.frame_taps.append(forward.tap(k))
-            agents.append(Agent(i, vehicle, ep, policies[k], cfg, log))
+            agents.append(Agent(i, vehicle, ep, policies[k], cfg, log, batch=decisions))
         if origin is None:
             origin = await first_home(agents, mission.connect_timeout)
         roll_call = None
@@ -153,6 +158,8 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     summary["packet_age_p95_ms"] = _percentile_ms(ages, 0.95, 1)
     summary["missed_deadlines"] = sum(a.missed for a in agents)
     summary["late_decisions_braked"] = sum(a.late for a in agents)
+    summary["decision_batches"] = None if decisions is None else {
+        "forwards": decisions.batches, "decisions": decisions.decisions, "largest": decisions.largest}
     summary["failsafes"] = [{"drone": a.id, **a.failsafe} for a in agents if a.failsafe]
     summary["lockstep"] = lockstep
     summary["setpoint"] = agents[0].setpoint if agents else setpoint

@@ -102,8 +102,8 @@ class _Reader:
         self.mav = _parser(stream.signing_key)
         self.transport = make_transport(parse_url(url), self)
 
-    def data_received(self, data: bytes, notify: bool = True) -> bool:
-        rx = time.perf_counter()
+    def data_received(self, data: bytes, notify: bool = True, rx: float | None = None) -> bool:
+        rx = time.perf_counter() if rx is None else rx
         try:
             msgs = self.mav.parse_buffer(data) or []
         except Exception:   # a bad signature or CRC: pymavlink raises for the whole buffer

@@ -13,7 +13,9 @@ MAVProxy spell them (MAVSDK's ``://`` forms are accepted too)::
 
 Every transport calls methods of its *receiver*: ``data_received(data) -> bool`` with bytes
 as they arrive (True when they carried a frame of the receiver's vehicle: a UDP listener then
-replies to that sender; UDP passes ``notify=False`` for each datagram of a drained socket and
+replies to that sender; UDP passes ``rx``, the datagram's arrival on the ``perf_counter`` clock
+from the kernel's time stamp where it has one, else None: the time it is read; UDP passes
+``notify=False`` for each datagram of a drained socket and
 then calls ``notify_position()`` once) and ``frame_boundary()`` wherever a partial MAVLink frame cannot go on —
 after every UDP datagram (frames never span datagrams) and whenever a stream (re)connects — so
 the receiver's parser never glues bytes of two connections into one frame.
@@ -24,10 +26,22 @@ from __future__ import annotations
 import asyncio
 import errno
 import os
+import platform
 import socket
+import struct
+import sys
+import time
 from dataclasses import dataclass
 
 DEFAULT_BAUD = 57600
+#: the kernel's receive time stamp of a datagram: Linux's SO_TIMESTAMPNS (``asm-generic/socket.h``;
+#: Python's socket module does not name it), on the architectures that use that header; elsewhere
+#: the time a datagram is read stands for its arrival
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", None) or (
+    35 if sys.platform.startswith("linux") and platform.machine() in ("x86_64", "aarch64", "i686", "riscv64")
+    else None)
+_TIMESPEC = struct.Struct("@qq")   # struct timespec on 64-bit Linux
+_STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
 MAX_WRITE_BUFFER = 1 << 20   # bytes queued for a stream the vehicle does not read: drop beyond
 ACCEPTED_FORMS = ("udpin:HOST:PORT (listen, e.g. udpin:0.0.0.0:14540), udpout:HOST:PORT, "
                   "tcp:HOST:PORT (connect, e.g. tcp:127.0.0.1:5760), tcpin:HOST:PORT (listen), "
@@ -130,6 +144,7 @@ class UdpTransport(Transport):
         self.remote = (address.host, address.port) if address.kind == "udpout" else None
         self.sock = None
         self.loop = None
+        self.stamped = False   #: the kernel stamps each datagram's arrival (SO_TIMESTAMPNS)
 
     async def open(self) -> None:
         a = self.address
@@ -142,19 +157,36 @@ class UdpTransport(Transport):
             sock.close()
             raise TransportError(f"cannot listen on UDP {local[0]}:{local[1]} ({exc.strerror}); "
                                  "is another client using that port?") from None
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self.stamped = True
+            except OSError:
+                pass
         self.sock, self.loop = sock, asyncio.get_running_loop()
         self.loop.add_reader(sock.fileno(), self._readable)
 
     def _readable(self) -> None:
+        # arrival times on the perf_counter clock: the kernel's stamp (wall clock) carried over,
+        # so a datagram that waited in the socket while the loop was busy counts that wait
+        offset = time.perf_counter() - time.time() if self.stamped else 0.0
         for _ in range(4096):
+            rx = None
             try:
-                data, addr = self.sock.recvfrom(65535)
+                if self.stamped:
+                    data, ancillary, _, addr = self.sock.recvmsg(65535, _STAMP_SPACE)
+                    for level, kind, raw in ancillary:
+                        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+                            sec, nsec = _TIMESPEC.unpack_from(raw)
+                            rx = min(sec + 1e-9 * nsec + offset, time.perf_counter())
+                else:
+                    data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as exc:   # ICMP port unreachable: the vehicle is not there (yet)
                 self.problem = f"UDP error ({exc.strerror or exc})"
                 break
-            ours = self.receiver.data_received(data, notify=False)
+            ours = self.receiver.data_received(data, notify=False, rx=rx)
             self.receiver.frame_boundary()   # a MAVLink frame never spans datagrams
             if ours and self.address.kind == "udpin":
                 self.remote = addr

@@ -50,6 +50,11 @@ VELOCITY_XY_POSITION_Z = (VELOCITY_ONLY & ~mavlink.POSITION_TARGET_TYPEMASK_Z_IG
 VELOCITY_ACCELERATION_XY_POSITION_Z = (VELOCITY_XY_POSITION_Z & ~mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
                                        & ~mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE)
 GCS_SYSTEM, GCS_COMPONENT = 255, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+#: what the controller reads of its vehicle (``MavlinkVehicle._handle``); ``trim_streams`` turns
+#: every other stream off
+USED_MESSAGES = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                           mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
+                           mavlink.MAVLINK_MSG_ID_STATUSTEXT})
 
 
 class VehicleError(Exception):
@@ -105,7 +110,7 @@ class MavlinkVehicle:
     backend = "pymavlink"
 
     def __init__(self, url: str, origin: GeodeticOrigin | None, signing_key: bytes | None = None,
-                 tlog_path=None, link_id: int = 0, position_rate_hz: float = 30.0):
+                 tlog_path=None, link_id: int = 0, position_rate_hz: float = 30.0, trim_streams: bool = True):
         self.url = url
         self.address = parse_url(url)
         self.origin = origin   #: None: positions wait until it is set (see :meth:`home`)
@@ -132,6 +137,7 @@ class MavlinkVehicle:
         self.position_listeners: list = []
         self.frame_taps: list = []   #: ``fn(frame_bytes)`` for every frame of this vehicle (``bridge.gcs``)
         self._new_position = False
+        self._gpi = None                      # (message, arrival) of the newest GLOBAL_POSITION_INT
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat = asyncio.Event()
         self._position = asyncio.Event()
@@ -143,6 +149,11 @@ class MavlinkVehicle:
         self.stream_watch_s = 1.0             #: wall s to watch what streams by itself before asking
         self._gpi_seen = [0, math.nan, math.nan]   # GLOBAL_POSITION_INT: count, first and last time_boot_ms (s)
         self._ess_seen = 0
+        #: turn off the streams the controller does not read (``request_streams``), unless a
+        #: ground station gets the frames (``frame_taps``)
+        self.trim_streams = bool(trim_streams)
+        self._seen_ids: set[int] = set()
+        self.streams_off: list[str] = []      #: the messages turned off (``trim_streams``)
         self._tlog = open(tlog_path, "ab") if tlog_path else None
         self.statustext: list[str] = []
         self._flavour_error = ""
@@ -222,8 +233,29 @@ class MavlinkVehicle:
         unless it comes at all (HEARTBEAT comes anyway). PX4 and sitl_sim stream both by default
         and keep their own rates; ArduCopter sends neither until asked. By SET_MESSAGE_INTERVAL;
         where that is refused or unanswered, also REQUEST_DATA_STREAM (ArduPilot's SRn_ streams:
-        POSITION carries GLOBAL_POSITION_INT, EXTRA3 / EXTENDED_STATUS the rest)."""
+        POSITION carries GLOBAL_POSITION_INT, EXTRA3 / EXTENDED_STATUS the rest). Then, with
+        ``trim_streams``, :meth:`stop_unused_streams`."""
         await asyncio.sleep(self.stream_watch_s)
+        await self._request_used_streams()
+        if self.trim_streams and not self.frame_taps:
+            await self.stop_unused_streams()
+
+    async def stop_unused_streams(self) -> None:
+        """SET_MESSAGE_INTERVAL -1 (off) for every message seen streaming that the controller does
+        not read (not in ``USED_MESSAGES``): PX4 and ArduPilot take it per link, so a ground
+        station's link keeps its streams. With many vehicles in one process, most of the decoding
+        is otherwise of messages nobody reads (sitl_sim: ATTITUDE and LOCAL_POSITION_NED at
+        30 Hz besides GLOBAL_POSITION_INT). A refusal leaves that stream as it was."""
+        for msgid in sorted(self._seen_ids - USED_MESSAGES):
+            try:
+                result = await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msgid, -1), retries=2)
+            except VehicleError:
+                continue
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                entry = mavlink.mavlink_map.get(msgid)
+                self.streams_off.append(entry.msgname if entry is not None else str(msgid))
+
+    async def _request_used_streams(self) -> None:
         wanted = []
         if self._position_rate_hz() < 0.8 * self.position_rate_hz:
             wanted.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, self.position_rate_hz))
@@ -248,11 +280,12 @@ class MavlinkVehicle:
         self.stream_request += ", then REQUEST_DATA_STREAM sent"
 
     # -- receive ------------------------------------------------------------------------------------
-    def data_received(self, data: bytes, notify: bool = True) -> bool:
+    def data_received(self, data: bytes, notify: bool = True, rx: float | None = None) -> bool:
         """Bytes from the transport (a datagram, or a piece of a stream); True when they carried a
         frame of this vehicle. ``notify=False``: more follow at once (a drained socket), the
-        position listeners run in :meth:`notify_position`, once, on the newest position."""
-        rx = time.perf_counter()
+        position listeners run in :meth:`notify_position`, once, on the newest position. ``rx``:
+        when they arrived (``perf_counter``; the kernel's stamp of a datagram), default now."""
+        rx = time.perf_counter() if rx is None else rx
         try:
             msgs = self.mav.parse_buffer(data) or []
         except Exception:
@@ -266,6 +299,7 @@ class MavlinkVehicle:
             if self.sysid is not None and m.get_srcSystem() != self.sysid:
                 continue
             ours = True
+            self._seen_ids.add(m.get_msgId())
             frame = m.get_msgbuf()
             self._log_frame(frame)
             for tap in self.frame_taps:
@@ -279,11 +313,22 @@ class MavlinkVehicle:
         return ours
 
     def notify_position(self) -> None:
-        """Run the position listeners if a new GLOBAL_POSITION_INT came since the last call."""
-        if self._new_position:
-            self._new_position = False
-            for f in self.position_listeners:
-                f(self.telemetry)
+        """Take the newest GLOBAL_POSITION_INT since the last call into the telemetry (shared ENU
+        frame) and run the position listeners on it."""
+        if not self._new_position:
+            return
+        self._new_position = False
+        m, rx = self._gpi
+        pos, vel, rel_alt = global_position_int_to_enu(m, self.origin)
+        if not all(map(math.isfinite, (*pos, *vel))):
+            return
+        tel = self.telemetry
+        tel.time_s, tel.position, tel.velocity, tel.rel_alt = m.time_boot_ms * 1e-3, pos, vel, rel_alt
+        tel.rx_wall = rx
+        tel.last_wall = max(tel.last_wall, rx)
+        self._position.set()
+        for f in self.position_listeners:
+            f(tel)
 
     def frame_boundary(self) -> None:
         """No partial frame goes on (a datagram ended, a stream reconnected): drop what the parser holds."""
@@ -323,12 +368,8 @@ class MavlinkVehicle:
                 self._fix.set()
             if self.origin is None:
                 return
-            pos, vel, rel_alt = global_position_int_to_enu(m, self.origin)
-            if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
-                return
-            tel.time_s, tel.position, tel.velocity, tel.rel_alt = m.time_boot_ms * 1e-3, pos, vel, rel_alt
-            tel.rx_wall = tel.last_wall = rx
-            self._position.set()
+            # converted in notify_position: of a drained backlog only the newest is used
+            self._gpi = (m, rx)
             self._new_position = True
         elif kind == "EXTENDED_SYS_STATE":
             self._ess_seen += 1

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 
 OWN_FEATURES = 4
@@ -182,30 +183,55 @@ def local_observation(own_position, own_velocity, neighbour_positions, neighbour
     ``own_*`` are ``(2,)``, ``neighbour_*`` ``(k, 2)`` (any order, any range: those at or beyond
     ``delta_obs`` are dropped by the same rule as in training), messages ``(M,)`` / ``(k, M)``.
     Returns an ``Observation`` with batch and agent dimensions of size one, so the policy's
-    batched forward serves flight unchanged.
+    batched forward serves flight unchanged. (``local_observations`` with one drone.)
     """
-    def as_tensor(x, shape_tail):
-        t = torch.as_tensor(x, dtype=torch.float32)
-        return t.reshape(-1, *shape_tail) if t.numel() else t.reshape(0, *shape_tail)
+    return local_observations([own_position], [own_velocity], [neighbour_positions], [neighbour_velocities],
+                              destination, delta_obs, n_max,
+                              None if own_message is None else [own_message],
+                              None if own_message is None else [neighbour_messages])
 
-    own_p = as_tensor(own_position, (2,))
-    own_v = as_tensor(own_velocity, (2,))
-    nbr_p = as_tensor(neighbour_positions, (2,))
-    nbr_v = as_tensor(neighbour_velocities, (2,))
-    if len(nbr_p) > n_max - 1:  # more senders than slots: keep the nearest, as the builder would
-        keep = torch.argsort((nbr_p - own_p).norm(dim=-1))[: n_max - 1]
-        nbr_p, nbr_v = nbr_p[keep], nbr_v[keep]
-        if neighbour_messages is not None:
-            neighbour_messages = torch.as_tensor(neighbour_messages, dtype=torch.float32)[keep]
-    positions = torch.cat([own_p, nbr_p]).unsqueeze(0)
-    velocities = torch.cat([own_v, nbr_v]).unsqueeze(0)
-    active = torch.ones(positions.shape[:2], dtype=torch.bool)
-    messages = None
-    if own_message is not None:
-        own_m = torch.as_tensor(own_message, dtype=torch.float32).reshape(1, -1)
-        nbr_m = (torch.as_tensor(neighbour_messages, dtype=torch.float32).reshape(-1, own_m.shape[-1])
-                 if neighbour_messages is not None and len(nbr_p) else own_m.new_zeros(0, own_m.shape[-1]))
-        messages = torch.cat([own_m, nbr_m]).unsqueeze(0)
-    obs = build_observation(positions, velocities, active, torch.as_tensor(destination, dtype=torch.float32),
-                            delta_obs, n_max=n_max, messages=messages, with_global=False)
-    return obs.select((slice(0, 1), slice(0, 1)))
+
+def local_observations(own_positions, own_velocities, neighbour_positions, neighbour_velocities,
+                       destination, delta_obs: float, n_max: int, own_messages=None,
+                       neighbour_messages=None) -> Observation:
+    """The local states of ``B`` drones, each from what it alone knows, built at once: an
+    ``Observation`` of batch ``B`` and agent size one, row ``b`` the one ``local_observation``
+    builds for drone ``b`` (flight batches the decisions of the drones one process flies).
+
+    Per drone ``b``: ``own_positions[b]``, ``own_velocities[b]`` ``(2,)``;
+    ``neighbour_positions[b]``, ``neighbour_velocities[b]`` ``(k_b, 2)`` (any order, any range);
+    with messages, ``own_messages[b]`` ``(M,)`` and ``neighbour_messages[b]`` ``(k_b, M)`` or None
+    (nothing received: zeros). Drone ``b``'s world is itself in slot 0 and its neighbours after
+    it (the nearest ``n_max - 1`` where more were heard), padded with inactive slots, so no drone
+    sees another's neighbours.
+    """
+    B, K = len(own_positions), n_max - 1
+    pos = np.zeros((B, n_max, 2), np.float32)
+    vel = np.zeros((B, n_max, 2), np.float32)
+    active = np.zeros((B, n_max), bool)
+    use_messages = own_messages is not None
+    if use_messages:
+        M = int(np.asarray(own_messages[0]).shape[-1])
+        msgs = np.zeros((B, n_max, M), np.float32)
+    for b in range(B):
+        own_p = np.asarray(own_positions[b], np.float32).reshape(2)
+        nbr_p = np.asarray(neighbour_positions[b], np.float32).reshape(-1, 2)
+        nbr_v = np.asarray(neighbour_velocities[b], np.float32).reshape(-1, 2)
+        nbr_m = neighbour_messages[b] if use_messages else None
+        if len(nbr_p) > K:  # more senders than slots: keep the nearest, as the builder would
+            keep = np.argsort(np.linalg.norm(nbr_p - own_p, axis=-1), kind="stable")[:K]
+            nbr_p, nbr_v = nbr_p[keep], nbr_v[keep]
+            if nbr_m is not None:
+                nbr_m = np.asarray(nbr_m, np.float32)[keep]
+        k = len(nbr_p)
+        pos[b, 0], pos[b, 1:k + 1] = own_p, nbr_p
+        vel[b, 0], vel[b, 1:k + 1] = np.asarray(own_velocities[b], np.float32).reshape(2), nbr_v
+        active[b, :k + 1] = True
+        if use_messages:
+            msgs[b, 0] = np.asarray(own_messages[b], np.float32).reshape(M)
+            if nbr_m is not None and k:
+                msgs[b, 1:k + 1] = np.asarray(nbr_m, np.float32).reshape(k, M)
+    obs = build_observation(torch.from_numpy(pos), torch.from_numpy(vel), torch.from_numpy(active),
+                            torch.as_tensor(destination, dtype=torch.float32), delta_obs, n_max=n_max,
+                            messages=torch.from_numpy(msgs) if use_messages else None, with_global=False)
+    return obs.select((slice(None), slice(0, 1)))

@@ -19,13 +19,16 @@ Flight, one drone, one control period at a time (CPU, batch of one, no grad)::
     accel, message = policy.step(p, v, nbr_p, nbr_v, nbr_messages, destination)
     # broadcast `message`; next period pass what the link delivered as nbr_messages
 
-``step`` builds the observation with ``consdecaf.observation.local_observation`` (the same builder
+``step`` builds the observation with ``consdecaf.observation.local_observations`` (the same builder
 as training) from the drone's own previous message, which the policy keeps, and returns the
 acceleration command (m/s², ENU, clipped to the trained limit) and the message to send.
+``step_many`` does the same for several drones at once (twins of one policy, ``Policy.twin``):
+one batched forward, each row built from one drone's inputs alone.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -34,7 +37,7 @@ import numpy as np
 import torch
 
 from consdecaf.models import ModelConfig, build_model
-from consdecaf.observation import Observation, local_observation
+from consdecaf.observation import Observation, local_observations
 
 FORMAT = "consdecaf-policy"
 VERSION = 2
@@ -199,14 +202,47 @@ class Policy:
     def step(self, own_position, own_velocity, neighbour_positions, neighbour_velocities,
              neighbour_messages, destination, agent_index: int | None = None):
         """Build the local observation (with the kept own message) and act; see the module docstring."""
-        use = self.message is not None
-        if use and neighbour_messages is None and len(neighbour_positions):
-            neighbour_messages = torch.zeros(len(neighbour_positions), self.message_size)  # nothing received
-        obs = local_observation(own_position, own_velocity, neighbour_positions, neighbour_velocities,
-                                destination, self.delta_obs, self.n_max,
-                                own_message=self.message if use else None,
-                                neighbour_messages=neighbour_messages if use else None)
-        return self.act(obs, agent_index)
+        return step_many([self], [own_position], [own_velocity], [neighbour_positions], [neighbour_velocities],
+                         [neighbour_messages], destination, [agent_index])[0]
+
+    def twin(self) -> "Policy":
+        """Another drone's copy: the same network (and guard), its own message. Twins decide
+        together in one batched forward (``step_many``)."""
+        other = copy.copy(self)
+        other.reset()
+        return other
+
+
+def step_many(policies: list[Policy], own_positions, own_velocities, neighbour_positions, neighbour_velocities,
+              neighbour_messages, destination, agent_indices=None) -> list[tuple[np.ndarray, torch.Tensor | None]]:
+    """``Policy.step`` of several drones in one forward: drone ``b`` is ``policies[b]`` (twins,
+    one network: ``Policy.twin``) with its own inputs, each a list over the drones as ``step``
+    takes them; ``agent_indices[b]`` its slot or None. Row ``b`` of the batch is built from drone
+    ``b``'s inputs and kept message alone (``local_observations``), so each decision is the one
+    ``step`` would make; each policy keeps its new message. Returns ``[(acceleration, message)]``."""
+    lead = policies[0]
+    if any(p.model is not lead.model or p.guard is not lead.guard for p in policies):
+        raise ValueError("step_many needs twins of one policy (Policy.twin): one network, one guard")
+    use = lead.message is not None
+    msgs = None
+    if use:
+        msgs = [m if m is not None or not len(nbr) else torch.zeros(len(nbr), lead.message_size)  # nothing received
+                for m, nbr in zip(neighbour_messages, neighbour_positions)]
+    obs = local_observations(own_positions, own_velocities, neighbour_positions, neighbour_velocities,
+                             destination, lead.delta_obs, lead.n_max,
+                             own_messages=[p.message for p in policies] if use else None,
+                             neighbour_messages=msgs)
+    index = None
+    if agent_indices is not None and any(i is not None for i in agent_indices):
+        # no slot reads as slot 0, as ``agent_index=None`` does for a batch of one drone
+        index = torch.tensor([[0 if i is None else int(i)] for i in agent_indices])
+    accel, message, _, _ = lead.forward(obs, index)
+    accel = accel[:, 0].numpy().astype(np.float64)
+    out = []
+    for b, p in enumerate(policies):
+        p.message = None if message is None else message[b, 0].clone()
+        out.append((accel[b], p.message))
+    return out
 
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "policies"

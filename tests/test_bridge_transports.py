@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import os
 import socket
+import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -18,7 +19,7 @@ from bridge.frames import GeodeticOrigin
 from bridge.transport import Address, parse_url
 from bridge.vehicle import MavlinkVehicle, VehicleError
 
-from bridge_helpers import MavlinkResponder, free_port, free_tcp_block
+from bridge_helpers import MavlinkResponder, free_port, free_tcp_block, free_udp_block
 
 ORIGIN = GeodeticOrigin(47.3977, 8.5456, 488.0)
 
@@ -236,3 +237,83 @@ def test_missing_serial_device_is_one_clear_line():
     with pytest.raises(VehicleError) as info:
         asyncio.run(v.open())
     assert "cannot open serial port /dev/does-not-exist-mavlink at 57600 baud" in str(info.value)
+
+
+@pytest.mark.parametrize("tapped", [False, True])
+def test_streams_the_controller_does_not_read_are_turned_off(tapped):
+    """After the stream request the vehicle turns off (SET_MESSAGE_INTERVAL -1) what it saw
+    streaming and does not read: the simulator's 30 Hz ATTITUDE and LOCAL_POSITION_NED stop,
+    GLOBAL_POSITION_INT goes on. Not while a ground station gets the frames (``frame_taps``)."""
+    from sitl_sim import Simulator
+
+    vehicle_base, client_base = free_udp_block(1), free_udp_block(1)
+    sim = Simulator(num_drones=1, speedup=4, vehicle_base=vehicle_base, client_base=client_base,
+                    bind_host="127.0.0.1").start()
+    v = MavlinkVehicle(f"udpin:127.0.0.1:{client_base}", ORIGIN)
+    v.stream_watch_s = 0.3
+    if tapped:
+        v.frame_taps.append(lambda frame: None)
+
+    async def main():
+        try:
+            await v.wait_ready(10)
+            await asyncio.wait_for(v._streams, 10)
+            v._seen_ids.clear()
+            await asyncio.sleep(0.5)
+            return set(v._seen_ids)
+        finally:
+            v.close()
+
+    try:
+        seen = asyncio.run(main())
+    finally:
+        sim.stop()
+    assert mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT in seen
+    streamed = {mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
+    if tapped:
+        assert streamed <= seen and v.streams_off == []
+    else:
+        assert not streamed & seen
+        assert {"ATTITUDE", "LOCAL_POSITION_NED"} <= set(v.streams_off)
+        assert "GLOBAL_POSITION_INT" not in v.streams_off and "HEARTBEAT" not in v.streams_off
+
+
+def test_udp_arrival_time_counts_the_wait_in_the_socket():
+    """A datagram that waited in the socket while the loop was busy arrives (``rx``) when the
+    kernel took it, not when it was read: a controller's latency counts that wait."""
+    from bridge.transport import UdpTransport
+
+    got = []
+
+    class Receiver:
+        def data_received(self, data, notify=True, rx=None):
+            got.append((rx, time.perf_counter()))
+            return True
+
+        def frame_boundary(self):
+            pass
+
+        def notify_position(self):
+            pass
+
+    port = free_port(socket.SOCK_DGRAM)
+
+    async def main():
+        t = UdpTransport(Address("udpin", "127.0.0.1", port), Receiver())
+        await t.open()
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.sendto(b"x", ("127.0.0.1", port))
+                sent = time.perf_counter()
+                time.sleep(0.05)          # the loop is busy: the datagram waits
+                await asyncio.sleep(0.05)
+            return t.stamped, sent
+        finally:
+            t.close()
+
+    stamped, sent = asyncio.run(main())
+    if not stamped:
+        pytest.skip("no kernel receive time stamps on this platform (SO_TIMESTAMPNS)")
+    (rx, read), = got
+    assert rx is not None and rx <= sent + 0.005   # (clock conversion: microseconds)
+    assert read - rx > 0.04                         # the 50 ms it waited, whatever the machine's load

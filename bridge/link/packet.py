@@ -20,6 +20,7 @@ only skips them).
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 
@@ -65,7 +66,8 @@ class Packet:
         if len(data) < _HEADER.size or (len(data) - _HEADER.size) % 4:
             raise PacketError(f"link packet of {len(data)} bytes has the wrong size")
         msg = np.frombuffer(data, "<f4", offset=_HEADER.size).copy() if len(data) > _HEADER.size else None
-        if not np.isfinite(pv).all() or (msg is not None and not np.isfinite(msg).all()):
+        # (every receiver decodes every packet it hears: math on 6 floats, not numpy)
+        if not all(map(math.isfinite, pv)) or (msg is not None and not np.isfinite(msg).all()):
             raise PacketError("link packet with non-finite values")
         return cls(sender, seq, t, np.array(pv[:3]), np.array(pv[3:]), msg)
 

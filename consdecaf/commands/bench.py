@@ -43,7 +43,11 @@ def register(sub) -> None:
     fly.add_argument("--drones", type=_int_list, default=[8, 32], help="comma-separated fleet sizes (default 8,32)")
     fly.add_argument("--speedup", type=float, default=5.0, help="simulator speedup (default 5)")
     fly.add_argument("--seconds", type=float, default=10.0, help="vehicle seconds of formation flight per size")
-    fly.add_argument("--policy", default=None, help="policy file (default: bundled, else an untrained ConsMAC)")
+    fly.add_argument("--policy", default=None,
+                     help="policy file or 'classical' (default: bundled, else an untrained ConsMAC)")
+    fly.add_argument("--schedule", choices=["batched", "per-drone", "both"], default="batched",
+                     help="decisions of one loop turn in one forward (batched, default), each drone's alone "
+                          "(per-drone), or both, one flight each")
     fly.add_argument("--base-port", type=int, default=16580, help="simulator base port (default 16580)")
     fly.add_argument("--client-port", type=int, default=16540, help="bridge base port (default 16540)")
     fly.add_argument("--json", action="store_true", help="print JSON instead of a table")

@@ -243,17 +243,16 @@ def load(args):
         fleet = len(connect_urls(args.connect)) if args.connect else args.drones
     try:
         path = Path(args.policy) if args.policy and args.policy != "bundled" else bundled_policy_path()
-        load_policy(path, shape=args.shape, fleet=fleet)
+        base = load_policy(path, shape=args.shape, fleet=fleet)
     except PolicyError as exc:
         raise CliError(str(exc)) from None
     if args.guard < 0:
         raise CliError(f"--guard must be a distance >= 0 (0 = off), got {args.guard}")
     guard = guard_option(args.guard)  # stateless: every drone's policy may share it
+    base.guard = guard
 
-    def factory():
-        policy = load_policy(path, shape=args.shape, fleet=fleet)
-        policy.guard = guard
-        return policy
+    def factory():   # twins: one network, each drone its own message; they decide in one batch
+        return base.twin()
 
     return factory, path
 
@@ -293,23 +292,24 @@ def fence_from_args(args, reach=None):
 
 
 def decision_cost_s(policy, n: int, rounds: int = 30) -> float:
-    """Median wall seconds of one decision of ``policy`` with ``n - 1`` neighbours in view."""
+    """Median wall seconds per decision of ``n`` twins of ``policy`` deciding in one batch, as
+    the drones of one process do (``bridge.batch``), each with ``n - 1`` neighbours in view."""
     import numpy as np
 
+    from consdecaf.policy import step_many
+
     rng = np.random.default_rng(0)
-    policy.reset()
+    twins = [policy.twin() for _ in range(n)]
     r = 0.4 * float(policy.delta_obs)
+    size = getattr(policy, "message_size", 0)
     times = []
-    msg = None
     for _ in range(rounds):
-        nbr_p = rng.uniform(-r, r, (n - 1, 2))
-        nbr_v = np.zeros((n - 1, 2))
-        size = getattr(policy, "message_size", 0)
-        msgs = np.zeros((n - 1, size), np.float32) if size else None
+        nbr_p = [rng.uniform(-r, r, (n - 1, 2)) for _ in range(n)]
+        nbr_v = [np.zeros((n - 1, 2))] * n
+        msgs = [np.zeros((n - 1, size), np.float32) if size else None] * n
         t = time.perf_counter()
-        _, msg = policy.step(np.zeros(2), np.zeros(2), nbr_p, nbr_v, msgs, (0.0, 10.0))
-        times.append(time.perf_counter() - t)
-    policy.reset()
+        step_many(twins, [np.zeros(2)] * n, [np.zeros(2)] * n, nbr_p, nbr_v, msgs, (0.0, 10.0))
+        times.append((time.perf_counter() - t) / n)
     return float(np.median(times))
 
 
