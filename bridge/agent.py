@@ -322,7 +322,9 @@ class Agent:
             return
         inputs = self._policy_inputs(tel, heard)
         inputs["az"] = az
-        if self.batch is not None:   # decided with the other drones of this loop turn (bridge.batch)
+        if self.batch is not None and getattr(self.policy, "model", None) is not None:
+            # decided with the other drones of this loop turn (bridge.batch; a policy object
+            # that is not a consdecaf Policy decides alone)
             self.batch.submit(self, inputs)
             return
         accel, message = self.policy.step(inputs["own_position"], inputs["own_velocity"],

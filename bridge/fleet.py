@@ -73,6 +73,7 @@ class Fleet:
         self.observers: list = []
         # In lockstep (and with every drone here) the hand-over is decided at a sample as well
         # (``_on_ground_sample``): a flight is then a function of its seed, ground phase included.
+        self._lockstep = cfg.lockstep
         self._stepped = cfg.lockstep and roll_call is None
         self._flying = False
         self._sample_due = False   # an _on_sample is scheduled for the end of this loop turn
@@ -159,10 +160,13 @@ class Fleet:
 
     def _on_telemetry(self) -> None:
         """After every drone's telemetry sample: the hand-over, then the formation flight. In
-        flight the check runs once per turn of the event loop, after every sample (and batched
-        decision, ``bridge.batch``) of that turn: it looks at every drone, so once per sample it
-        would cost the square of the fleet size per period."""
-        if self._flying:
+        free-running flight the check runs once per turn of the event loop, after every sample
+        (and batched decision, ``bridge.batch``) of that turn: it looks at every drone, so once
+        per sample it would cost the square of the fleet size per period. In lockstep it runs on
+        every sample, so that what it records does not depend on which samples share a turn."""
+        if self._flying and self._lockstep:
+            self._checked(self._on_sample)
+        elif self._flying:
             if not self._sample_due:
                 self._sample_due = True
                 asyncio.get_running_loop().call_soon(self._end_of_turn)

@@ -73,8 +73,9 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
 
     ``policy_factory()`` gives a fresh policy per drone (each keeps its own message state);
     twins of one policy (``Policy.twin``, one network) decide together, one batched forward per
-    turn of the event loop (``bridge.batch``), unless ``batch`` is False (each drone's forward
-    alone, in its telemetry callback);
+    turn of the event loop (``bridge.batch``), free-running and unless ``batch`` is False (each
+    drone's forward alone, in its telemetry callback; always in lockstep, so that a stepped
+    flight stays a function of its seed);
     ``origin`` (a GeodeticOrigin) is the geodetic point of ENU (0, 0, 0); None: the first vehicle's
     home, from its first GLOBAL_POSITION_INT.
     ``lockstep``: the vehicles wait for the controllers (``consdecaf sim --lockstep``), for at most
@@ -114,7 +115,9 @@ async def fly(policy_factory, urls: list[str], out=None, speedup: float = 1.0, l
     if link_url and link_url.startswith(("mqtt://", "mqtts://")) and relay:
         range_relay = await start_relay(link.config, channel, key=link_key, log=_relay_log(out))
     agents, endpoints = [], []
-    decisions = DecisionBatch() if batch else None
+    # not in lockstep, where a flight must be a function of its seed: a batched forward rounds a
+    # row differently with the batch's size (1e-7), and which samples share a loop turn is timing
+    decisions = DecisionBatch() if batch and not lockstep else None
     try:
         for k, (i, url) in enumerate(zip(ids, urls)):
             ep = link.endpoint(i)

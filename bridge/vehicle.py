@@ -248,7 +248,7 @@ class MavlinkVehicle:
         30 Hz besides GLOBAL_POSITION_INT). A refusal leaves that stream as it was."""
         for msgid in sorted(self._seen_ids - USED_MESSAGES):
             try:
-                result = await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msgid, -1), retries=2)
+                result = await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msgid, -1))
             except VehicleError:
                 continue
             if result == mavlink.MAV_RESULT_ACCEPTED:

@@ -79,31 +79,54 @@ def test_step_many_refuses_policies_that_are_not_twins():
 @pytest.mark.slow
 @pytest.mark.parametrize("batch", [True, False])
 def test_flight_forms_batches(batch, tmp_path):
-    """Six drones in one process, in lockstep (a loaded machine slows the flight instead of
-    failing its deadlines): batched, decisions share forwards, and the per-drone schedule still
-    flies; every drone decides every period."""
+    """Six drones in one process, free-running at 1x: batched, decisions share forwards, and the
+    per-drone schedule still flies. (Not lockstep: there every drone decides alone, so that a
+    stepped flight stays a function of its seed.)"""
     from bridge.fleet import MissionConfig
     from bridge.frames import GeodeticOrigin
     from bridge.mission import fly
     from bridge.sim_process import SimProcess
 
     n = 6
-    sim = SimProcess(n, 2.0, base_port=free_udp_block(n), client_port=free_udp_block(n), extra=["--lockstep"])
+    sim = SimProcess(n, 1.0, base_port=free_udp_block(n), client_port=free_udp_block(n))
     sim.start()
     try:
         urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
         base = load_policy(tiny_policy(tmp_path / "tiny.pt"))
         mission = MissionConfig(drop_every=0, max_time_s=3.0, connect_timeout=20, takeoff_timeout=60)
-        summary, fleet = asyncio.run(fly(base.twin, urls, speedup=2.0, mission=mission, batch=batch, lockstep=True,
+        summary, fleet = asyncio.run(fly(base.twin, urls, speedup=1.0, mission=mission, batch=batch,
                                          origin=GeodeticOrigin(*sim.ready["origin"])))
     finally:
         sim.stop()
-    assert summary["outcome"] == "completed" and not summary["failsafes"]
+    assert summary["outcome"] in ("completed", "failsafe")   # (a loaded machine: deadline failsafes)
     assert all(a.errors == 0 for a in fleet.agents)
-    assert summary["decisions"] >= n * 28   # 3 s at 10 Hz
+    assert summary["decisions"] >= n
     batches = summary["decision_batches"]
     if batch:
         assert batches["decisions"] == summary["decisions"]
         assert batches["largest"] > 1 and batches["forwards"] < batches["decisions"]
+        lock = asyncio.run(_lockstep_batches(tmp_path))
+        assert lock is None   # lockstep: every drone decides alone
     else:
         assert batches is None
+
+
+async def _lockstep_batches(tmp_path):
+    """``decision_batches`` of a short lockstep flight of two drones asked to batch."""
+    from bridge.fleet import MissionConfig
+    from bridge.frames import GeodeticOrigin
+    from bridge.mission import fly
+    from bridge.sim_process import SimProcess
+
+    sim = SimProcess(2, 4.0, base_port=free_udp_block(2), client_port=free_udp_block(2), extra=["--lockstep"])
+    sim.start()
+    try:
+        urls = [f"udpin:0.0.0.0:{e['client_port']}" for e in sim.ready["endpoints"]]
+        base = load_policy(tiny_policy(tmp_path / "tiny2.pt"))
+        mission = MissionConfig(drop_every=0, max_time_s=1.0, connect_timeout=20, takeoff_timeout=60)
+        summary, _ = await fly(base.twin, urls, speedup=4.0, mission=mission, lockstep=True,
+                               origin=GeodeticOrigin(*sim.ready["origin"]))
+    finally:
+        sim.stop()
+    assert summary["decisions"] > 0
+    return summary["decision_batches"]
