@@ -258,6 +258,7 @@ def test_streams_the_controller_does_not_read_are_turned_off(tapped):
         try:
             await v.wait_ready(10)
             await asyncio.wait_for(v._streams, 10)
+            await asyncio.sleep(0.3)   # what the simulator had queued before it took the last request
             v._seen_ids.clear()
             await asyncio.sleep(0.5)
             return set(v._seen_ids)
@@ -273,7 +274,7 @@ def test_streams_the_controller_does_not_read_are_turned_off(tapped):
     if tapped:
         assert streamed <= seen and v.streams_off == []
     else:
-        assert not streamed & seen
+        assert not streamed & seen, (v.streams_off, v.stream_request)
         assert {"ATTITUDE", "LOCAL_POSITION_NED"} <= set(v.streams_off)
         assert "GLOBAL_POSITION_INT" not in v.streams_off and "HEARTBEAT" not in v.streams_off
 
