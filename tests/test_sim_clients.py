@@ -1,6 +1,7 @@
 """Real clients against the simulator: MAVSDK-Python 4.x, MAVProxy, the examples, the child process."""
 
 import asyncio
+import contextlib
 import math
 import os
 import shutil
@@ -18,6 +19,16 @@ from sitl_sim.testing import free_port_bases
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+@contextlib.asynccontextmanager
+async def mavsdk_drone(port: int):
+    """A MAVSDK-Python ground station on ``udpin`` ``port``, and the first autopilot it finds."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://0.0.0.0:{port}")
+        yield await mavsdk.first_autopilot(timeout_s=10)
+
+
 def start_sim(n, speedup, **kw):
     vb, cb = free_port_bases(n)
     return Simulator(num_drones=n, speedup=speedup, vehicle_base=vb, client_base=cb,
@@ -26,7 +37,6 @@ def start_sim(n, speedup, **kw):
 
 @pytest.mark.slow
 def test_mavsdk_two_drones_takeoff_offboard_acceleration_land():
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
@@ -34,10 +44,7 @@ def test_mavsdk_two_drones_takeoff_offboard_acceleration_land():
     sim = start_sim(2, speedup=4)
 
     async def one(i):
-        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-        async with Mavsdk(config) as mavsdk:
-            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{sim.client_base + i}")
-            drone = await mavsdk.first_autopilot(timeout_s=10)
+        async with mavsdk_drone(sim.client_base + i) as drone:
             assert drone is not None and await drone.get_system_id() == i + 1
             action, offboard, tel = ActionAsync(drone), OffboardAsync(drone), TelemetryAsync(drone)
             assert not await tel.armed()
@@ -75,7 +82,6 @@ def _heading(sim):
 def test_mavsdk_body_velocity_attitude_and_manual_control():
     """MAVSDK's own calls: offboard set_velocity_body and set_attitude, manual_control in POSCTL and
     ALTCTL. Rates are measured over the simulator's clock, not the wall's."""
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.manual_control import ManualControlAsync
     from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync, VelocityBodyYawspeed
@@ -102,10 +108,7 @@ def test_mavsdk_body_velocity_attitude_and_manual_control():
         return v[0] * math.cos(h) + v[1] * math.sin(h)
 
     async def run():
-        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-        async with Mavsdk(config) as mavsdk:
-            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{sim.client_base}")
-            drone = await mavsdk.first_autopilot(timeout_s=10)
+        async with mavsdk_drone(sim.client_base) as drone:
             action, offboard, tel = ActionAsync(drone), OffboardAsync(drone), TelemetryAsync(drone)
             manual = ManualControlAsync(drone)
             await action.arm()
@@ -280,7 +283,6 @@ def test_mavsdk_mission_goto_orbit_geofence_rtl_and_parameters():
     import math
 
     import numpy as np
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, OrbitYawBehavior
     from mavsdk.asyncio.plugins.geofence import Circle, FenceType, GeofenceAsync, GeofenceData, Point, Polygon
     from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
@@ -307,10 +309,7 @@ def test_mavsdk_mission_goto_orbit_geofence_rtl_and_parameters():
         return False
 
     async def fly():
-        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-        async with Mavsdk(config) as mavsdk:
-            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{sim.client_base}")
-            drone = await mavsdk.first_autopilot(timeout_s=10)
+        async with mavsdk_drone(sim.client_base) as drone:
             action, mission, tel = ActionAsync(drone), MissionAsync(drone), TelemetryAsync(drone)
             home = await tel.home()
             while not math.isfinite(home.latitude_deg):
@@ -480,7 +479,6 @@ def test_mavsdk_reads_and_sets_integer_parameters(autopilot):
     """MAVSDK decodes a parameter by its type and the autopilot's encoding: ArduPilot's RTL
     altitude is the integer RTL_ALT in cm (MAVSDK's action plugin refused a REAL32 one with
     PARAMETER_ERROR), PX4's GF_ACTION an INT32 sent bytewise."""
-    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.param import ParamAsync
 
@@ -488,10 +486,7 @@ def test_mavsdk_reads_and_sets_integer_parameters(autopilot):
     name, default, new = ("FENCE_ACTION", 1, 2) if autopilot == "ardupilot" else ("GF_ACTION", 2, 3)
 
     async def go():
-        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-        async with Mavsdk(config) as mavsdk:
-            await mavsdk.add_any_connection(f"udpin://0.0.0.0:{sim.client_base}")
-            drone = await mavsdk.first_autopilot(timeout_s=10)
+        async with mavsdk_drone(sim.client_base) as drone:
             param = ParamAsync(drone)
             assert await param.get_param_int(name) == default
             await param.set_param_int(name, new)
