@@ -84,7 +84,9 @@ class QuadPhysics:
         for h in homes:
             b = p.loadURDF(URDF, [h[0], h[1], h[2] + self.rest_z], north, flags=p.URDF_USE_INERTIA_FROM_FILE,
                            physicsClientId=cid)
-            p.changeDynamics(b, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
+            # Rolling friction: without it a resting cylinder creeps ~17 µm/s on the plane.
+            p.changeDynamics(b, -1, linearDamping=0.0, angularDamping=0.0, rollingFriction=0.01,
+                             physicsClientId=cid)
             self.bodies.append(b)
         self._body_index = {b: i for i, b in enumerate(self.bodies)}
         self.motor_pos, self.spin = motor_layout(params)

@@ -126,3 +126,14 @@ def test_drone_contacts_are_counted_once_per_onset_and_per_pair():
         assert ph.collisions_drone == 2 and ph.collisions_drone_per.tolist() == [1, 2, 1]
     finally:
         ph.close()
+
+
+def test_a_drone_resting_on_the_ground_stays_where_it_is():
+    ph = QuadPhysics(np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 0.0]]))
+    try:
+        ph.step(240)                            # settle on the plane
+        settled = ph.pos.copy()
+        ph.step(240 * 100)                      # 100 s with the motors off
+        assert np.abs(ph.pos - settled).max() < 1e-4, ph.pos - settled
+    finally:
+        ph.close()
