@@ -186,3 +186,42 @@ def test_replays_hold_whole_episodes_every_size_and_the_late_steps(tmp_path):
     # more tuples than num_envs episodes: several rounds of episodes, still every step alike
     many = collect_replay(teachers[5], 5, tuples=5 * 20 * 5, num_envs=2, seed=0)
     assert torch.bincount(many["step"]).unique().tolist() == [6]   # 3 rounds of 2 episodes
+
+
+def test_the_classical_controller_teaches_a_student_of_another_network(tmp_path, capsys):
+    """Under the classical controller (no network of its own) the student is named; its labels are
+    the controller's accelerations clipped to the limit, on every size, beyond 8 drones too."""
+    from consdecaf.policy import load_policy as load
+
+    cfg = DistillConfig(teachers={10: "classical:n_max=10"}, sizes=(10,), steps_per_teacher=400, num_envs=2,
+                        iterations=30, batch=100, student_algo="mappo_relay",
+                        student_model={"hidden": 16, "relay_map": True, "match_hint": True})
+    teacher = load_teachers(cfg)[10]
+    replay = collect_replay(teacher, 10, 400, num_envs=2, seed=0)
+    limit = teacher.accel_limit
+    assert replay["active"].sum(-1).eq(10).all() and replay["u"].abs().max() <= limit + 1e-6
+    assert (replay["u"].abs() > limit - 1e-6).any()          # PD saturates far from its point: clipped
+    grown = EnvConfig(**teacher.env_config).for_swarm(10)
+    assert replay["step"].max() == grown.episode_length - 1 > 200   # the scenario grown for 10 drones
+    result = distill(cfg, str(tmp_path / "s.pt"), progress_bar=False)
+    student = load(tmp_path / "s.pt")
+    assert student.algo == "mappo_relay" and student.n_max == 10 and student.model.config.hidden == 16
+    assert student.env_config["agents"] == [10, 10] and result["final"]["h_mse"] == 0.0
+    with pytest.raises(DistillError, match="name the student"):
+        load_teachers(DistillConfig(teachers={10: "classical"}, sizes=(10,)))
+    with pytest.raises(DistillError, match="every size or none"):
+        load_teachers(DistillConfig(teachers={5: "classical", 6: _teacher(tmp_path, 6)}, sizes=(5, 6),
+                                    student_algo="mappo_relay"))
+    with pytest.raises(DistillError, match="would not hear"):   # no map: it cannot read the teacher's messages
+        distill(DistillConfig(teachers={6: "classical"}, sizes=(6,), steps_per_teacher=50, num_envs=1,
+                              student_algo="mappo_relay", student_model={"hidden": 16}), str(tmp_path / "x.pt"), False)
+    assert not (tmp_path / "x.pt").exists()
+    preset = tmp_path / "p.toml"
+    preset.write_text("[model]\nhidden = 16\nrelay_map = true\nmatch_hint = true\n")
+    assert main(["distill", "classical", "--sizes", "6", "--student", "mappo_relay", "--student-config", str(preset),
+                 "--steps-per-teacher", "200", "--iterations", "10", "--num-envs", "2", "--eval-episodes", "2",
+                 "--out", str(tmp_path / "c.pt")]) == 0
+    assert "teacher success" in capsys.readouterr().out
+    assert main(["distill", "classical", "--sizes", "6", "--student-config", str(preset),
+                 "--out", str(tmp_path / "d.pt")]) == 2
+    assert "name it too" in capsys.readouterr().err

@@ -64,6 +64,12 @@ class DistillConfig:
     dagger_iterations: int = 5_000  #: optimisation steps after each DAgger round
     seed: int = 0  #: seed of collection, sampling and the student's initialisation
     threads: int = 1  #: torch CPU threads
+    #: the student's network (``consdecaf.models.MODELS``); "" = its teachers'. Needed when the
+    #: teacher is the classical controller, which has no network to copy
+    student_algo: str = ""
+    #: ``ModelConfig`` fields of that student (``[model]`` of a training preset); the formation's
+    #: spacing and shape come from the teachers' scenario
+    student_model: dict = field(default_factory=dict)
 
 
 def _teacher_size(policy, path) -> int:
@@ -74,20 +80,34 @@ def _teacher_size(policy, path) -> int:
 
 
 def load_teachers(cfg: DistillConfig) -> dict[int, object]:
-    """Load and cross-check the teachers: same network, slots and range; one per size."""
+    """Load and cross-check the teachers: same network, slots and range; one per size. The
+    classical controller (``"classical"``, with options) teaches every size it is given for; its
+    actions are clipped to the scenario's limit, as flight clips them, before they are labels."""
+    from consdecaf.controllers import is_classical
+
     missing = [n for n in cfg.sizes if n not in cfg.teachers]
     if missing:
         raise DistillError(f"no teacher for n={', '.join(map(str, missing))} "
                            f"(sizes to cover: {', '.join(map(str, cfg.sizes))})")
+    classical = {n for n in cfg.sizes if is_classical(cfg.teachers[n])}
+    if classical and len(classical) != len(cfg.sizes):
+        raise DistillError("the classical controller teaches every size or none: its scenario and network "
+                           "cannot be mixed with learned teachers'")
+    if classical and not cfg.student_algo:
+        raise DistillError("the classical controller has no network to copy: name the student's (student_algo, "
+                           "--student ALGO)")
     teachers = {}
     for n in cfg.sizes:
         try:
-            policy = load_policy(cfg.teachers[n])
+            policy = load_policy(cfg.teachers[n], fleet=max(cfg.sizes) if classical else None)
         except PolicyError as exc:
             raise DistillError(str(exc)) from None
-        trained_n = _teacher_size(policy, cfg.teachers[n])
-        if trained_n != n:
-            raise DistillError(f"{cfg.teachers[n]}: given as the teacher for n={n} but trained for n={trained_n}")
+        if classical:
+            policy.model = ClippedActions(policy.model, policy.accel_limit / policy.action_scale)
+        else:
+            trained_n = _teacher_size(policy, cfg.teachers[n])
+            if trained_n != n:
+                raise DistillError(f"{cfg.teachers[n]}: given as the teacher for n={n} but trained for n={trained_n}")
         teachers[n] = policy
     ref_n = cfg.sizes[0]
     ref = teachers[ref_n]
@@ -99,6 +119,44 @@ def load_teachers(cfg: DistillConfig) -> dict[int, object]:
             if a != b:
                 raise DistillError(f"teachers are incompatible: {what} is {a!r} for n={n} but {b!r} for n={ref_n}")
     return teachers
+
+
+class ClippedActions(torch.nn.Module):
+    """A teacher whose action means are clipped to ``±limit`` (the classical controller's PD output is
+    not bounded; flight clips it to the scenario's acceleration limit, so that is what it does)."""
+
+    def __init__(self, model, limit: float):
+        super().__init__()
+        self.inner, self.limit = model, float(limit)
+        self.n_max, self.message_size, self.learned_size = model.n_max, model.message_size, model.learned_size
+        self.config = model.config
+
+    def forward(self, obs: Observation, agent_index=None):
+        mean, message, h, rest = self.inner(obs, agent_index)
+        return mean.clamp(-self.limit, self.limit), message, h, rest
+
+
+def build_student(cfg: DistillConfig, ref):
+    """A fresh student: the teachers' network, or ``cfg.student_algo`` with ``cfg.student_model``, for
+    the teachers' agent slots; ``DistillError`` when it cannot hear what they said."""
+    from dataclasses import replace
+
+    from consdecaf.models import ModelConfig, build_model
+
+    if not cfg.student_algo:
+        return build_model(ref.algo, ref.n_max, ref.model.config), ref.algo
+    env = ref.env_config
+    try:
+        config = ModelConfig(**cfg.student_model)
+        config = replace(config, slot_spacing=float(env.get("spacing", 1.0)), slot_shape=env.get("shape", "default"))
+        student = build_model(cfg.student_algo, ref.n_max, config)
+    except (TypeError, ValueError) as exc:
+        raise DistillError(f"student {cfg.student_algo}: {exc}") from None
+    if student.message_size != ref.model.message_size:
+        raise DistillError(f"student {cfg.student_algo} sends {student.message_size} numbers a message, its teachers "
+                           f"{ref.model.message_size}: it would not hear what they said (with the classical "
+                           "controller: relay_map = true and no learned messages)")
+    return student, cfg.student_algo
 
 
 class TeachersBySize(torch.nn.Module):
@@ -182,7 +240,7 @@ def collect_replay(policy, n: int, tuples: int, num_envs: int, seed: int, flyer=
     labels (DAgger)."""
     if tuples < 1:
         raise DistillError(f"steps_per_teacher must be >= 1 (an empty replay teaches nothing), got {tuples}")
-    env_cfg = EnvConfig(**{**policy.env_config, "agents": (n, n), "dropout_interval": 0})
+    env_cfg = EnvConfig(**{**policy.env_config, "dropout_interval": 0}).for_swarm(n)  # grown beyond 8 drones
     return _fly_and_store(policy.model, env_cfg, n, tuples, num_envs, seed, policy.action_scale,
                           policy.accel_limit, flyer)
 
@@ -223,8 +281,6 @@ def distillation_loss(student, batch: dict[str, torch.Tensor], h_coef: float,
 
 def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: str = "") -> dict:
     """Collect the replay from every teacher, train the student, write ``out`` (a policy file)."""
-    from consdecaf.models import build_model
-
     torch.set_num_threads(cfg.threads)
     if cfg.batch < len(cfg.sizes):
         raise DistillError(f"batch must hold at least one tuple per teacher, got {cfg.batch}")
@@ -242,7 +298,7 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
     collect_s = time.time() - t0
     ref = teachers[cfg.sizes[0]]
     torch.manual_seed(cfg.seed)
-    student = build_model(ref.algo, ref.n_max, ref.model.config)
+    student, algo = build_student(cfg, ref)
     optimizer = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     # swarm steps per batch: an equal share of the tuples for every teacher (and the drop-out replay)
@@ -308,12 +364,13 @@ def distill(cfg: DistillConfig, out: str, progress_bar: bool = True, command: st
                "loss_last_100": sum(history[-100:]) / len(history[-100:])}
     if dagger:
         metrics["dagger"] = dagger
-    save_policy(out, student, ref.algo, env_config, ref.action_scale, metrics,
+    save_policy(out, student, algo, env_config, ref.action_scale, metrics,
                 {"command": command, "seed": cfg.seed, "teachers": {str(n): str(p) for n, p in cfg.teachers.items()},
                  "steps_per_teacher": cfg.steps_per_teacher, "iterations": cfg.iterations,
                  "dropout_steps": cfg.dropout_steps, "dropout_interval": cfg.dropout_interval,
                  "dagger_rounds": cfg.dagger_rounds, "dagger_steps": cfg.dagger_steps,
-                 "dagger_iterations": cfg.dagger_iterations, "h_coef": cfg.h_coef, "m_coef": cfg.m_coef})
+                 "dagger_iterations": cfg.dagger_iterations, "h_coef": cfg.h_coef, "m_coef": cfg.m_coef,
+                 "student_algo": algo, "student_model": dict(cfg.student_model)})
     return {"out": str(out), **metrics}
 
 
@@ -324,8 +381,8 @@ def compare_per_size(student_path: str, teachers: dict[int, str], episodes: int 
     student = load_policy(student_path)
     rows = []
     for n, path in sorted(teachers.items()):
-        teacher = load_policy(path)
-        env_cfg = EnvConfig(**{**teacher.env_config, "agents": (n, n)})
+        teacher = load_policy(path, fleet=student.n_max)
+        env_cfg = EnvConfig(**teacher.env_config).for_swarm(n)
         t = evaluate(teacher.model, env_cfg, teacher.action_scale, episodes, agents=n, seed=seed)
         s = evaluate(student.model, env_cfg, student.action_scale, episodes, agents=n, seed=seed)
         keep = s["success_rate"] / t["success_rate"] if t["success_rate"] > 0 else math.nan

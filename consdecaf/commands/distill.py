@@ -6,7 +6,8 @@ from __future__ import annotations
 def register(sub) -> None:
     p = sub.add_parser("distill", help="distil teachers for n = 5..8 into one student policy")
     p.add_argument("teachers", nargs="*", metavar="POLICY",
-                   help="teacher policy files; each one's swarm size is read from the file")
+                   help="teacher policy files; each one's swarm size is read from the file. \"classical\" (with "
+                        "options, e.g. classical:kp=1.5) teaches every size of --sizes; it needs --student")
     p.add_argument("--teacher", action="append", default=[], metavar="N=POLICY",
                    help="teacher for swarm size N (repeatable; overrides the size read from a file)")
     p.add_argument("--sizes", default="5,6,7,8", help="swarm sizes the student must cover (default 5,6,7,8)")
@@ -31,6 +32,10 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-episodes", type=int, default=50,
                    help="after training, evaluate student and teachers per n on this many episodes (0 = skip)")
+    p.add_argument("--student", default="", metavar="ALGO",
+                   help="the student's network (default: its teachers'; e.g. mappo_relay under the classical controller)")
+    p.add_argument("--student-config", default=None, metavar="PRESET",
+                   help="training preset (TOML) whose [model] table sizes the --student network")
     p.add_argument("--out", default="runs/distill/student.pt", help="student policy file to write")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run)
@@ -49,8 +54,16 @@ def run(args) -> int:
         sizes = tuple(int(s) for s in args.sizes.split(",") if s.strip())
     except ValueError:
         raise CliError(f"--sizes must be comma-separated integers, got {args.sizes!r}") from None
+    from consdecaf.controllers import is_classical
+
     teachers: dict[int, str] = {}
     for path in args.teachers:
+        if is_classical(path):
+            for n in sizes:
+                if n in teachers:
+                    raise CliError(f"two teachers for n={n}: {teachers[n]} and {path}")
+                teachers[n] = path
+            continue
         try:
             lo, hi = load_policy(path).env_config.get("agents", (None, None))
         except PolicyError as exc:
@@ -65,7 +78,17 @@ def run(args) -> int:
         if not sep or not n.strip().isdigit():
             raise CliError(f"--teacher must look like N=POLICY, got {item!r}")
         teachers[int(n)] = path
-    cfg = DistillConfig(teachers=teachers, sizes=sizes, steps_per_teacher=args.steps_per_teacher,
+    student_model = {}
+    if args.student_config is not None:
+        from training.config import ConfigError, load_toml
+
+        if not args.student:
+            raise CliError("--student-config sizes the --student network: name it too")
+        try:
+            student_model = dict(load_toml(args.student_config).get("model", {}))
+        except ConfigError as exc:
+            raise CliError(str(exc)) from None
+    cfg = DistillConfig(teachers=teachers, student_algo=args.student, student_model=student_model, sizes=sizes, steps_per_teacher=args.steps_per_teacher,
                         num_envs=args.num_envs, lr=args.lr, batch=args.batch, iterations=args.iterations,
                         h_coef=args.h_coef, m_coef=args.message_coef, seed=args.seed, dropout_steps=args.dropout_steps,
                         dropout_interval=args.dropout_interval, dagger_rounds=args.dagger_rounds,
