@@ -68,7 +68,8 @@ class ClassicalController(FormationModel):
 
     def __init__(self, n_max: int = N_MAX, kp: float = KP, kd: float = KD, spacing: float = 1.0,
                  shape: str = "default"):
-        super().__init__(n_max, ModelConfig(relay_map=True, match_hint=True, slot_spacing=spacing, slot_shape=shape))
+        super().__init__(n_max, ModelConfig(relay_map=True, match_hint=True, map_hint=True, slot_spacing=spacing,
+                                            slot_shape=shape))
         for name, value in (("kp", kp), ("kd", kd)):
             if not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"{name} must be a positive gain, got {value!r}")
@@ -98,27 +99,6 @@ class ClassicalController(FormationModel):
         table = torch.where(alone[..., None, None], kept, fresh)
         size = torch.where(alone, (table[..., 2] > 0).sum(-1).clamp(1, self.n_max), size)
         return rank, size, table.flatten(-2)
-
-    def own_point(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
-        """Each drone's point ``(B, A, 2)`` relative to the destination: ``map_point``, or without
-        the relay (ablation ``relay``) the matching of what it sees, for the size it counts."""
-        if "relay" in self.ablations:
-            return super().own_point(obs, agent_index)
-        if agent_index is None:
-            B, A = obs.active.shape
-            agent_index = torch.arange(A, device=obs.own.device).expand(B, A)
-        _, size, channels = self._relayed(obs, agent_index)
-        table = channels.view(*channels.shape[:2], self.n_max, 3)
-        if obs.own_message is not None and obs.own_message.shape[-1] >= channels.shape[-1]:
-            # its own row as it sent it a period ago, as old as the rows its neighbours have of
-            # themselves: two drones that see each other then solve the very same problem (with
-            # its position now against theirs a period old, two drones in one spot each took the
-            # point for itself, and neither moved on)
-            sent = obs.own_message[..., -channels.shape[-1]:].view(table.shape)
-            own = agent_index.long()[..., None, None].expand(*agent_index.shape, 1, 3)
-            mine = torch.gather(sent, -2, own)
-            table = torch.where(mine[..., 2:] > 0, table.scatter(-2, own, mine), table)
-        return map_point(table, agent_index, self.hint.targets[size], self.hint.valid[size])
 
     def forward(self, obs: Observation, agent_index: torch.Tensor | None = None):
         point = self.own_point(obs, agent_index)          # relative to the destination, as obs.own

@@ -51,7 +51,6 @@ def test_drones_that_see_different_parts_of_the_swarm_still_pick_distinct_points
     policies, the classical controller before) gives two drones one point (the cause of 4 of 50
     episodes at n = 16 ending unformed, docs/classical.md)."""
     from consdecaf.controllers import ClassicalController
-    from consdecaf.models.base import FormationModel
     from consdecaf.observation import build_observation
 
     model = ClassicalController(16)
@@ -68,7 +67,7 @@ def test_drones_that_see_different_parts_of_the_swarm_still_pick_distinct_points
     model._relay_cache = None
     on_map = model.own_point(obs)
     model._relay_cache = None
-    seen_only = FormationModel.own_point(model, obs)
+    seen_only = model.hint.solve(obs, model._swarm_size(obs))      # matched_point: what it sees only
     model._relay_cache = None
     assert len(torch.unique(on_map[0], dim=0)) == 16
     assert len(torch.unique(seen_only[0], dim=0)) < 16

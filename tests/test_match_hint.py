@@ -148,3 +148,39 @@ def test_a_shipped_policy_loads_unchanged_and_takes_another_shape_through_its_hi
     assert torch.equal(grid.model.hint.targets, formation_table(plain.n_max, shape="grid")[0])
     for a, b in zip(plain.model.state_dict().values(), grid.model.state_dict().values()):
         assert torch.equal(a, b)
+
+
+def test_map_hint_points_a_learned_drone_where_the_classical_controller_steers():
+    """``map_hint``: a learned network's hint is the classical controller's point (the matching of
+    the whole flooded map), not the matching of what the drone sees; the hint input is the offset
+    to it. It needs the match hint and the map."""
+    from consdecaf.controllers import ClassicalController
+
+    n = 16
+    classical = ClassicalController(n)
+    student = build_model("mappo_relay", n, ModelConfig(hidden=16, relay_map=True, match_hint=True, map_hint=True))
+    seen_only = build_model("mappo_relay", n, ModelConfig(hidden=16, relay_map=True, match_hint=True))
+    dest = torch.tensor([0.0, 10.0])
+    pos = dest + (torch.rand(1, n, 2, generator=torch.Generator().manual_seed(3)) * 2 - 1) * 2.5
+    vel, active = torch.zeros_like(pos), torch.ones(1, n, dtype=torch.bool)
+    message = None
+    for _ in range(n):  # the map floods one hop per step; the student's message is the same map
+        obs = build_observation(pos, vel, active, dest, 3.0, n, messages=message)
+        _, message, _, _ = student(obs)
+    obs = build_observation(pos, vel, active, dest, 3.0, n, messages=message)
+    assert obs.visible.sum(-1).max() < n - 1
+    point = student.own_point(obs)
+    assert torch.allclose(point, classical.own_point(obs))
+    assert len(torch.unique(point[0], dim=0)) == n                        # distinct points, as the classical
+    assert len(torch.unique(seen_only.own_point(obs)[0], dim=0)) < n      # what it sees: two share one
+    solved = student.encode_observation(obs)                   # a stored point (a rollout's) gives the same input
+    assert torch.equal(_encode_with_point(student, obs, point), solved)
+    with pytest.raises(ValueError, match="needs match_hint and relay_map"):
+        ModelConfig(match_hint=True, map_hint=True)
+
+
+def _encode_with_point(model, obs, point):
+    """The encoded input with the hint's point given (as a rollout stores it)."""
+    from dataclasses import replace
+
+    return model.encode_observation(replace(obs, own_point=point))

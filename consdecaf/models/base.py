@@ -63,6 +63,11 @@ class ModelConfig:
     (``matched_point``), computed by each drone from its own view, for the swarm size it
     estimates (``_swarm_size``: with ``relay_map`` the ids on its map; ``relay_rank``'s
     relayed size overcounts a moving swarm); a deviation from the paper, see docs/training.md"""
+    map_hint: bool = False
+    """with ``match_hint`` and ``relay_map``: the matching takes every drone on the drone's flooded
+    map (its own row as it sent it), not only what it sees (``consdecaf.controllers.map_point``,
+    the classical controller's point); drones whose maps agree then pick distinct points also when
+    the formation is wider than ``delta_obs``. A deviation from the paper (docs/training.md)"""
     slot_spacing: float = 1.0
     """formation spacing the slot or match hint assumes (must equal the env's spacing)"""
     slot_shape: str = "default"
@@ -73,6 +78,8 @@ class ModelConfig:
         if self.slot_hint and self.match_hint:
             raise ValueError("slot_hint and match_hint are two ways to point a drone at its own formation "
                              "point; choose one")
+        if self.map_hint and not (self.match_hint and self.relay_map):
+            raise ValueError("map_hint matches the drone's flooded map: it needs match_hint and relay_map")
 
 
 def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -171,7 +178,10 @@ class FormationModel(nn.Module):
                       nn.functional.one_hot(size - 1, self.n_max).to(obs.own.dtype) * act]
         if self.hint is not None:  # the rank above: relayed, or the local one without messages
             size = size if size is not None else self._swarm_size(obs, agent_index)
-            point = self.hint.point(obs, rank, size)
+            if self.config.map_hint:
+                point = obs.own_point if obs.own_point is not None else self.own_point(obs, agent_index)
+            else:
+                point = self.hint.point(obs, rank, size)
             parts.append(self.hint.features(obs, point, off="hint" in self.ablations))
         return torch.cat(parts, dim=-1)
 
@@ -184,8 +194,27 @@ class FormationModel(nn.Module):
 
     def own_point(self, obs: Observation, agent_index: torch.Tensor | None = None) -> torch.Tensor:
         """``match_hint``: each drone's own formation point ``(B, A, 2)`` relative to the destination
-        (``matched_point``) for the swarm size it estimates, solved afresh."""
-        return self.hint.solve(obs, self._swarm_size(obs, agent_index))
+        for the swarm size it estimates, solved afresh: ``matched_point`` of what it sees, or with
+        ``map_hint`` ``map_point`` of its whole map (the "relay" ablation: what it sees)."""
+        if not self.config.map_hint or "relay" in self.ablations:
+            return self.hint.solve(obs, self._swarm_size(obs, agent_index))
+        from consdecaf.controllers import map_point
+
+        if agent_index is None:
+            B, A = obs.active.shape
+            agent_index = torch.arange(A, device=obs.own.device).expand(B, A)
+        _, size, channels = self._relayed(obs, agent_index)
+        table = channels.view(*channels.shape[:2], self.n_max, 3)
+        if obs.own_message is not None and obs.own_message.shape[-1] >= channels.shape[-1]:
+            # its own row as it sent it a period ago, as old as the rows its neighbours have of
+            # themselves: two drones that see each other then solve the very same problem (with
+            # its position now against theirs a period old, two drones in one spot each took the
+            # point for itself, and neither moved on)
+            sent = obs.own_message[..., -channels.shape[-1]:].view(table.shape)
+            own = agent_index.long()[..., None, None].expand(*agent_index.shape, 1, 3)
+            mine = torch.gather(sent, -2, own)
+            table = torch.where(mine[..., 2:] > 0, table.scatter(-2, own, mine), table)
+        return map_point(table, agent_index, self.hint.targets[size], self.hint.valid[size])
 
     def _relayed(self, obs: Observation, agent_index: torch.Tensor | None = None):
         """``(rank, size, relayed channels to send)`` of ``obs`` from ``relay``, computed once per
