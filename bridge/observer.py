@@ -286,7 +286,11 @@ class Observer:
         if self._t_ready is not None:
             self.handover, self._t_handover = "roll call", self._t_ready
         elif all(d.offboard for d in self.stream.drones):
-            self.handover, self._t_handover = "offboard", self._now()
+            # the vehicle time of the last switch into OFFBOARD/GUIDED (each drone's newest mode
+            # entry), not of when this poll noticed it: a busy machine polls late
+            entered = [d.modes[-1][0] for d in self.stream.drones]
+            self.handover = "offboard"
+            self._t_handover = max(entered) if all(map(math.isfinite, entered)) else self._now()
         else:
             return False
         return True
