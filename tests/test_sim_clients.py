@@ -80,11 +80,11 @@ def _heading(sim):
 
 @pytest.mark.slow
 def test_mavsdk_body_velocity_attitude_and_manual_control():
-    """MAVSDK's own calls: offboard set_velocity_body and set_attitude, manual_control in POSCTL and
+    """MAVSDK's own calls: offboard set_velocity_body, set_attitude and set_velocity_ned, manual_control in POSCTL and
     ALTCTL. Rates are measured over the simulator's clock, not the wall's."""
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.manual_control import ManualControlAsync
-    from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync, VelocityBodyYawspeed
+    from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync, VelocityBodyYawspeed, VelocityNedYaw
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
     sim = start_sim(1, speedup=2)
@@ -130,6 +130,11 @@ def test_mavsdk_body_velocity_attitude_and_manual_control():
             accel = (forward_speed() - v0) / (sim.time - t0)
             assert 0.8 < accel < 2.2                               # g·tan(10°) = 1.7 m/s², less the tilting
             assert abs(sim.physics.pos[0, 2] - z0) < 0.5
+
+            await offboard.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 90.0))   # 1 m/s east, facing east
+            await hold(3.0)
+            assert np.abs(sim.physics.vel[0] - [1.0, 0.0, 0.0]).max() < 0.2      # ENU: x is east
+            assert abs(math.degrees(_heading(sim))) < 10                        # ENU heading 0 = east
             await offboard.stop()
 
             await manual.set_manual_control_input(0.0, 0.0, 0.5, 0.0)
