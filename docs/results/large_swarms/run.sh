@@ -19,3 +19,15 @@ consdecaf eval classical --agents 16 --episodes 50 --guard 0.4 --spawn-half-widt
 consdecaf eval classical --agents 16 --episodes 200 --seed 1 --guard 0.4 --json > $out/classical_default_n16_seed1.json
 # the oracle's cost per swarm size (exact, branch and bound)
 python scripts/oracle_cost.py --sizes 8,16,32,64 --swarms 5 --json $out/oracle_cost.json
+# the network distilled from the classical controller (its map hint), 8-32 drones, and its checks
+consdecaf distill classical:n_max=32 --sizes 8,16,24,32 --student mappo_relay \
+  --student-config training/experiments/presets/student_classical.toml --steps-per-teacher 120000 \
+  --iterations 10000 --dagger-rounds 3 --dagger-steps 60000 --dagger-iterations 5000 \
+  --eval-episodes 50 --out runs/student_classical/map_8to32.pt --json > $out/student_classical_distill.json
+mkdir -p $out/policies && cp runs/student_classical/map_8to32.pt $out/policies/student_classical_8to32.pt
+for n in 16 32; do
+  consdecaf eval $out/policies/student_classical_8to32.pt --agents $n --episodes 50 --guard 0.4 --json \
+    > $out/student_classical_n$n.json
+done
+consdecaf experiment ablate $out/policies/student_classical_8to32.pt --agents 16 --episodes 50 \
+  --out $out/ablate_student_classical
