@@ -86,3 +86,19 @@ def test_ablate_bad_input_is_one_line(tmp_path, capsys):
     assert main(["experiment", "ablate", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "agent slots" in err[0] and "no such policy file" in err[1]
+
+
+def test_beyond_8_drones_every_row_flies_the_scenario_grown_as_eval_grows_it(tmp_path):
+    """``--agents 10`` on the classical controller: the rows fly ``EnvConfig.for_swarm(10)``, the
+    scenario of ``consdecaf eval classical --agents 10``, and the table says its length."""
+    from consdecaf.cli import main
+    from consdecaf.controllers import DEFAULT_ENV
+    from training.env import EnvConfig
+
+    assert main(["experiment", "ablate", "classical", "--episodes", "1", "--agents", "5,10",
+                 "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "classical.json").read_text())
+    grown = EnvConfig(**{**DEFAULT_ENV, "agents": tuple(DEFAULT_ENV["agents"])}).for_swarm(10).episode_length
+    assert grown > DEFAULT_ENV["episode_length"]
+    assert data["episode_length"] == {"5": DEFAULT_ENV["episode_length"], "10": grown}
+    assert f"{grown} steps at 10 drones" in (tmp_path / "classical.md").read_text()

@@ -53,9 +53,11 @@ def run_ablation(spec: str, episodes: int = 200, sizes: list[int] | None = None,
     classical = None if is_classical(path) else classical_policy(f"classical:env={path}")
     rows = []
 
+    scenario = {n: env.for_swarm(n) for n in sizes}   # beyond 8 drones grown as `consdecaf eval --agents N`
+
     def row(name: str, what: str, p, n: int, switches=(), guarded=False):
         with ablated(p.model, switches):
-            result = evaluate(p.model, env, p.action_scale, episodes, n, seed=seed,
+            result = evaluate(p.model, scenario[n], p.action_scale, episodes, n, seed=seed,
                               guard=guard if guarded else None)
         result.update(variant=name, what=what, agents=n)
         rows.append(result)
@@ -72,15 +74,25 @@ def run_ablation(spec: str, episodes: int = 200, sizes: list[int] | None = None,
             row("classical +guard", f"classical controller behind the {guard_m:g} m guard", classical, n,
                 guarded=True)
     return {"policy": path, "algo": policy.algo, "episodes": episodes, "seed": seed, "guard_m": guard_m,
-            "delta_obs": env.delta_obs, "episode_length": env.episode_length, "accel_lag": env.accel_lag,
+            "delta_obs": env.delta_obs, "accel_lag": env.accel_lag,
+            "episode_length": {n: c.episode_length for n, c in scenario.items()},
             "switches": switches_of(policy.model), "rows": rows}
+
+
+def _steps(lengths) -> str:
+    """``{n: steps}`` (or one number, as older results hold it) as the table's header says it."""
+    if not isinstance(lengths, dict):
+        return f"{lengths} steps"
+    if len(set(lengths.values())) == 1:
+        return f"{next(iter(lengths.values()))} steps"
+    return ", ".join(f"{steps} steps at {n} drones" for n, steps in lengths.items())
 
 
 def markdown(result: dict, command: str) -> str:
     lines = [f"# Ablations of `{result['policy']}` ({result['algo']})\n\n",
              f"Command: `{command}`\n\n",
              f"{result['episodes']} evaluation episodes per row (seed {result['seed']}; every row flies the same "
-             f"spawns), {result['episode_length']} steps, delta_obs {result['delta_obs']:g} m, acceleration lag "
+             f"spawns), {_steps(result['episode_length'])}, delta_obs {result['delta_obs']:g} m, acceleration lag "
              f"{result['accel_lag']:g} s; deterministic actions, no guard unless the row says so. "
              "A `-switch` row turns that input off (`consdecaf.ablation`); the classical rows fly the "
              "classical controller (`consdecaf.controllers`: flooded map, per-drone matching, PD) in the "
