@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -98,6 +98,9 @@ def load_teachers(cfg: DistillConfig) -> dict[int, object]:
                            "--student ALGO)")
     teachers = {}
     for n in cfg.sizes:
+        if classical and teachers:   # one controller flies every size
+            teachers[n] = next(iter(teachers.values()))
+            continue
         try:
             policy = load_policy(cfg.teachers[n], fleet=max(cfg.sizes) if classical else None)
         except PolicyError as exc:
@@ -139,8 +142,6 @@ class ClippedActions(torch.nn.Module):
 def build_student(cfg: DistillConfig, ref):
     """A fresh student: the teachers' network, or ``cfg.student_algo`` with ``cfg.student_model``, for
     the teachers' agent slots; ``DistillError`` when it cannot hear what they said."""
-    from dataclasses import replace
-
     from consdecaf.models import ModelConfig, build_model
 
     if not cfg.student_algo:
@@ -255,8 +256,8 @@ def collect_dropout_replay(teachers: dict[int, object], tuples: int, num_envs: i
         raise DistillError(f"dropout_interval must be >= 1 step, got {interval}")
     lo, hi = min(teachers), max(teachers)
     ref = teachers[hi]
-    env_cfg = EnvConfig(**{**ref.env_config, "agents": (hi, hi), "dropout_interval": interval,
-                           "dropout_floor": lo, "episode_length": interval * (hi - lo + 1)})
+    grown = EnvConfig(**{**ref.env_config, "dropout_interval": interval, "dropout_floor": lo}).for_swarm(hi)
+    env_cfg = replace(grown, episode_length=interval * (hi - lo + 1))   # room as collect_replay's
     return _fly_and_store(TeachersBySize(teachers), env_cfg, hi, tuples, num_envs, seed, ref.action_scale,
                           ref.accel_limit, flyer)
 
