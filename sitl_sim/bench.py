@@ -45,10 +45,12 @@ print(count, nbytes, flush=True)
 
 
 def _free_bases(n: int) -> tuple[int, int]:
-    """PX4's default ports when free (and, beyond 40 drones, not overlapping), else any free pair
-    of ranges."""
-    if n <= 14580 - 14540 and ports_free(14540, n) and ports_free(14580, n):
-        return 14580, 14540
+    """The simulator's default ports (``cli.vehicle_base``) when free, else any free pair of ranges."""
+    from .cli import PX4_CLIENT_BASE, vehicle_base
+
+    vehicle = vehicle_base(PX4_CLIENT_BASE, n)
+    if ports_free(PX4_CLIENT_BASE, n) and ports_free(vehicle, n):
+        return vehicle, PX4_CLIENT_BASE
     return free_port_bases(n)
 
 

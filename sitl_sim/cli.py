@@ -17,6 +17,24 @@ class UsageError(Exception):
     """A bad argument or an unusable port: one line for the user."""
 
 
+#: PX4 SITL's ports: vehicle i binds 14580+i and talks to its offboard client on 14540+i
+PX4_VEHICLE_BASE, PX4_CLIENT_BASE = 14580, 14540
+
+
+def vehicle_base(client_base: int, drones: int, base: int | None = None) -> int:
+    """The first vehicle port for ``drones`` drones whose clients use ``client_base + i``:
+    ``base`` as given, else 40 above the clients' (PX4 SITL's 14580 against 14540) while the two
+    ranges fit, and right after the clients' range beyond 40 drones. UsageError where a given
+    ``base`` makes the ranges overlap."""
+    if base is None:
+        return client_base + max(PX4_VEHICLE_BASE - PX4_CLIENT_BASE, drones)
+    if base < client_base + drones and client_base < base + drones:
+        raise UsageError(f"{drones} drones need the ports {base}..{base + drones - 1} (--base-port) and "
+                         f"{client_base}..{client_base + drones - 1} (--client-port), which overlap: move one, "
+                         f"e.g. --base-port {client_base + drones}")
+    return base
+
+
 def _kill(text: str) -> tuple[int, float]:
     try:
         drone, at = text.split("@")
@@ -50,9 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated seconds per wall second (default 1; 0 = as fast as possible)")
     parser.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
                         help="MAVLink flavour (default px4)")
-    parser.add_argument("--base-port", type=int, default=14580,
-                        help="drone i binds UDP BASE+i (default 14580, PX4 SITL)")
-    parser.add_argument("--client-port", type=int, default=14540,
+    parser.add_argument("--base-port", type=int, default=None,
+                        help="drone i binds UDP BASE+i (default 14580 as PX4 SITL; beyond 40 drones, "
+                             "right after the client ports)")
+    parser.add_argument("--client-port", type=int, default=PX4_CLIENT_BASE,
                         help="drone i sends to CLIENT_HOST:CLIENT+i (default 14540, PX4 SITL)")
     parser.add_argument("--client-host", default="127.0.0.1", help="where telemetry goes (default 127.0.0.1)")
     parser.add_argument("--bind-host", default="0.0.0.0", help="address the drones bind (default 0.0.0.0)")
@@ -110,7 +129,8 @@ def make_simulator(args):
     if args.ekf_delay is not None and not (math.isfinite(args.ekf_delay) and args.ekf_delay >= 0):
         raise UsageError(f"--ekf-delay must be >= 0 vehicle seconds, got {args.ekf_delay:g}")
     kwargs = dict(num_drones=args.drones, speedup=args.speedup, autopilot=args.autopilot,
-                  vehicle_base=args.base_port, client_base=args.client_port,
+                  vehicle_base=vehicle_base(args.client_port, args.drones, args.base_port),
+                  client_base=args.client_port,
                   client_host=args.client_host, bind_host=args.bind_host, gcs_port=args.gcs_port,
                   homes=args.homes, home_spacing=args.home_spacing, signing_key=args.signing_key,
                   allow_unsigned=args.allow_unsigned, battery_mah=args.battery_capacity,

@@ -94,9 +94,13 @@ def test_fleet_size_outside_the_trained_range(tmp_path):
 
 
 def test_fly_overlapping_port_ranges_and_an_unknown_shape(tmp_path):
-    """64 drones from PX4's default ports would bind 14580.. and talk to 14540..14603: refused."""
-    r = consdecaf("fly", "--policy", "classical", "--drones", 64, "--out", tmp_path / "o", "--quiet")
-    _one_line_error(r, "these ranges overlap", "--base-port")
+    """64 drones given PX4's ports would bind 14580.. and talk to 14540..14603: refused (by default
+    their vehicles bind after the client ports instead, ``tests/test_cli.py``)."""
+    r = consdecaf("fly", "--policy", "classical", "--drones", 64, "--base-port", 14580, "--out", tmp_path / "o",
+                  "--quiet")
+    _one_line_error(r, "which overlap", "--base-port 14604")
+    r = consdecaf("bench", "fly", "--drones", "8,64", "--base-port", 16580)
+    _one_line_error(r, "which overlap", "--base-port 16604")
     r = consdecaf("fly", "--policy", "classical", "--shape", "star", "--out", tmp_path / "o", "--quiet")
     _one_line_error(r, "unknown formation shape 'star'")
 

@@ -80,6 +80,21 @@ def test_bench_env_json(capsys):
     assert [r["num_envs"] for r in rows] == [1, 8] and all(r["eager_env_steps_s"] > 0 for r in rows)
 
 
+def test_default_vehicle_ports_are_px4_s_up_to_40_drones_then_follow_the_client_ports():
+    from sitl_sim.cli import UsageError, vehicle_base
+
+    assert vehicle_base(14540, 1) == vehicle_base(14540, 40) == 14580
+    for n in (41, 64, 200):
+        base = vehicle_base(14540, n)
+        assert base == 14540 + n       # the first port after the clients' 14540 .. 14540 + n - 1
+    assert vehicle_base(14540, 64, 20000) == 20000
+    with pytest.raises(UsageError, match="--base-port 14604"):
+        vehicle_base(14540, 64, 14580)
+    with pytest.raises(UsageError):
+        vehicle_base(14540, 8, 14535)  # 14535..14542 against 14540..14547
+    assert vehicle_base(14540, 8, 14532) == 14532  # 14532..14539: clear
+
+
 def test_bench_sim_json_and_port_ranges_that_do_not_overlap(capsys):
     from sitl_sim.bench import _free_bases
 

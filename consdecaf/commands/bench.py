@@ -48,7 +48,8 @@ def register(sub) -> None:
     fly.add_argument("--schedule", choices=["batched", "per-drone", "both"], default="batched",
                      help="decisions of one loop turn in one forward (batched, default), each drone's alone "
                           "(per-drone), or both, one flight each")
-    fly.add_argument("--base-port", type=int, default=16580, help="simulator base port (default 16580)")
+    fly.add_argument("--base-port", type=int, default=None,
+                     help="simulator base port (default 16580; beyond 40 drones, after the bridge's ports)")
     fly.add_argument("--client-port", type=int, default=16540, help="bridge base port (default 16540)")
     fly.add_argument("--json", action="store_true", help="print JSON instead of a table")
     fly.set_defaults(func=_run_fly)
@@ -116,5 +117,11 @@ def _run_link(args) -> int:
 
 def _run_fly(args) -> int:
     from bridge.bench import bench_fly
+    from consdecaf.cli import CliError
+    from sitl_sim.cli import UsageError, vehicle_base
 
+    try:
+        vehicle_base(args.client_port, max(args.drones), args.base_port)
+    except UsageError as exc:
+        raise CliError(str(exc)) from None
     return bench_fly(args)

@@ -103,7 +103,8 @@ def register(sub) -> None:
                         "udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or a serial DEVICE[,BAUD] "
                         "(e.g. udpin:0.0.0.0:14540,udpin:0.0.0.0:14541 or tcp:127.0.0.1:5760,tcp:127.0.0.1:5770)")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="simulator flavour (default px4)")
-    p.add_argument("--base-port", type=int, default=14580, help="simulator: drone i binds BASE+i (default 14580)")
+    p.add_argument("--base-port", type=int, default=None,
+                   help="simulator: drone i binds BASE+i (default 14580; beyond 40 drones, after the client ports)")
     p.add_argument("--client-port", type=int, default=14540, help="drone i talks to CLIENT+i (default 14540)")
     add_vehicle_arguments(p)
     add_link_arguments(p)
@@ -356,6 +357,7 @@ def run(args) -> int:
     from bridge.report import print_summary, progress_printer
     from bridge.sim_process import SimProcess, SimProcessError
     from bridge.vehicle import VehicleError
+    from sitl_sim.cli import UsageError, vehicle_base
 
     from consdecaf.formations import formation_radius
     from training.env import swarm_scale
@@ -365,6 +367,10 @@ def run(args) -> int:
         raise CliError("--speedup must be > 0 (the bridge paces itself on vehicle time)")
     if args.lockstep_timeout <= 0:
         raise CliError(f"--lockstep-timeout must be > 0 wall seconds, got {args.lockstep_timeout:g}")
+    try:
+        base_port = vehicle_base(args.client_port, args.drones, args.base_port)
+    except UsageError as exc:
+        raise CliError(str(exc)) from None
     if args.realtime and args.lockstep:
         raise CliError("--realtime and --lockstep exclude each other")
     lockstep = args.lockstep or not (args.connect or args.realtime)
@@ -405,10 +411,6 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     sim = None
     if not args.connect:
-        if abs(args.base_port - args.client_port) < args.drones:
-            raise CliError(f"{args.drones} drones need {args.drones} ports from --base-port {args.base_port} and "
-                           f"from --client-port {args.client_port}, and these ranges overlap: move one, e.g. "
-                           f"--base-port {args.client_port + args.drones + 40}")
         kills = []
         for k in args.kill:
             try:
@@ -417,7 +419,7 @@ def run(args) -> int:
             except ValueError:
                 raise CliError(f"--kill expects DRONE@SECONDS, got {k!r}") from None
         extra = ["--lockstep", "--lockstep-timeout", f"{args.lockstep_timeout:g}"] if lockstep else []
-        sim = SimProcess(args.drones, args.speedup, args.autopilot, args.base_port, args.client_port,
+        sim = SimProcess(args.drones, args.speedup, args.autopilot, base_port, args.client_port,
                          homes=start_positions(args.drones, args.seed, swarm_scale(scenario, args.drones)[0]),
                          signing_key=args.signing_key,
                          kills=kills, seed=args.seed, extra=extra)
