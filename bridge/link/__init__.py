@@ -54,8 +54,8 @@ class Endpoint:
         #: per sender, the smallest ``arrival - stamp`` seen (clock offset + the fastest delivery),
         #: and when it was last lowered; see ``neighbours``
         self._floor: dict[int, tuple[float, float]] = {}
-        #: packets in flight to this drone: (due on its clock, tie-break, bytes, via); see ``hold``
-        self._held: list[tuple[float, int, bytes, int | None]] = []
+        #: packets in flight to this drone: (due on its clock, tie-break, bytes, via, decoded); see ``hold``
+        self._held: list[tuple[float, int, bytes, int | None, Packet | None]] = []
         self._order = itertools.count()
         self.received = 0
         self.sent = 0
@@ -69,19 +69,22 @@ class Endpoint:
     def publish(self, packet: Packet) -> None:
         raise NotImplementedError
 
-    def hold(self, data: bytes, via: int | None, delay_s: float, not_before: float = -math.inf) -> None:
+    def hold(self, data: bytes, via: int | None, delay_s: float, not_before: float = -math.inf,
+             decoded: Packet | None = None) -> None:
         """A packet that arrives ``delay_s`` seconds of this drone's clock from now (a link's
         latency in vehicle time): it is received, and appears in ``neighbours``, from then on,
-        and strictly after ``not_before`` on this drone's clock."""
+        and strictly after ``not_before`` on this drone's clock. ``decoded``: see ``receive``."""
         # from the later of now and the send instant: in lockstep a receiver that has not taken
         # the sender's sample yet is one sample behind, and the arrival must not depend on that
         due = max(max(self.clock(), not_before) + delay_s, math.nextafter(not_before, math.inf))
-        heapq.heappush(self._held, (due, next(self._order), data, via))
+        heapq.heappush(self._held, (due, next(self._order), data, via, decoded))
 
-    def receive(self, data: bytes, via: int | None, at: float | None = None) -> None:
+    def receive(self, data: bytes, via: int | None, at: float | None = None, decoded: Packet | None = None) -> None:
         """Called by the link with the bytes that arrived on the channel of sender ``via``: what
-        passes this drone's :class:`Gate` is delivered, the rest counted in ``gate.rejected``."""
-        packet = self.gate.open(data, via)
+        passes this drone's :class:`Gate` is delivered, the rest counted in ``gate.rejected``.
+        ``decoded``: the packet these bytes decoded to (``Gate.open``); receivers share it and
+        none changes it."""
+        packet = self.gate.open(data, via, decoded)
         if packet is not None:
             self.deliver(packet, at)
 
@@ -116,8 +119,8 @@ class Endpoint:
         floor rises by ``FLOOR_DRIFT`` s per second so that clock drift cannot pin it."""
         now = self.clock()
         while self._held and self._held[0][0] <= now:   # packets whose latency is over
-            due, _, data, via = heapq.heappop(self._held)
-            self.receive(data, via, at=due)
+            due, _, data, via, decoded = heapq.heappop(self._held)
+            self.receive(data, via, at=due, decoded=decoded)
         out = []
         for sender, (p, t) in sorted(self._latest.items(), key=lambda item: item[0]):
             if now - t > max_age_s:

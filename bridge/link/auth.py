@@ -119,11 +119,13 @@ class Gate:
         if self.on_reject is not None:
             self.on_reject(reason, via, sender)
 
-    def open(self, data: bytes, via: int | None) -> Packet | None:
+    def open(self, data: bytes, via: int | None, decoded: Packet | None = None) -> Packet | None:
         """The packet in ``data`` if it passes, else None (counted). ``via``: the sender id the
-        channel it came on names (None where the channel names none)."""
+        channel it came on names (None where the channel names none). ``decoded``: what
+        ``Packet.decode(data)`` gave a check of the same bytes before (the in-process hub decodes
+        each transmission once for all its receivers); every other check runs as without it."""
         try:
-            packet = Packet.decode(data)
+            packet = Packet.decode(data) if decoded is None else decoded
         except PacketError:
             self._reject("malformed", via)
             return None

@@ -33,7 +33,7 @@ class LocalEndpoint(Endpoint):
         self._forgot = False            #: older instants than those were dropped
 
     def position_before(self, t: float):
-        """The position this drone published last before vehicle time ``t``: None if it published
+        """The ``(x, y)`` this drone published last before vehicle time ``t``: None if it published
         nothing before; the oldest kept if ``t`` is older than every one kept (free-running)."""
         for when, pos in reversed(self._published):
             if when < t:
@@ -42,10 +42,11 @@ class LocalEndpoint(Endpoint):
 
     def publish(self, packet: Packet) -> None:
         self.position = packet.position
+        xy = tuple(packet.position[:2].tolist())   # Python floats: the hub's range test runs on them
         if self._published and self._published[-1][0] == packet.time_s:
-            self._published[-1] = (packet.time_s, packet.position)
+            self._published[-1] = (packet.time_s, xy)
         else:
-            self._published.append((packet.time_s, packet.position))
+            self._published.append((packet.time_s, xy))
             if len(self._published) > 4:
                 del self._published[0]
                 self._forgot = True
@@ -73,11 +74,12 @@ class LocalLink(Link):
         packet = self.gate.open(data, slot)
         if packet is None:
             return
+        sender_xy = packet.position[:2].tolist()
         for ep in list(self.endpoints.values()):
             if ep.id == slot:
                 continue
             where = ep.position_before(packet.time_s)
-            if where is None or not self.channel.in_range(packet.position, where):
+            if where is None or not self.channel.in_range(sender_xy, where):
                 continue
             delay = self.channel.vehicle_delay(self._rng(slot, ep.id))
             if delay is None:
@@ -85,7 +87,7 @@ class LocalLink(Link):
             # Even at zero latency a packet reaches a drone only after the instant it was sent
             # (its next sample): which of two drones deciding at the same vehicle time runs first
             # must not decide what the other hears.
-            ep.hold(data, slot, max(delay, 0.0), not_before=packet.time_s)
+            ep.hold(data, slot, max(delay, 0.0), not_before=packet.time_s, decoded=packet)
 
     def _rng(self, sender: int, receiver: int) -> random.Random:
         rng = self._rngs.get((sender, receiver))
