@@ -107,6 +107,25 @@ def bench_mavlink(seconds: float, sim) -> float:
     return seconds / (time.perf_counter() - t0)
 
 
+def bench_grounded(n: int, seconds: float, park: bool) -> float:
+    """The whole simulator (MAVLink included, nobody listening) with ``n`` disarmed drones on the
+    ground, as before take-off or after drop-outs: parked (the default) or not."""
+    from .physics import PhysicsOptions
+    from .sim import Simulator
+
+    vehicle_base, client_base = _free_bases(n)
+    sim = Simulator(num_drones=n, speedup=0, vehicle_base=vehicle_base, client_base=client_base,
+                    client_host="127.0.0.1", bind_host="127.0.0.1", gcs_port=None,
+                    physics_options=PhysicsOptions(park=park))
+    try:
+        sim.run_for(1.0)   # settle
+        t0 = time.perf_counter()
+        sim.run_for(seconds)
+        return seconds / (time.perf_counter() - t0)
+    finally:
+        sim.close()
+
+
 def measure_sim(n: int, seconds: float, repeats: int = 3) -> dict:
     """Real-time factors of ``n`` hovering drones, each layer ``repeats`` times (medians)."""
     vehicle_base, client_base = _free_bases(n)
@@ -131,6 +150,10 @@ def measure_sim(n: int, seconds: float, repeats: int = 3) -> dict:
            "mavlink_msgs_per_sim_s": sent / (seconds * repeats),
            "client_datagrams": datagrams, "client_bytes": nbytes, "drones_flying": flying,
            "ports": {"vehicle_base": vehicle_base, "client_base": client_base}}
+    parked = [bench_grounded(n, seconds, True) for _ in range(repeats)]
+    unparked = [bench_grounded(n, seconds, False) for _ in range(repeats)]
+    row["rtf_grounded_parked"], row["rtf_grounded_unparked"] = statistics.median(parked), statistics.median(unparked)
+    row["grounded_parked_over_unparked"] = row["rtf_grounded_parked"] / row["rtf_grounded_unparked"]
     row["autopilot_over_raw"] = row["rtf_autopilot"] / row["rtf_raw_pybullet"]
     row["mavlink_over_autopilot"] = row["rtf_mavlink"] / row["rtf_autopilot"]
     row["mavlink_over_raw"] = row["rtf_mavlink"] / row["rtf_raw_pybullet"]
@@ -151,5 +174,9 @@ def bench_sim(args) -> int:
         print(f"{r['drones']:>6} {r['rtf_raw_pybullet']:>12.1f}x {r['rtf_autopilot']:>10.1f}x "
               f"{r['rtf_mavlink']:>8.1f}x {r['autopilot_over_raw']:>7.2f} {r['mavlink_over_autopilot']:>7.2f} "
               f"{r['mavlink_over_raw']:>8.2f} {r['mavlink_msgs_per_sim_s']:>10.0f} {r['client_datagrams']:>12}")
+    print("on the ground, disarmed (before take-off, after drop-outs), the whole simulator:")
+    for r in rows:
+        print(f"{r['drones']:>6} drones: parked {r['rtf_grounded_parked']:.1f}x, not parked "
+              f"{r['rtf_grounded_unparked']:.1f}x: {r['grounded_parked_over_unparked']:.1f} times faster")
     print("targets (issue 5): >= 25x for 8 drones, >= 6x for 32 drones with MAVLink streaming")
     return 0

@@ -46,13 +46,17 @@ def motor_layout(params: QuadParams):
     return pos, spin
 
 
+PARK_HEIGHT = 0.2   #: m: a drone at rest with its motors stopped lower than this is parked (QuadPhysics)
+
+
 @dataclass
 class PhysicsOptions:
-    """Optional aerodynamic effects (all off by default, as in the issue)."""
+    """Optional aerodynamic effects (all off by default, as in the issue), and parking."""
 
     drag: bool = False
     ground_effect: bool = False
     downwash: bool = False
+    park: bool = True     #: make drones resting with their motors stopped static (QuadPhysics)
 
 
 class QuadPhysics:
@@ -61,6 +65,12 @@ class QuadPhysics:
     State arrays, refreshed after every :meth:`step` (world frame unless noted):
     ``pos`` (N, 3), ``quat`` (N, 4), ``rot`` (N, 3, 3), ``vel`` (N, 3), ``omega_body`` (N, 3),
     ``rpm`` (N, 4). Contacts are counted in ``collisions_drone`` and ``collisions_ground``.
+
+    A drone at rest near the ground with its motors stopped is made static (``parked``): PyBullet's
+    contact solver spends about 20 µs a step on each body resting on the plane (0.65 ms a step for
+    32 drones on the ground against 0.025 ms in the air), and a landed, disarmed drone does not
+    move anyway. It is dynamic again, with its mass and inertia, in the step its motors are told to
+    spin. While parked it is an obstacle: a drone that hits it bounces off and does not push it.
     """
 
     def __init__(self, homes: np.ndarray, params: QuadParams = CF2X, rate: float = 240.0,
@@ -89,6 +99,9 @@ class QuadPhysics:
                              physicsClientId=cid)
             self.bodies.append(b)
         self._body_index = {b: i for i, b in enumerate(self.bodies)}
+        info = p.getDynamicsInfo(self.bodies[0], -1, physicsClientId=cid) if self.bodies else (0.0, 0.0, ())
+        self._mass, self._inertia_diag = info[0], info[2]   # the URDF's, restored when a parked drone wakes
+        self.parked = np.zeros(self.n, bool)
         self.motor_pos, self.spin = motor_layout(params)
         # thrust (N, 4) @ _arm_xy → body torques about x and y.
         self._arm_xy = np.stack([self.motor_pos[:, 1], -self.motor_pos[:, 0]], axis=1)
@@ -170,6 +183,11 @@ class QuadPhysics:
         every substep and the state need not be read in between.
         """
         cid = self.client
+        if self.parked.any():
+            for i in np.nonzero(self.parked & (self.rpm_cmd.max(axis=1) > 0))[0]:
+                p.changeDynamics(self.bodies[i], -1, mass=self._mass, localInertiaDiagonal=self._inertia_diag,
+                                 physicsClientId=cid)
+                self.parked[i] = False
         # Motor lag over all substeps at once: rpm_k = cmd + (rpm_0 - cmd)·(1 - α)^k.
         decay = (1.0 - min(1.0, self.dt / self.params.motor_tau)) ** np.arange(1, substeps + 1)
         rpm0, cmd = self.rpm, self.rpm_cmd
@@ -184,6 +202,22 @@ class QuadPhysics:
             self.steps += 1
         self.time = self.steps * self.dt
         self.read_state()
+        self._park()
+
+    def _park(self) -> None:
+        """Make static every drone that rests near the ground with its motors stopped (see the
+        class docstring): speeds under 1 mm/s and 0.01 rad/s, below 0.2 m, no motor turning."""
+        if not self.options.park:
+            return
+        rest = (~self.parked & (self.pos[:, 2] < PARK_HEIGHT) & (self.rpm_cmd.max(axis=1) <= 0)
+                & (self.rpm.max(axis=1) < 1.0) & (np.abs(self.vel).max(axis=1) < 1e-3)
+                & (np.abs(self.omega).max(axis=1) < 1e-2))
+        for i in np.nonzero(rest)[0]:
+            b = self.bodies[i]
+            p.changeDynamics(b, -1, mass=0.0, physicsClientId=self.client)
+            p.resetBaseVelocity(b, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=self.client)  # a static
+            self.vel[i] = self.omega[i] = self.omega_body[i] = 0.0   # body keeps a velocity it is given
+            self.parked[i] = True
 
     def count_contacts(self) -> None:
         """Count contact onsets: drone-drone always, drone-ground when not expected.

@@ -1,11 +1,12 @@
 """Controllers alone, without MAVLink: hover holds, steps settle, the autopilot's rules."""
 
 import numpy as np
+import pytest
 
 from sitl_sim.autopilot import Autopilot
 from sitl_sim.control import Cascade
 from sitl_sim.params import CF2X, px4_defaults
-from sitl_sim.physics import QuadPhysics
+from sitl_sim.physics import PhysicsOptions, QuadPhysics
 from sitl_sim import modes as M
 from pymavlink import mavutil
 
@@ -135,5 +136,46 @@ def test_a_drone_resting_on_the_ground_stays_where_it_is():
         settled = ph.pos.copy()
         ph.step(240 * 100)                      # 100 s with the motors off
         assert np.abs(ph.pos - settled).max() < 1e-4, ph.pos - settled
+    finally:
+        ph.close()
+
+
+def test_a_parked_drone_is_static_until_its_motors_spin_then_flies_as_one_never_parked():
+    """Resting with the motors off a drone is made static (PyBullet's contact solver skips it);
+    commanded to spin it is dynamic again with its mass and inertia: the same climb as a drone
+    never parked, and a drone that lands on it is counted and does not move it."""
+    import pybullet as p
+
+    ph = QuadPhysics(np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))
+    try:
+        ph.step(240)
+        assert ph.parked.all() and (ph.vel == 0).all()
+        assert p.getDynamicsInfo(ph.bodies[0], -1, physicsClientId=ph.client)[0] == 0.0
+        lift = np.sqrt(2.0 * CF2X.weight / (4 * CF2X.kf))   # motor speed for twice the weight
+        start = ph.pos[0, 2]
+        ph.rpm_cmd[0] = lift
+        ph.step(1)
+        assert not ph.parked[0] and ph.parked[1]
+        assert p.getDynamicsInfo(ph.bodies[0], -1, physicsClientId=ph.client)[0] == CF2X.mass
+        ph.step(120)
+        climbed = ph.pos[0, 2] - start
+        fresh = QuadPhysics(np.array([[0.0, 0.0, 0.0]]), options=PhysicsOptions(park=False))
+        try:                                    # the same second on the ground, never parked
+            fresh.step(240)
+            assert not fresh.parked.any()
+            start = fresh.pos[0, 2]
+            fresh.rpm_cmd[0] = lift
+            fresh.step(1)
+            fresh.step(120)
+            assert climbed == pytest.approx(fresh.pos[0, 2] - start, rel=1e-3) and climbed > 0.2
+        finally:
+            fresh.close()
+        ph.rpm_cmd[0] = 0.0                     # motors off over the parked drone: it falls onto it
+        p.resetBasePositionAndOrientation(ph.bodies[0], [2.0, 0.0, 0.3], [0, 0, 0, 1], physicsClientId=ph.client)
+        under = ph.pos[1].copy()
+        for _ in range(240):
+            ph.step(1)
+            ph.count_contacts()
+        assert ph.collisions_drone == 1 and np.abs(ph.pos[1] - under).max() == 0.0
     finally:
         ph.close()
