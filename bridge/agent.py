@@ -336,8 +336,11 @@ class Agent:
     def _policy_inputs(self, tel, heard) -> dict:
         """What this drone's policy decides on: its own state and what its link delivered."""
         p, v = tel.position, tel.velocity
-        nbr_p = np.array([pk.position[:2] + pk.velocity[:2] * age for pk, age in heard]).reshape(-1, 2)
-        nbr_v = np.array([pk.velocity[:2] for pk, _ in heard]).reshape(-1, 2)
+        if heard:   # each neighbour where its packet says it is now: position + velocity * age
+            nbr_v = np.array([pk.velocity for pk, _ in heard])[:, :2].copy()
+            nbr_p = np.array([pk.position for pk, _ in heard])[:, :2] + nbr_v * np.array([a for _, a in heard])[:, None]
+        else:
+            nbr_p = nbr_v = np.zeros((0, 2))
         ages = [tel.time_s - pk.time_s for pk, _ in heard]
         self.packet_ages.extend(ages)
         msgs = None

@@ -261,3 +261,34 @@ def test_local_link_does_not_depend_on_who_publishes_first_at_one_instant():
     assert first == run([2, 1, 0]) == run([1, 0, 2])
     assert any(len(h[0]) == 2 for h in first) and any(len(h[0]) == 1 for h in first)   # 1 left 0's range
     assert all([s for s, _ in n] == sorted(s for s, _ in n) for h in first for n in h)
+
+
+def test_local_hub_reaches_exactly_the_drones_each_one_s_position_before_the_instant_puts_in_range():
+    """The hub finds the receivers of a transmission with array operations: the same set as each
+    receiver's ``position_before`` of the packet's instant and ``ChannelModel.in_range``, for
+    random tracks published out of step (free-running), endpoints that published nothing yet or
+    more instants than are kept, and one that left."""
+    rng = np.random.default_rng(3)
+    link = make_link("local", ChannelModel(range_m=3.0))
+    eps = [link.endpoint(i) for i in range(12)]
+    reached = []
+    for ep in eps:
+        ep.hold = (lambda i: lambda data, via, delay, not_before=0.0, decoded=None: reached.append((i, via)))(ep.id)
+    clock = rng.uniform(0.0, 0.3, len(eps))
+    asyncio.run(eps[5].close())
+    checked = 0
+    for _ in range(400):
+        i = int(rng.integers(len(eps) - 1))          # drone 11 never publishes
+        if i == 5:
+            continue
+        clock[i] += rng.uniform(0.0, 0.15)
+        t = round(float(clock[i]), 2)                # repeated instants replace the last kept one
+        x, y = rng.uniform(-4.0, 4.0, 2)
+        reached.clear()
+        others = [ep for ep in eps if ep.id not in (i, 5)]
+        expected = {ep.id for ep in others
+                    if (w := ep.position_before(t)) is not None and link.channel.in_range((x, y), w)}
+        eps[i].publish(packet(i, x, y, t=t))
+        assert {r for r, _ in reached} == expected and all(via == i for _, via in reached)
+        checked += len(expected)
+    assert checked > 300 and any(ep._forgot for ep in eps)

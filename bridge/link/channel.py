@@ -12,6 +12,8 @@ import math
 import random
 from dataclasses import dataclass, field
 
+import numpy as np
+
 
 @dataclass
 class ChannelModel:
@@ -38,6 +40,12 @@ class ChannelModel:
 
     def in_range(self, sender_xy, receiver_xy) -> bool:
         dx, dy = sender_xy[0] - receiver_xy[0], sender_xy[1] - receiver_xy[1]
+        return dx * dx + dy * dy < self.range_m * self.range_m
+
+    def in_range_many(self, sender_xy, receivers_xy: np.ndarray) -> np.ndarray:
+        """:meth:`in_range` of one sender and ``(N, 2)`` receivers at once, the same arithmetic."""
+        dx = sender_xy[0] - receivers_xy[:, 0]
+        dy = sender_xy[1] - receivers_xy[:, 1]
         return dx * dx + dy * dy < self.range_m * self.range_m
 
     def vehicle_delay(self, rng: random.Random | None = None) -> float | None:

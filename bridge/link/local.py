@@ -18,10 +18,15 @@ from __future__ import annotations
 
 import random
 
+import numpy as np
+
 from . import Endpoint, Link
 from .auth import Gate
 from .channel import ChannelModel
 from .packet import Packet
+
+
+KEPT = 4   #: distinct instants of its own positions each endpoint keeps for ``position_before``
 
 
 class LocalEndpoint(Endpoint):
@@ -29,12 +34,13 @@ class LocalEndpoint(Endpoint):
         super().__init__(drone_id, hub.key)
         self.hub = hub
         self.position = None            #: the newest published position
-        self._published = []            #: (time, position) of the last few distinct instants
+        self._published = []            #: (time, (x, y)) of the last ``KEPT`` distinct instants
         self._forgot = False            #: older instants than those were dropped
 
     def position_before(self, t: float):
         """The ``(x, y)`` this drone published last before vehicle time ``t``: None if it published
-        nothing before; the oldest kept if ``t`` is older than every one kept (free-running)."""
+        nothing before; the oldest kept if ``t`` is older than every one kept (free-running).
+        (:meth:`LocalLink.transmit` asks the same of every receiver at once.)"""
         for when, pos in reversed(self._published):
             if when < t:
                 return pos
@@ -42,19 +48,20 @@ class LocalEndpoint(Endpoint):
 
     def publish(self, packet: Packet) -> None:
         self.position = packet.position
-        xy = tuple(packet.position[:2].tolist())   # Python floats: the hub's range test runs on them
+        xy = tuple(packet.position[:2].tolist())
         if self._published and self._published[-1][0] == packet.time_s:
             self._published[-1] = (packet.time_s, xy)
         else:
             self._published.append((packet.time_s, xy))
-            if len(self._published) > 4:
+            if len(self._published) > KEPT:
                 del self._published[0]
                 self._forgot = True
+        self.hub._record(self)
         self.sent += 1
         self.hub.transmit(self.id, self.sealer.seal(packet))
 
     async def close(self) -> None:
-        self.hub.endpoints.pop(self.id, None)
+        self.hub._remove(self.id)
 
 
 class LocalLink(Link):
@@ -63,31 +70,73 @@ class LocalLink(Link):
         self.gate = Gate(key)   #: the hub's check, as the relay's on the MQTT link
         self.endpoints: dict[int, LocalEndpoint] = {}
         self._rngs: dict[tuple[int, int], random.Random] = {}   #: (sender, receiver) → its draws
+        # Every endpoint's ``_published`` as arrays, one row each, so that a transmission finds the
+        # drones in range with a few array operations instead of a Python loop over all of them.
+        self._rows: list[LocalEndpoint | None] = []
+        self._row: dict[int, int] = {}
+        self._times = np.full((0, KEPT), np.inf)     #: +inf where nothing is kept
+        self._xy = np.zeros((0, KEPT, 2))
+        self._forgot = np.zeros(0, bool)
 
     def endpoint(self, drone_id: int) -> LocalEndpoint:
+        self._remove(drone_id)
         ep = LocalEndpoint(self, drone_id)
         self.endpoints[drone_id] = ep
+        self._row[drone_id] = len(self._rows)
+        self._rows.append(ep)
+        self._times = np.vstack([self._times, np.full((1, KEPT), np.inf)])
+        self._xy = np.concatenate([self._xy, np.zeros((1, KEPT, 2))])
+        self._forgot = np.append(self._forgot, False)
         return ep
+
+    def _remove(self, drone_id: int) -> None:
+        self.endpoints.pop(drone_id, None)
+        row = self._row.pop(drone_id, None)
+        if row is not None:
+            self._rows[row] = None
+            self._times[row] = np.inf
+            self._forgot[row] = False
+
+    def _record(self, ep: LocalEndpoint) -> None:
+        row = self._row.get(ep.id)
+        if row is None or self._rows[row] is not ep:
+            return
+        kept = ep._published
+        self._times[row] = np.inf
+        self._times[row, :len(kept)] = [w for w, _ in kept]
+        self._xy[row, :len(kept)] = [xy for _, xy in kept]
+        self._forgot[row] = ep._forgot
 
     def transmit(self, slot: int, data: bytes) -> None:
         """Bytes sent on sender ``slot``'s channel: checked, then passed to every drone in range."""
         packet = self.gate.open(data, slot)
         if packet is None:
             return
-        sender_xy = packet.position[:2].tolist()
-        for ep in list(self.endpoints.values()):
-            if ep.id == slot:
-                continue
-            where = ep.position_before(packet.time_s)
-            if where is None or not self.channel.in_range(sender_xy, where):
-                continue
+        if not self._rows:
+            return
+        t = packet.time_s
+        # each receiver's ``position_before(t)``: the newest kept instant before t, else (when older
+        # ones were dropped) the oldest kept one
+        before = self._times < t
+        heard = before.any(axis=1)
+        newest = np.where(before, self._times, -np.inf).argmax(axis=1)
+        oldest = self._times.argmin(axis=1)
+        use = np.where(heard, newest, oldest)
+        usable = heard | (self._forgot & np.isfinite(self._times[:, 0]))
+        where = self._xy[np.arange(len(self._rows)), use]
+        hit = usable & self.channel.in_range_many(packet.position[:2], where)
+        row = self._row.get(slot)
+        if row is not None:
+            hit[row] = False
+        for j in np.flatnonzero(hit).tolist():
+            ep = self._rows[j]
             delay = self.channel.vehicle_delay(self._rng(slot, ep.id))
             if delay is None:
                 continue
             # Even at zero latency a packet reaches a drone only after the instant it was sent
             # (its next sample): which of two drones deciding at the same vehicle time runs first
             # must not decide what the other hears.
-            ep.hold(data, slot, max(delay, 0.0), not_before=packet.time_s, decoded=packet)
+            ep.hold(data, slot, max(delay, 0.0), not_before=t, decoded=packet)
 
     def _rng(self, sender: int, receiver: int) -> random.Random:
         rng = self._rngs.get((sender, receiver))
