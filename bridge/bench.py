@@ -147,15 +147,12 @@ def bench_fly(args) -> int:
 
     from consdecaf.policy import load_policy
 
-    from sitl_sim.cli import vehicle_base
-
     torch.set_num_threads(1)
-    base_port = vehicle_base(args.client_port, max(args.drones), args.base_port)
     schedules = list(SCHEDULES) if args.schedule == "both" else [args.schedule]
     with tempfile.TemporaryDirectory() as tmp:
         path = _policy_path(args, Path(tmp))
         bare = _bare_step_ms(load_policy(path))
-        rows = [measure_fly(path, n, args.speedup, args.seconds, base_port, args.client_port, bare,
+        rows = [measure_fly(path, n, args.speedup, args.seconds, args.base_port, args.client_port, bare,
                             batch=SCHEDULES[schedule])
                 for n in args.drones for schedule in schedules]
     if args.json:

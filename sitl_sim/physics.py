@@ -67,8 +67,8 @@ class QuadPhysics:
     ``rpm`` (N, 4). Contacts are counted in ``collisions_drone`` and ``collisions_ground``.
 
     A drone at rest near the ground with its motors stopped is made static (``parked``): PyBullet's
-    contact solver spends about 20 µs a step on each body resting on the plane (0.65 ms a step for
-    32 drones on the ground against 0.025 ms in the air), and a landed, disarmed drone does not
+    contact solver works on every body resting on the plane each step (``consdecaf bench sim``
+    compares the simulator on the ground parked and not), and a landed, disarmed drone does not
     move anyway. It is dynamic again, with its mass and inertia, in the step its motors are told to
     spin. While parked it is an obstacle: a drone that hits it bounces off and does not push it.
     """

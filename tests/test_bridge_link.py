@@ -263,9 +263,17 @@ def test_local_link_does_not_depend_on_who_publishes_first_at_one_instant():
     assert all([s for s, _ in n] == sorted(s for s, _ in n) for h in first for n in h)
 
 
+def _position_before(ep, t):
+    """The rule ``LocalLink.transmit`` applies to every receiver at once, one receiver at a time."""
+    for when, xy in reversed(ep._published):
+        if when < t:
+            return xy
+    return ep._published[0][1] if ep._forgot else None
+
+
 def test_local_hub_reaches_exactly_the_drones_each_one_s_position_before_the_instant_puts_in_range():
     """The hub finds the receivers of a transmission with array operations: the same set as each
-    receiver's ``position_before`` of the packet's instant and ``ChannelModel.in_range``, for
+    receiver's position last before the packet's instant and ``ChannelModel.in_range``, for
     random tracks published out of step (free-running), endpoints that published nothing yet or
     more instants than are kept, and one that left."""
     rng = np.random.default_rng(3)
@@ -287,7 +295,7 @@ def test_local_hub_reaches_exactly_the_drones_each_one_s_position_before_the_ins
         reached.clear()
         others = [ep for ep in eps if ep.id not in (i, 5)]
         expected = {ep.id for ep in others
-                    if (w := ep.position_before(t)) is not None and link.channel.in_range((x, y), w)}
+                    if (w := _position_before(ep, t)) is not None and link.channel.in_range((x, y), w)}
         eps[i].publish(packet(i, x, y, t=t))
         assert {r for r, _ in reached} == expected and all(via == i for _, via in reached)
         checked += len(expected)

@@ -26,28 +26,21 @@ from .channel import ChannelModel
 from .packet import Packet
 
 
-KEPT = 4   #: distinct instants of its own positions each endpoint keeps for ``position_before``
+KEPT = 4   #: distinct instants of its own positions each endpoint keeps (``LocalEndpoint._published``)
 
 
 class LocalEndpoint(Endpoint):
     def __init__(self, hub: "LocalLink", drone_id: int):
         super().__init__(drone_id, hub.key)
         self.hub = hub
-        self.position = None            #: the newest published position
-        self._published = []            #: (time, (x, y)) of the last ``KEPT`` distinct instants
-        self._forgot = False            #: older instants than those were dropped
-
-    def position_before(self, t: float):
-        """The ``(x, y)`` this drone published last before vehicle time ``t``: None if it published
-        nothing before; the oldest kept if ``t`` is older than every one kept (free-running).
-        (:meth:`LocalLink.transmit` asks the same of every receiver at once.)"""
-        for when, pos in reversed(self._published):
-            if when < t:
-                return pos
-        return self._published[0][1] if self._forgot else None
+        #: (time, (x, y)) of the last ``KEPT`` distinct instants; a packet of instant t reaches this
+        #: drone by where it was last before t, or by the oldest kept where t is older than all of
+        #: them and older ones were dropped (``_forgot``; free-running), never before it published
+        #: (``LocalLink.transmit`` asks this of every receiver at once)
+        self._published = []
+        self._forgot = False
 
     def publish(self, packet: Packet) -> None:
-        self.position = packet.position
         xy = tuple(packet.position[:2].tolist())
         if self._published and self._published[-1][0] == packet.time_s:
             self._published[-1] = (packet.time_s, xy)
@@ -115,7 +108,7 @@ class LocalLink(Link):
         if not self._rows:
             return
         t = packet.time_s
-        # each receiver's ``position_before(t)``: the newest kept instant before t, else (when older
+        # each receiver's position last before t: the newest kept instant before t, else (when older
         # ones were dropped) the oldest kept one
         before = self._times < t
         heard = before.any(axis=1)

@@ -121,7 +121,7 @@ def _run_fly(args) -> int:
     from sitl_sim.cli import UsageError, vehicle_base
 
     try:
-        vehicle_base(args.client_port, max(args.drones), args.base_port)
+        args.base_port = vehicle_base(args.client_port, max(args.drones), args.base_port)
     except UsageError as exc:
         raise CliError(str(exc)) from None
     return bench_fly(args)
